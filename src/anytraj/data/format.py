@@ -1,0 +1,742 @@
+"""The native episode dataset format: one HDF5 file in the robomimic/LIBERO schema.
+
+Layout (T frames, A action dims, S state dims)::
+
+    data                          attrs: env_args (JSON), total, anytraj_format, anytraj_version
+    data/demo_<i>                 attrs: num_samples, instruction, task, success, seed, has_actions
+    data/demo_<i>/actions         (T, A) float32     absent or empty for action-free videos
+    data/demo_<i>/obs/<view>_rgb  (T, H, W, 3) uint8
+    data/demo_<i>/obs/<key>       (T, D) float32     proprioception
+    data/demo_<i>/states          (T, S) float64     optional; attr "spec" describes the layout
+    data/demo_<i>/sim/...         optional; written by the env, passed through untouched
+    mask/<split>                  (N,) bytes, demo names
+
+Files without ``anytraj_format`` (LIBERO/robomimic files as published) open as *external*
+files: missing per-demo attrs get defaults and float arrays of any precision are accepted
+(and returned as float32 / float64).
+
+Write with :class:`DatasetWriter`, read with :class:`Dataset`, inspect with :func:`summarize`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NoReturn
+
+import h5py
+import numpy as np
+
+from anytraj import __version__
+
+FORMAT_VERSION = 1
+SUPPORTED_FORMATS = frozenset({1})
+
+# Datasets inside sim/ (matched on their last path component) that hold one entry per frame.
+PER_FRAME_SIM_KEYS = frozenset({"extrinsics"})
+
+# Per-demo attrs every native file must carry.
+DEMO_ATTRS = ("num_samples", "instruction", "task", "success", "seed", "has_actions")
+
+_RGB = "_rgb"
+_DEMO_RE = re.compile(r"demo_(\d+)")
+
+
+class DatasetFormatError(ValueError):
+    """A dataset file (or an episode about to be written) does not follow the format.
+
+    The message names the file, and where relevant the episode and key, and says what was
+    expected and what was found.
+    """
+
+
+@dataclass(eq=False)  # arrays make field-wise == ambiguous; compare fields explicitly
+class Episode:
+    """One demonstration in memory.
+
+    ``obs`` maps ``<view>_rgb`` to ``(T, H, W, 3)`` uint8 frames and every other key to
+    ``(T, D)`` float32 proprioception. ``actions`` is ``(T, A)`` float32 or None; ``has_actions``
+    says whether the actions are meant for training (False marks an "action-free" episode even
+    when actions were recorded). ``sim`` maps paths inside the ``sim/`` group (e.g.
+    ``"agentview/intrinsics"``) to arrays; ``sim_attrs`` are the attrs of that group.
+    """
+
+    obs: dict[str, np.ndarray]
+    actions: np.ndarray | None
+    instruction: str
+    task: str
+    seed: int
+    success: bool
+    has_actions: bool
+    states: np.ndarray | None = None
+    states_spec: str = ""
+    sim: dict[str, np.ndarray] = field(default_factory=dict)
+    sim_attrs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        """Number of frames T (from the first obs key; 0 without obs)."""
+        for value in self.obs.values():
+            return len(value)
+        return 0
+
+    @property
+    def views(self) -> list[str]:
+        """Camera names, from the ``*_rgb`` obs keys, sorted."""
+        return sorted(k[: -len(_RGB)] for k in self.obs if k.endswith(_RGB))
+
+
+# --------------------------------------------------------------------------------------------
+# Validation, shared by the writer (numpy arrays) and the reader (h5py datasets: only shapes
+# and dtypes are read, except for the small float arrays that are checked for NaN/inf).
+# --------------------------------------------------------------------------------------------
+
+
+def _fail(where: str, msg: str) -> NoReturn:
+    raise DatasetFormatError(f"{where}: {msg}")
+
+
+def _check_dtype(where: str, key: str, arr: Any, dtype: type, exact: bool) -> None:
+    if exact and arr.dtype != dtype:
+        _fail(where, f"{key}: expected dtype {np.dtype(dtype)}, found {arr.dtype}")
+    if not exact and arr.dtype.kind != "f":  # external files: any float precision will do
+        _fail(where, f"{key}: expected a float dtype, found {arr.dtype}")
+
+
+def _check_frames(where: str, key: str, arr: Any, T: int, t_source: str) -> None:
+    if len(arr.shape) == 0 or arr.shape[0] != T:
+        found = arr.shape[0] if arr.shape else "a scalar"
+        _fail(where, f"{key}: length mismatch: expected {T} frames ({t_source}), found {found}")
+
+
+def _check_finite(where: str, key: str, arr: Any) -> None:
+    values = np.asarray(arr[()])  # reads an h5py dataset; a view of a numpy array
+    bad = ~np.isfinite(values)
+    if bad.any():
+        t = int(np.argwhere(bad)[0][0])
+        _fail(where, f"{key}: expected finite values, found NaN/inf (first at frame {t})")
+
+
+def _check_arrays(
+    where: str,
+    T: int,
+    t_source: str,
+    obs: Mapping[str, Any],
+    actions: Any | None,
+    states: Any | None,
+    sim: Mapping[str, Any],
+    has_actions: bool,
+    exact: bool = True,
+) -> None:
+    """Check one episode's arrays; ``actions`` is None when absent or empty."""
+    if T <= 0:
+        _fail(where, f"empty episode: expected at least 1 frame, found {T}")
+    if not any(k.endswith(_RGB) for k in obs):
+        _fail(where, f"obs: expected at least one '<view>_rgb' key, found {sorted(obs)}")
+    for key, arr in obs.items():
+        name = f"obs/{key}"
+        if key.endswith(_RGB):
+            if arr.dtype != np.uint8:
+                _fail(where, f"{name}: expected dtype uint8, found {arr.dtype}")
+            if len(arr.shape) != 4 or arr.shape[3] != 3:
+                _fail(where, f"{name}: expected shape (T, H, W, 3), found {tuple(arr.shape)}")
+            _check_frames(where, name, arr, T, t_source)
+        else:
+            _check_dtype(where, name, arr, np.float32, exact)
+            if len(arr.shape) != 2:
+                _fail(where, f"{name}: expected shape (T, D), found {tuple(arr.shape)}")
+            _check_frames(where, name, arr, T, t_source)
+            _check_finite(where, name, arr)
+    if actions is None:
+        if has_actions:
+            _fail(where, "actions: has_actions is True but actions are missing or empty")
+    else:
+        _check_dtype(where, "actions", actions, np.float32, exact)
+        if len(actions.shape) != 2:
+            _fail(where, f"actions: expected shape (T, A), found {tuple(actions.shape)}")
+        _check_frames(where, "actions", actions, T, t_source)
+        _check_finite(where, "actions", actions)
+    if states is not None:
+        _check_dtype(where, "states", states, np.float64, exact)
+        if len(states.shape) != 2:
+            _fail(where, f"states: expected shape (T, S), found {tuple(states.shape)}")
+        _check_frames(where, "states", states, T, t_source)
+        _check_finite(where, "states", states)
+    for key, arr in sim.items():
+        if key.rsplit("/", 1)[-1] in PER_FRAME_SIM_KEYS:
+            _check_frames(where, f"sim/{key}", arr, T, t_source)
+
+
+def validate_episode(ep: Episode, where: str) -> None:
+    """Raise :class:`DatasetFormatError` if ``ep`` cannot be written as a native episode.
+
+    ``where`` prefixes the message, e.g. ``"data/mw3.h5 demo_3"``.
+    """
+    for key, value in [("obs", ep.obs), ("sim", ep.sim), ("sim_attrs", ep.sim_attrs)]:
+        if not isinstance(value, dict):
+            _fail(where, f"{key}: expected a dict, found {type(value).__name__}")
+    if not ep.obs:
+        _fail(where, "obs: expected at least one '<view>_rgb' key, found none")
+    arrays = {f"obs/{k}": v for k, v in ep.obs.items()}
+    arrays |= {"actions": ep.actions, "states": ep.states}
+    arrays |= {f"sim/{k}": v for k, v in ep.sim.items()}
+    for key, value in arrays.items():
+        if value is not None and not isinstance(value, np.ndarray):
+            _fail(where, f"{key}: expected a numpy array, found {type(value).__name__}")
+    for key, value, kind, kind_name in [
+        ("instruction", ep.instruction, str, "str"),
+        ("task", ep.task, str, "str"),
+        ("states_spec", ep.states_spec, str, "str"),
+        ("seed", ep.seed, (int, np.integer), "int"),
+    ]:
+        if not isinstance(value, kind):
+            _fail(where, f"{key}: expected {kind_name}, found {type(value).__name__}")
+    first = next(iter(ep.obs))
+    actions = ep.actions if ep.actions is not None and ep.actions.size > 0 else None
+    _check_arrays(
+        where, ep.length, f"as obs/{first}", ep.obs, actions, ep.states, ep.sim, ep.has_actions
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Writer
+# --------------------------------------------------------------------------------------------
+
+
+class DatasetWriter:
+    """Context manager. Writes to ``<path>.tmp-<pid>`` in the same directory and os.replace()s it
+    into place on successful close; on an exception the temp file is removed and an existing
+    file at ``path`` is left untouched.
+
+    Images (``*_rgb``) are chunked one frame per chunk ``(1, H, W, 3)``, so that training reads
+    single frames cheaply, and compressed with ``compression`` (gzip level ``compression_opts``).
+    The small float arrays are stored uncompressed.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        env_args: dict,
+        compression: str | None = "gzip",
+        compression_opts: int | None = 4,
+    ) -> None:
+        self.path = Path(path)
+        self.env_args = dict(env_args)
+        env_json = json.dumps(self.env_args)  # fail now, not at close, on unserializable args
+        self.compression = compression
+        self.compression_opts = compression_opts if compression == "gzip" else None
+        self._tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: h5py.File | None = h5py.File(self._tmp, "w")
+        self._data = self._file.create_group("data")
+        self._data.attrs["env_args"] = env_json
+        self._data.attrs["anytraj_format"] = FORMAT_VERSION
+        self._data.attrs["anytraj_version"] = __version__
+        self._lengths: dict[str, int] = {}  # demo name -> T, in order of addition
+
+    def add(self, ep: Episode, name: str | None = None) -> str:
+        """Validate ``ep`` and write it; return its name (``demo_<i>`` in order of addition)."""
+        data = self._open()
+        if name is None:
+            i = len(self._lengths)
+            while f"demo_{i}" in self._lengths:  # skip names the caller chose explicitly
+                i += 1
+            name = f"demo_{i}"
+        if not _DEMO_RE.fullmatch(name):
+            raise ValueError(f"{self.path}: demo name must look like 'demo_<int>', got {name!r}")
+        if name in self._lengths:
+            raise ValueError(f"{self.path}: demo {name!r} was already added")
+        validate_episode(ep, f"{self.path} {name}")
+
+        T = ep.length
+        grp = data.create_group(name)
+        grp.attrs["num_samples"] = T
+        grp.attrs["instruction"] = ep.instruction
+        grp.attrs["task"] = ep.task
+        grp.attrs["success"] = bool(ep.success)
+        grp.attrs["seed"] = int(ep.seed)
+        grp.attrs["has_actions"] = bool(ep.has_actions)
+        if ep.actions is not None and ep.actions.size > 0:  # empty actions = absent
+            grp.create_dataset("actions", data=ep.actions)
+        for key, arr in ep.obs.items():
+            if key.endswith(_RGB):
+                grp.create_dataset(
+                    f"obs/{key}",
+                    data=arr,
+                    chunks=(1, *arr.shape[1:]),
+                    compression=self.compression,
+                    compression_opts=self.compression_opts,
+                )
+            else:
+                grp.create_dataset(f"obs/{key}", data=arr)
+        if ep.states is not None:
+            grp.create_dataset("states", data=ep.states)
+            grp["states"].attrs["spec"] = ep.states_spec
+        if ep.sim or ep.sim_attrs:
+            sim = grp.create_group("sim")
+            for key, arr in ep.sim.items():
+                sim.create_dataset(key, data=arr)  # intermediate groups are created by h5py
+            for key, value in ep.sim_attrs.items():
+                sim.attrs[key] = value
+        self._lengths[name] = T
+        return name
+
+    def set_mask(self, split: str, names: list[str]) -> None:
+        """Record a split (train, valid, labeled, ...) over demos that were already added."""
+        self._open()
+        unknown = [n for n in names if n not in self._lengths]
+        if unknown:
+            raise DatasetFormatError(
+                f"{self.path}: mask/{split}: names demos that were not added: {unknown}"
+            )
+        mask = self._file.require_group("mask")
+        if split in mask:
+            del mask[split]
+        # Fixed-length bytes, as robomimic writes them; "S1" keeps an empty split writable.
+        encoded = np.array([n.encode() for n in names], dtype=None if names else "S1")
+        mask.create_dataset(split, data=encoded)
+
+    def close(self) -> None:
+        """Finish the file and move it into place. Idempotent."""
+        if self._file is None:
+            return
+        try:
+            self._data.attrs["total"] = sum(self._lengths.values())
+            self._file.close()
+            self._file = None
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self.abort()
+            raise
+
+    def abort(self) -> None:
+        """Discard everything written; ``path`` is left as it was."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        self._tmp.unlink(missing_ok=True)
+
+    def _open(self) -> h5py.Group:
+        if self._file is None:
+            raise ValueError(f"{self.path}: writer is closed")
+        return self._data
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+# --------------------------------------------------------------------------------------------
+# Reader
+# --------------------------------------------------------------------------------------------
+
+
+def _py(value: Any) -> Any:
+    """An HDF5 attr value as plain Python (numpy scalars -> int/float/bool, bytes -> str)."""
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _demo_sort_key(name: str) -> tuple[int, int, str]:
+    m = _DEMO_RE.fullmatch(name)
+    return (0, int(m.group(1)), "") if m else (1, 0, name)
+
+
+def _instruction_from(info: Any) -> str:
+    """LIBERO's problem_info["language_instruction"]: a string, sometimes a list of words."""
+    if isinstance(info, str):
+        try:
+            info = json.loads(info)
+        except json.JSONDecodeError:
+            return ""
+    text = info.get("language_instruction", "") if isinstance(info, dict) else ""
+    if isinstance(text, list):
+        text = " ".join(str(w) for w in text)
+    return str(text).strip().strip('"')
+
+
+def _datasets_under(grp: h5py.Group) -> dict[str, h5py.Dataset]:
+    """All datasets below ``grp``, keyed by their path relative to it."""
+    found: dict[str, h5py.Dataset] = {}
+
+    def visit(name: str, obj: Any) -> None:
+        if isinstance(obj, h5py.Dataset):
+            found[name] = obj
+
+    grp.visititems(visit)
+    return found
+
+
+class Dataset:
+    """Read-only view; validates the whole structure on open (without loading all pixels: check
+    shapes/dtypes/lengths from metadata; check NaN/inf on the float datasets actions, states and
+    proprio — those are small — but NOT on the uint8 images).
+
+    The file stays open until :meth:`close` (or the end of a ``with`` block).
+    """
+
+    def __init__(self, path: str | os.PathLike, validate: bool = True) -> None:
+        self.path = Path(path)
+        try:
+            self._file = h5py.File(self.path, "r")
+        except FileNotFoundError:  # a missing file is not a format problem
+            raise
+        except OSError as e:
+            raise DatasetFormatError(f"{self.path}: not a readable HDF5 file ({e})") from e
+        try:
+            self._open(validate)
+        except BaseException:
+            self._file.close()
+            raise
+
+    def _open(self, validate: bool) -> None:
+        if not isinstance(self._file.get("data"), h5py.Group):
+            _fail(str(self.path), "missing group 'data'")
+        self._data: h5py.Group = self._file["data"]
+        attrs = self._data.attrs
+
+        version = attrs.get("anytraj_format")
+        self.format_version: int | None = None if version is None else int(version)
+        if self.format_version is not None and self.format_version not in SUPPORTED_FORMATS:
+            _fail(
+                str(self.path),
+                f"data: unknown anytraj_format {self.format_version}, "
+                f"expected one of {sorted(SUPPORTED_FORMATS)}",
+            )
+        self.native = self.format_version is not None
+
+        raw_env = attrs.get("env_args")
+        if raw_env is None:
+            if self.native:
+                _fail(str(self.path), "data: missing attr 'env_args'")
+            raw_env = "{}"
+        try:
+            self.env_args: dict = json.loads(_py(raw_env))
+        except json.JSONDecodeError as e:
+            msg = f"{self.path}: data: attr 'env_args' is not JSON ({e})"
+            raise DatasetFormatError(msg) from e
+
+        # External (LIBERO) files keep the instruction once per file, not per demo.
+        self._default_instruction = _instruction_from(self.env_args.get("problem_info", {}))
+        if not self._default_instruction and "problem_info" in attrs:
+            self._default_instruction = _instruction_from(_py(attrs["problem_info"]))
+
+        self.demo_names: list[str] = sorted(self._data.keys(), key=_demo_sort_key)
+        self._names = set(self.demo_names)
+        if validate:
+            self._validate()
+
+    # -- validation -----------------------------------------------------------------------
+
+    def _where(self, name: str) -> str:
+        return f"{self.path} {name}"
+
+    def _validate(self) -> None:
+        action_dim, action_demo = None, ""  # every episode with actions must share A
+        for name in self.demo_names:
+            grp = self._data[name]
+            where = self._where(name)
+            if not isinstance(grp, h5py.Group):
+                _fail(where, "expected a group, found a dataset")
+            required = DEMO_ATTRS if self.native else ("num_samples",)
+            for key in required:
+                if key not in grp.attrs:
+                    _fail(where, f"missing attr '{key}'")
+            if not isinstance(grp.get("obs"), h5py.Group):
+                _fail(where, "missing group 'obs'")
+            obs = dict(grp["obs"].items())
+            for key, value in obs.items():
+                if not isinstance(value, h5py.Dataset):
+                    _fail(where, f"obs/{key}: expected a dataset, found a group")
+            actions = self._actions_ds(grp)
+            states = grp.get("states")
+            if states is not None and not isinstance(states, h5py.Dataset):
+                _fail(where, "states: expected a dataset, found a group")
+            sim = _datasets_under(grp["sim"]) if isinstance(grp.get("sim"), h5py.Group) else {}
+            _check_arrays(
+                where,
+                int(grp.attrs["num_samples"]),
+                "num_samples",
+                obs,
+                actions,
+                states,
+                sim,
+                self._has_actions(grp),
+                exact=self.native,
+            )
+            if actions is not None:
+                A = actions.shape[1]
+                if action_dim is None:
+                    action_dim, action_demo = A, name
+                elif action_dim != A:
+                    msg = f"expected {action_dim} dims (as {action_demo}), found {A}"
+                    _fail(where, f"actions: {msg}")
+
+        if self.native and "total" in self._data.attrs:
+            total = int(self._data.attrs["total"])
+            found = sum(self.length(n) for n in self.demo_names)
+            if total != found:
+                msg = f"attr 'total' is {total}, but num_samples sum to {found}"
+                _fail(str(self.path), f"data: {msg}")
+
+        mask = self._file.get("mask")
+        if mask is not None and not isinstance(mask, h5py.Group):
+            _fail(str(self.path), "mask: expected a group of splits, found a dataset")
+        if mask is not None:
+            for split in mask:
+                where = f"{self.path} mask/{split}"
+                if not isinstance(mask[split], h5py.Dataset) or mask[split].ndim != 1:
+                    _fail(where, "expected a 1-D dataset of demo names")
+                unknown = [n for n in self.mask(split) if n not in self._names]
+                if unknown:
+                    _fail(where, f"names demos that do not exist: {unknown}")
+
+    def _actions_ds(self, grp: h5py.Group) -> h5py.Dataset | None:
+        """The actions dataset, or None when absent or empty (action-free video)."""
+        ds = grp.get("actions")
+        if ds is None or (isinstance(ds, h5py.Dataset) and ds.size == 0):
+            return None
+        if not isinstance(ds, h5py.Dataset):
+            _fail(self._where(grp.name.rsplit("/", 1)[-1]), "actions: expected a dataset")
+        return ds
+
+    def _has_actions(self, grp: h5py.Group) -> bool:
+        if self.native:
+            return bool(grp.attrs["has_actions"])
+        return self._actions_ds(grp) is not None
+
+    # -- access -----------------------------------------------------------------------------
+
+    def _group(self, name: str) -> h5py.Group:
+        if name not in self._names:
+            raise KeyError(f"{self.path}: no episode {name!r}")
+        return self._data[name]
+
+    def __len__(self) -> int:
+        return len(self.demo_names)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.demo_names)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._names
+
+    def attrs(self, name: str) -> dict:
+        """The episode's attrs as Python values, defaults filled in for external files."""
+        grp = self._group(name)
+        out = {k: _py(v) for k, v in grp.attrs.items()}
+        out.setdefault("instruction", self._default_instruction)
+        out.setdefault("task", "")
+        out.setdefault("success", True)
+        out.setdefault("seed", -1)
+        out["has_actions"] = self._has_actions(grp)
+        out["num_samples"] = int(out["num_samples"])
+        out["success"] = bool(out["success"])
+        out["seed"] = int(out["seed"])
+        return out
+
+    def length(self, name: str) -> int:
+        """Number of frames T of an episode."""
+        return int(self._group(name).attrs["num_samples"])
+
+    def episode(self, name: str, keys: list[str] | None = None) -> Episode:
+        """Load an episode; only the obs keys in ``keys`` if given (actions/states/sim always)."""
+        grp = self._group(name)
+        obs_grp = grp["obs"]
+        keys = list(obs_grp.keys()) if keys is None else keys
+        obs = {}
+        for key in keys:
+            if key not in obs_grp:
+                raise KeyError(f"{self._where(name)}: no obs key {key!r}, have {list(obs_grp)}")
+            arr = obs_grp[key][()]
+            obs[key] = arr if key.endswith(_RGB) else arr.astype(np.float32, copy=False)
+        ds = self._actions_ds(grp)
+        actions = None if ds is None else ds[()].astype(np.float32, copy=False)
+        states, spec = None, ""
+        if "states" in grp:
+            states = grp["states"][()].astype(np.float64, copy=False)
+            spec = str(_py(grp["states"].attrs.get("spec", "")))
+        sim, sim_attrs = {}, {}
+        if isinstance(grp.get("sim"), h5py.Group):
+            sim = {k: ds[()] for k, ds in _datasets_under(grp["sim"]).items()}
+            sim_attrs = {k: _py(v) for k, v in grp["sim"].attrs.items()}
+        a = self.attrs(name)
+        return Episode(
+            obs=obs,
+            actions=actions,
+            instruction=str(a["instruction"]),
+            task=str(a["task"]),
+            seed=a["seed"],
+            success=a["success"],
+            has_actions=a["has_actions"],
+            states=states,
+            states_spec=spec,
+            sim=sim,
+            sim_attrs=sim_attrs,
+        )
+
+    def mask(self, split: str) -> list[str]:
+        """Demo names of a split."""
+        if split not in self.splits():
+            raise KeyError(f"{self.path}: no split {split!r}, have {self.splits()}")
+        return [_py(n) for n in self._file["mask"][split][()]]
+
+    def splits(self) -> list[str]:
+        """Names of the splits under mask/, sorted."""
+        mask = self._file.get("mask")
+        return sorted(mask.keys()) if isinstance(mask, h5py.Group) else []
+
+    def views(self) -> list[str]:
+        """Camera names present in every episode, sorted."""
+        common: set[str] | None = None
+        for name in self.demo_names:
+            found = {k[: -len(_RGB)] for k in self._data[name]["obs"] if k.endswith(_RGB)}
+            common = found if common is None else common & found
+        return sorted(common or ())
+
+    def close(self) -> None:
+        """Close the file."""
+        self._file.close()
+
+    def __enter__(self) -> Dataset:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Summary
+# --------------------------------------------------------------------------------------------
+
+
+def _uniform(values: list) -> Any:
+    """The single value if all are equal, else the sorted distinct values (a mixed dataset)."""
+    distinct = sorted(set(values))
+    return distinct[0] if len(distinct) == 1 else distinct
+
+
+def summarize(path: str | os.PathLike) -> dict:
+    """Counts and ranges of a dataset (validated on open), for ``anytraj info``.
+
+    Keys: path, format_version, env_args, episodes, frames, labeled, action_free, tasks
+    (task -> episodes / labeled / action_free / success / mean_length), views (view -> (H, W)),
+    proprio (key -> D), length (min / mean / max), action_dim, action_min / action_max (per
+    dim, over the labeled episodes, i.e. has_actions), splits (split -> size).
+    Mixed sizes across episodes show as a sorted list instead of a single value.
+    """
+    with Dataset(path) as ds:
+        tasks: dict[str, dict[str, Any]] = {}
+        sizes: dict[str, list[tuple[int, int]]] = {}
+        dims: dict[str, list[int]] = {}
+        lengths: list[int] = []
+        lo, hi = [], []
+        for name in ds:
+            a = ds.attrs(name)
+            T = a["num_samples"]
+            lengths.append(T)
+            t = tasks.setdefault(
+                a["task"], {"episodes": 0, "labeled": 0, "action_free": 0, "success": 0, "_T": 0}
+            )
+            t["episodes"] += 1
+            t["labeled" if a["has_actions"] else "action_free"] += 1
+            t["success"] += int(a["success"])
+            t["_T"] += T
+            for key, obs in ds._data[name]["obs"].items():
+                if key.endswith(_RGB):
+                    sizes.setdefault(key[: -len(_RGB)], []).append(tuple(obs.shape[1:3]))
+                else:
+                    dims.setdefault(key, []).append(obs.shape[1])
+            actions = ds._actions_ds(ds._data[name])
+            if a["has_actions"] and actions is not None:
+                values = actions[()]
+                lo.append(values.min(axis=0))
+                hi.append(values.max(axis=0))
+        for t in tasks.values():
+            t["mean_length"] = t.pop("_T") / t["episodes"]
+        return {
+            "path": str(ds.path),
+            "format_version": ds.format_version,
+            "env_args": ds.env_args,
+            "episodes": len(ds),
+            "frames": sum(lengths),
+            "labeled": sum(t["labeled"] for t in tasks.values()),
+            "action_free": sum(t["action_free"] for t in tasks.values()),
+            "tasks": dict(sorted(tasks.items())),
+            "views": {v: _uniform(s) for v, s in sorted(sizes.items())},
+            "proprio": {k: _uniform(d) for k, d in sorted(dims.items())},
+            "length": {
+                "min": min(lengths, default=0),
+                "mean": sum(lengths) / len(lengths) if lengths else 0.0,
+                "max": max(lengths, default=0),
+            },
+            "action_dim": len(lo[0]) if lo else None,
+            "action_min": np.min(lo, axis=0).tolist() if lo else None,
+            "action_max": np.max(hi, axis=0).tolist() if hi else None,
+            "splits": {s: len(ds.mask(s)) for s in ds.splits()},
+        }
+
+
+def _fmt_size(size: Any) -> str:
+    if isinstance(size, list):
+        return "mixed " + "/".join(_fmt_size(s) for s in size)
+    if isinstance(size, tuple):
+        return f"{size[0]}x{size[1]}"
+    return str(size)
+
+
+def format_summary(summary: dict) -> str:
+    """Human-readable text of :func:`summarize`'s result, ending with a table of tasks."""
+    s = summary
+    version = s["format_version"]
+    fmt = f"anytraj {version}" if version is not None else "external robomimic/LIBERO"
+    length = s["length"]
+    lines = [
+        f"dataset   {s['path']}",
+        f"format    {fmt}",
+        f"env_args  {json.dumps(s['env_args'])}",
+        f"episodes  {s['episodes']} ({s['labeled']} labeled, {s['action_free']} action-free), "
+        f"{s['frames']} frames",
+        f"length    min {length['min']} / mean {length['mean']:.1f} / max {length['max']}",
+        "views     " + (", ".join(f"{v} {_fmt_size(x)}" for v, x in s["views"].items()) or "-"),
+        "proprio   " + (", ".join(f"{k} {_fmt_size(d)}" for k, d in s["proprio"].items()) or "-"),
+    ]
+    if s["action_dim"] is None:
+        lines.append("actions   - (no labeled episodes)")
+    else:
+        lo = ", ".join(f"{x:.3f}" for x in s["action_min"])
+        hi = ", ".join(f"{x:.3f}" for x in s["action_max"])
+        lines.append(f"actions   {s['action_dim']}-D, min [{lo}], max [{hi}]")
+    splits = ", ".join(f"{k} {n}" for k, n in s["splits"].items())
+    lines.append(f"splits    {splits or '-'}")
+    lines.append("")
+
+    rows = [("task", "episodes", "labeled", "action-free", "success", "mean length")]
+    for task, t in s["tasks"].items():
+        rows.append(
+            (
+                task or "(none)",
+                str(t["episodes"]),
+                str(t["labeled"]),
+                str(t["action_free"]),
+                str(t["success"]),
+                f"{t['mean_length']:.1f}",
+            )
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:  # task name left-aligned, counts right-aligned
+        counts = [c.rjust(w) for c, w in zip(r[1:], widths[1:], strict=True)]
+        lines.append("  ".join([r[0].ljust(widths[0]), *counts]).rstrip())
+    return "\n".join(lines)

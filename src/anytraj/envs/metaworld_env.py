@@ -1,0 +1,247 @@
+"""Meta-World behind anytraj's env interface, rendered headless and fast.
+
+Two upright views mirror LIBERO: the third-person `corner2` camera as `agentview` and the
+wrist-mounted `gripperPOV` as `eye_in_hand`. Rendering uses our own `mujoco.Renderer` with
+shadows, reflections and anti-aliasing off (about 10x faster than Meta-World's defaults here).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from anytraj.envs.base import Obs, SimulatorStateEnv
+from anytraj.envs.camera import intrinsics_from_fovy, mujoco_camera_to_world
+from anytraj.envs.tasks import METAWORLD_VERSION_SUFFIX, instruction
+
+DEFAULT_VIEWS: dict[str, str] = {"agentview": "corner2", "eye_in_hand": "gripperPOV"}
+
+# Cameras whose image comes out upside-down from MuJoCo (world "up" projects downwards);
+# measured on Meta-World 3.1.1 by projecting a point above the table. They are rotated by
+# 180 degrees once, here, and their extrinsics describe the rotated camera.
+ROTATE_180 = frozenset({"corner", "corner2", "corner3", "corner4"})
+
+# The full state stored per frame: robomimic's [time, qpos, qvel] first, then act and the
+# mocap target that drives the Sawyer hand.
+STATE_SPEC = int(
+    mujoco.mjtState.mjSTATE_FULLPHYSICS
+    | mujoco.mjtState.mjSTATE_MOCAP_POS
+    | mujoco.mjtState.mjSTATE_MOCAP_QUAT
+)
+STATE_SPEC_NAME = "mjSTATE_FULLPHYSICS|mjSTATE_MOCAP_POS|mjSTATE_MOCAP_QUAT"
+
+PROPRIO_KEYS = ("ee_pos", "gripper_states", "joint_states")
+SAWYER_ARM_JOINTS = 7
+
+
+def _make_metaworld_env(sim_name: str, variation: int) -> Any:
+    import metaworld
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        benchmark = metaworld.MT1(sim_name, seed=0)
+        env = benchmark.train_classes[sim_name]()
+        env.set_task(benchmark.train_tasks[variation])
+    return env
+
+
+class MetaWorldEnv(SimulatorStateEnv):
+    """One Meta-World task; every `reset(seed)` draws fresh, seeded object and goal positions."""
+
+    action_dim = 4
+
+    def __init__(
+        self,
+        task: str,
+        image_size: int | tuple[int, int] = 128,
+        views: dict[str, str] | None = None,
+        max_steps: int = 500,
+        variation: int = 0,
+    ) -> None:
+        self.task = task
+        self.sim_name = task + METAWORLD_VERSION_SUFFIX
+        self.instruction = instruction(task)
+        self.variation = variation
+        self.height, self.width = (
+            (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+        )
+        self.camera_names = dict(views or DEFAULT_VIEWS)
+        self.views = tuple(self.camera_names)
+        self.proprio_keys = PROPRIO_KEYS
+        self.max_steps = max_steps
+
+        self._env = _make_metaworld_env(self.sim_name, variation)
+        self._env.max_path_length = max_steps
+        self.model, self.data = self._env.model, self._env.data
+        known = {self.model.camera(i).name for i in range(self.model.ncam)}
+        for view, cam in self.camera_names.items():
+            if cam not in known:
+                raise ValueError(
+                    f"view {view!r}: camera {cam!r} not in the scene; cameras: {sorted(known)}"
+                )
+        # Anti-aliasing off must be set before the renderer allocates its buffers.
+        self.model.vis.quality.offsamples = 0
+        self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, self.width)
+        self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, self.height)
+        self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+        self._depth_renderer: mujoco.Renderer | None = None
+        self._seg_renderer: mujoco.Renderer | None = None
+        self._last_mw_obs: np.ndarray | None = None
+        self.seed: int | None = None
+
+    # -- episode -------------------------------------------------------------------------
+    def reset(self, seed: int) -> Obs:
+        env = self._env
+        # Meta-World ignores reset(seed=...): fresh positions need an unfrozen, seeded rand_vec.
+        env._freeze_rand_vec = False
+        env.seeded_rand_vec = True
+        env.seed(int(seed))
+        self.seed = int(seed)
+        mw_obs, _ = env.reset()
+        # reset_model moves goal sites after its last forward pass: recompute kinematics so the
+        # first frame renders exactly as its stored state restores.
+        mujoco.mj_forward(self.model, self.data)
+        self._last_mw_obs = mw_obs
+        return self._observe(mw_obs)
+
+    def step(self, action: np.ndarray) -> tuple[Obs, float, bool, dict[str, Any]]:
+        if self._last_mw_obs is None:
+            raise RuntimeError(f"{self.task}: call reset(seed) before step()")
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (self.action_dim,):
+            raise ValueError(
+                f"{self.task}: action must have shape ({self.action_dim},), got {action.shape}"
+            )
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"{self.task}: action contains NaN or inf: {action}")
+        mw_obs, reward, _, truncated, info = self._env.step(np.clip(action, -1.0, 1.0))
+        self._last_mw_obs = mw_obs
+        info = dict(info)
+        info["success"] = bool(info["success"])
+        return self._observe(mw_obs), float(reward), bool(truncated), info
+
+    def expert_action(self) -> np.ndarray:
+        """The scripted Meta-World expert's action (4,) for the current state."""
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if not hasattr(self, "_expert"):
+            self._expert = ENV_POLICY_MAP[self.sim_name]()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "Constant(s) may be too high": the env clips
+            action = self._expert.get_action(self._last_mw_obs)
+        return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+
+    def _observe(self, mw_obs: np.ndarray) -> Obs:
+        obs: Obs = {f"{view}_rgb": self.render(view) for view in self.views}
+        obs["ee_pos"] = np.asarray(self._env.tcp_center, dtype=np.float32)  # (3,)
+        obs["gripper_states"] = np.asarray(mw_obs[3:4], dtype=np.float32)  # (1,) opening in [0, 1]
+        obs["joint_states"] = self.data.qpos[:SAWYER_ARM_JOINTS].astype(np.float32)  # (7,)
+        obs["mw_state"] = np.asarray(mw_obs, dtype=np.float32)  # (39,) Meta-World's own vector
+        return obs
+
+    # -- rendering -----------------------------------------------------------------------
+    def _render_with(self, renderer: mujoco.Renderer, view: str) -> np.ndarray:
+        cam = self.camera_names[view]
+        renderer.update_scene(self.data, camera=cam)
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        image = renderer.render()
+        if cam in ROTATE_180:
+            image = image[::-1, ::-1]
+        return np.ascontiguousarray(image)
+
+    def render(self, view: str) -> np.ndarray:
+        return self._render_with(self._renderer, view)  # (H, W, 3) uint8
+
+    def render_depth(self, view: str) -> np.ndarray:
+        """(H, W) float32 depth along the optical axis, metres."""
+        if self._depth_renderer is None:
+            self._depth_renderer = mujoco.Renderer(self.model, self.height, self.width)
+            self._depth_renderer.enable_depth_rendering()
+        return self._render_with(self._depth_renderer, view).astype(np.float32)
+
+    def render_segmentation(self, view: str) -> np.ndarray:
+        """(H, W) int32 body id of each pixel; -1 where no geom is seen."""
+        if self._seg_renderer is None:
+            self._seg_renderer = mujoco.Renderer(self.model, self.height, self.width)
+            self._seg_renderer.enable_segmentation_rendering()
+        seg = self._render_with(self._seg_renderer, view)  # (H, W, 2): object id, object type
+        body = np.full(seg.shape[:2], -1, dtype=np.int32)
+        is_geom = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] >= 0)
+        body[is_geom] = self.model.geom_bodyid[seg[..., 0][is_geom]]
+        return body
+
+    def camera_intrinsics(self, view: str) -> np.ndarray:
+        cam_id = self.model.camera(self.camera_names[view]).id
+        return intrinsics_from_fovy(float(self.model.cam_fovy[cam_id]), self.height, self.width)
+
+    def camera_extrinsics(self, view: str) -> np.ndarray:
+        cam = self.camera_names[view]
+        cam_id = self.model.camera(cam).id
+        return mujoco_camera_to_world(
+            self.data.cam_xpos[cam_id], self.data.cam_xmat[cam_id], cam in ROTATE_180
+        )
+
+    # -- simulator state -------------------------------------------------------------------
+    def get_state(self) -> np.ndarray:
+        state = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC), dtype=np.float64)
+        mujoco.mj_getState(self.model, self.data, state, STATE_SPEC)
+        return state
+
+    def set_state(self, state: np.ndarray) -> None:
+        mujoco.mj_setState(self.model, self.data, np.asarray(state, dtype=np.float64), STATE_SPEC)
+        mujoco.mj_forward(self.model, self.data)
+
+    def scene(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """What rebuilds this episode's scene: the model fields that `reset` randomizes
+        (object and goal placements) plus the names and versions that make the model."""
+        import metaworld
+
+        arrays = {
+            "rand_vec": np.asarray(self._env._last_rand_vec, dtype=np.float64),
+            "body_pos": self.model.body_pos.copy(),  # (nbody, 3)
+            "body_quat": self.model.body_quat.copy(),  # (nbody, 4)
+            "site_pos": self.model.site_pos.copy(),  # (nsite, 3)
+        }
+        attrs = {
+            "simulator": "metaworld",
+            "env_name": self.sim_name,
+            "task_variation": self.variation,
+            "model_file": os.path.relpath(
+                self._env.model_name, os.path.dirname(metaworld.__file__)
+            ),
+            "metaworld_version": _version("metaworld"),
+            "mujoco_version": mujoco.__version__,
+            "state_spec": STATE_SPEC,
+            "state_spec_name": STATE_SPEC_NAME,
+            "cameras": ",".join(f"{v}={c}" for v, c in self.camera_names.items()),
+        }
+        return arrays, attrs
+
+    def restore_scene(self, arrays: dict[str, np.ndarray]) -> None:
+        """Put back the randomized model fields of a stored episode (see `scene`)."""
+        for key in ("body_pos", "body_quat", "site_pos"):
+            target = getattr(self.model, key)
+            if target.shape != arrays[key].shape:
+                raise ValueError(
+                    f"stored sim/{key} has shape {arrays[key].shape}, this model has {target.shape}"
+                )
+            target[:] = arrays[key]
+        self._env._last_rand_vec = np.asarray(arrays["rand_vec"])
+        self._last_mw_obs = None
+
+    def close(self) -> None:
+        for renderer in (self._renderer, self._depth_renderer, self._seg_renderer):
+            if renderer is not None:
+                renderer.close()
+        self._env.close()
+
+
+def _version(package: str) -> str:
+    from importlib.metadata import version
+
+    return version(package)
