@@ -234,6 +234,27 @@ class MetaWorldEnv(SimulatorStateEnv):
         self._env._last_rand_vec = np.asarray(arrays["rand_vec"])
         self._last_mw_obs = None
 
+    @classmethod
+    def from_episode(cls, episode: Any) -> MetaWorldEnv:
+        """Rebuild the scene of a stored episode (a `data.format.Episode` with states and sim/),
+        ready for `set_state(episode.states[t])`."""
+        attrs = episode.sim_attrs
+        if episode.states is None or "scene/body_pos" not in episode.sim:
+            raise ValueError(
+                f"episode of task {episode.task!r} has no stored simulator state (states, sim/scene); "
+                "it cannot be re-rendered: collect it with `anytraj collect`"
+            )
+        if attrs.get("simulator") != "metaworld":
+            raise ValueError(f"episode was recorded in simulator {attrs.get('simulator')!r}, not metaworld")
+        if int(attrs.get("state_spec", STATE_SPEC)) != STATE_SPEC:
+            raise ValueError(f"stored state spec {attrs.get('state_spec')} differs from this version's {STATE_SPEC}")
+        cameras = dict(item.split("=", 1) for item in str(attrs["cameras"]).split(","))
+        height, width = next(iter(episode.obs[f"{v}_rgb"] for v in cameras if f"{v}_rgb" in episode.obs)).shape[1:3]
+        env = cls(episode.task, image_size=(height, width), views=cameras, variation=int(attrs.get("task_variation", 0)))
+        env.reset(int(episode.seed))
+        env.restore_scene({key.removeprefix("scene/"): v for key, v in episode.sim.items() if key.startswith("scene/")})
+        return env
+
     def close(self) -> None:
         for renderer in (self._renderer, self._depth_renderer, self._seg_renderer):
             if renderer is not None:

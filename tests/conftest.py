@@ -1,0 +1,27 @@
+"""Shared fixtures: one small real Meta-World dataset, collected once per test session."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+
+from anytraj.envs.collect import CollectConfig, collect  # noqa: E402
+
+TINY_TASKS = ["reach", "button-press-topdown"]
+
+
+@pytest.fixture(scope="session")
+def tiny_config() -> CollectConfig:
+    return CollectConfig(tasks=TINY_TASKS, episodes_per_task=2, labeled_per_task=1, image_size=64, seed=0)
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory, tiny_config) -> str:
+    """2 tasks x 2 expert episodes at 64 px, collected with the real simulator."""
+    out = tmp_path_factory.mktemp("data") / "tiny.h5"
+    collect(out, tiny_config, workers=1, progress=False)
+    return str(out)
