@@ -7,9 +7,9 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import pytest  # noqa: E402
+import pytest
 
-from anytraj.envs.collect import CollectConfig, collect  # noqa: E402
+from anytraj.envs.collect import CollectConfig, collect
 
 TINY_TASKS = ["reach", "button-press-topdown"]
 

@@ -50,7 +50,7 @@ def test_tiny_collect_validates_and_experts_succeeded(tiny_dataset, tiny_config)
             assert ep.sim["agentview/extrinsics"].shape == (T, 4, 4)
             assert ep.sim["agentview/intrinsics"].shape == (3, 3)
             # Stops a few steps after the first success.
-            assert T == ep.sim_attrs["success_step"] + tiny_config.steps_after_success + 1
+            assert ep.sim_attrs["success_step"] + tiny_config.steps_after_success + 1 == T
         assert set(ds.mask("labeled")) | set(ds.mask("action_free")) == set(ds.demo_names)
 
 
@@ -83,7 +83,9 @@ def test_splits_label_the_first_episodes_and_hold_out_validation():
 
 
 def test_episode_seeds_are_distinct_across_tasks_episodes_attempts_and_streams():
-    seeds = {episode_seed(0, t, e, a, s) for t in ["reach", "push"] for e in range(20) for a in range(3) for s in (0, 1)}
+    seeds = {
+        episode_seed(0, t, e, a, s) for t in ["reach", "push"] for e in range(20) for a in range(3) for s in (0, 1)
+    }
     assert len(seeds) == 2 * 20 * 3 * 2
 
 

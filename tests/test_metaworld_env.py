@@ -78,7 +78,9 @@ def test_agentview_is_upright_and_projection_matches_rendered_geometry():
 def test_tcp_projects_onto_gripper_pixels():
     env = MetaWorldEnv("reach", image_size=128)
     obs = env.reset(3)
-    uv, _ = project(obs["ee_pos"][None].astype(np.float64), env.camera_intrinsics("agentview"), env.camera_extrinsics("agentview"))
+    uv, _ = project(
+        obs["ee_pos"][None].astype(np.float64), env.camera_intrinsics("agentview"), env.camera_extrinsics("agentview")
+    )
     seg = env.render_segmentation("agentview")
     x, y = np.floor(uv[0]).astype(int)
     window = seg[max(y - 3, 0) : y + 4, max(x - 3, 0) : x + 4]
@@ -104,6 +106,10 @@ def test_restored_state_rerenders_stored_frames_pixel_for_pixel(tiny_dataset):
             for t in range(0, episode.length, 7):
                 env.set_state(episode.states[t])
                 for view in env.views:
-                    np.testing.assert_array_equal(env.render(view), episode.obs[f"{view}_rgb"][t], err_msg=f"{name} {view} frame {t}")
-                    np.testing.assert_allclose(env.camera_extrinsics(view), episode.sim[f"{view}/extrinsics"][t], atol=1e-12)
+                    np.testing.assert_array_equal(
+                        env.render(view), episode.obs[f"{view}_rgb"][t], err_msg=f"{name} {view} frame {t}"
+                    )
+                    np.testing.assert_allclose(
+                        env.camera_extrinsics(view), episode.sim[f"{view}/extrinsics"][t], atol=1e-12
+                    )
             env.close()

@@ -14,9 +14,7 @@ def _add_task_args(p: argparse.ArgumentParser, default_suite: str | None = "mw3"
         default=default_suite,
         help="named task suite: mw3, mw10 or mt50 (default: %(default)s)",
     )
-    p.add_argument(
-        "--tasks", default=None, help="comma-separated MT50 task names; overrides --suite"
-    )
+    p.add_argument("--tasks", default=None, help="comma-separated MT50 task names; overrides --suite")
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
@@ -32,18 +30,14 @@ def cmd_collect(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_steps=args.max_steps,
     )
-    report = collect(
-        args.out, cfg, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite
-    )
+    report = collect(args.out, cfg, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite)
     print(
         f"collected {report.episodes} episodes into {report.out} "
         f"({report.resumed_units} resumed from an earlier run); "
         f"{report.failed_attempts} expert rollouts failed and were retried with new seeds"
         + (f" {report.failed_by_task}" if report.failed_attempts else "")
     )
-    print(
-        f"{report.env_steps} env steps in {report.seconds:.1f} s ({report.steps_per_second:.1f} steps/s)"
-    )
+    print(f"{report.env_steps} env steps in {report.seconds:.1f} s ({report.steps_per_second:.1f} steps/s)")
     return 0
 
 

@@ -21,9 +21,7 @@ def intrinsics_from_fovy(fovy_deg: float, height: int, width: int) -> np.ndarray
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
 
 
-def mujoco_camera_to_world(
-    cam_xpos: np.ndarray, cam_xmat: np.ndarray, rotate_180: bool = False
-) -> np.ndarray:
+def mujoco_camera_to_world(cam_xpos: np.ndarray, cam_xmat: np.ndarray, rotate_180: bool = False) -> np.ndarray:
     """(4, 4) OpenCV camera-to-world pose from MuJoCo's `data.cam_xpos` (3,) and `cam_xmat` (9,)."""
     rotation = np.asarray(cam_xmat, dtype=np.float64).reshape(3, 3) @ _MUJOCO_TO_OPENCV
     if rotate_180:
@@ -40,9 +38,7 @@ def world_to_camera(points: np.ndarray, camera_to_world: np.ndarray) -> np.ndarr
     return (np.asarray(points, dtype=np.float64) - origin) @ rotation
 
 
-def project(
-    points: np.ndarray, K: np.ndarray, camera_to_world: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+def project(points: np.ndarray, K: np.ndarray, camera_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) world points -> pixel coordinates (N, 2) (x, y; continuous) and depth (N,) along z."""
     cam = world_to_camera(points, camera_to_world)  # (N, 3)
     depth = cam[:, 2]
@@ -51,9 +47,7 @@ def project(
     return uv, depth
 
 
-def unproject(
-    uv: np.ndarray, depth: np.ndarray, K: np.ndarray, camera_to_world: np.ndarray
-) -> np.ndarray:
+def unproject(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, camera_to_world: np.ndarray) -> np.ndarray:
     """Pixel coordinates (N, 2) with depth along z (N,) -> (N, 3) world points."""
     uv = np.asarray(uv, dtype=np.float64)
     xy = (uv - K[:2, 2]) / np.diag(K)[:2] * np.asarray(depth)[:, None]

@@ -70,17 +70,13 @@ class CollectReport:
         return self.env_steps / self.seconds if self.seconds > 0 else float("nan")
 
 
-def episode_seed(
-    seed: int, task: str, episode: int, attempt: int = 0, stream: int = COLLECT_STREAM
-) -> int:
+def episode_seed(seed: int, task: str, episode: int, attempt: int = 0, stream: int = COLLECT_STREAM) -> int:
     """A well-mixed 31-bit seed for one episode attempt."""
     entropy = [seed, stream, task_index(task), episode, attempt]
     return int(np.random.SeedSequence(entropy).generate_state(1)[0] % (2**31 - 1))
 
 
-def rollout_expert(
-    env, seed: int, max_steps: int, steps_after_success: int
-) -> tuple[Episode, bool]:
+def rollout_expert(env, seed: int, max_steps: int, steps_after_success: int) -> tuple[Episode, bool]:
     """One expert episode from `env.reset(seed)`. Frame t holds the observation the action at t
     was chosen from, and the simulator state and camera poses of that frame."""
     obs = env.reset(seed)
@@ -205,9 +201,7 @@ def collect(
 
     units = [(task, ep) for task in cfg.tasks for ep in range(cfg.episodes_per_task)]
     todo = [u for u in units if not _part_is_complete(parts / _part_name(*u))]
-    report = CollectReport(
-        out=str(out), episodes=len(units), failed_attempts=0, resumed_units=len(units) - len(todo)
-    )
+    report = CollectReport(out=str(out), episodes=len(units), failed_attempts=0, resumed_units=len(units) - len(todo))
     report.failed_by_task = dict.fromkeys(cfg.tasks, 0)
     start = time.perf_counter()
     bar = tqdm(
@@ -235,10 +229,7 @@ def collect(
     else:
         # spawn, not fork: each worker opens its own EGL context.
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            futures = [
-                pool.submit(_collect_unit, cfg_dict, t, e, str(parts / _part_name(t, e)))
-                for t, e in todo
-            ]
+            futures = [pool.submit(_collect_unit, cfg_dict, t, e, str(parts / _part_name(t, e))) for t, e in todo]
             for future in as_completed(futures):
                 record(future.result())
     bar.close()
@@ -287,9 +278,7 @@ def _merge_parts(out: Path, parts: Path, units: list[tuple[str, int]], cfg: Coll
                 total += int(demo.attrs["num_samples"])
             data.attrs.update(_env_args_attrs(cfg, total))
             for split, members in splits_for(cfg).items():
-                dst.create_dataset(
-                    f"mask/{split}", data=np.array([names[u].encode() for u in members], dtype="S")
-                )
+                dst.create_dataset(f"mask/{split}", data=np.array([names[u].encode() for u in members], dtype="S"))
         with Dataset(tmp):  # validates the merged file before it replaces anything
             pass
         os.replace(tmp, out)

@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 
 from anytraj.envs.base import Obs, SimulatorStateEnv
-from anytraj.envs.camera import intrinsics_from_fovy, mujoco_camera_to_world
+from anytraj.envs.mujoco_views import STATE_SPEC, STATE_SPEC_NAME, MujocoViews
 from anytraj.envs.tasks import METAWORLD_VERSION_SUFFIX, instruction
 
 DEFAULT_VIEWS: dict[str, str] = {"agentview": "corner2", "eye_in_hand": "gripperPOV"}
@@ -25,14 +25,6 @@ DEFAULT_VIEWS: dict[str, str] = {"agentview": "corner2", "eye_in_hand": "gripper
 # 180 degrees once, here, and their extrinsics describe the rotated camera.
 ROTATE_180 = frozenset({"corner", "corner2", "corner3", "corner4"})
 
-# The full state stored per frame: robomimic's [time, qpos, qvel] first, then act and the
-# mocap target that drives the Sawyer hand.
-STATE_SPEC = int(
-    mujoco.mjtState.mjSTATE_FULLPHYSICS
-    | mujoco.mjtState.mjSTATE_MOCAP_POS
-    | mujoco.mjtState.mjSTATE_MOCAP_QUAT
-)
-STATE_SPEC_NAME = "mjSTATE_FULLPHYSICS|mjSTATE_MOCAP_POS|mjSTATE_MOCAP_QUAT"
 
 PROPRIO_KEYS = ("ee_pos", "gripper_states", "joint_states")
 SAWYER_ARM_JOINTS = 7
@@ -66,9 +58,7 @@ class MetaWorldEnv(SimulatorStateEnv):
         self.sim_name = task + METAWORLD_VERSION_SUFFIX
         self.instruction = instruction(task)
         self.variation = variation
-        self.height, self.width = (
-            (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
-        )
+        self.height, self.width = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
         self.camera_names = dict(views or DEFAULT_VIEWS)
         self.views = tuple(self.camera_names)
         self.proprio_keys = PROPRIO_KEYS
@@ -77,19 +67,7 @@ class MetaWorldEnv(SimulatorStateEnv):
         self._env = _make_metaworld_env(self.sim_name, variation)
         self._env.max_path_length = max_steps
         self.model, self.data = self._env.model, self._env.data
-        known = {self.model.camera(i).name for i in range(self.model.ncam)}
-        for view, cam in self.camera_names.items():
-            if cam not in known:
-                raise ValueError(
-                    f"view {view!r}: camera {cam!r} not in the scene; cameras: {sorted(known)}"
-                )
-        # Anti-aliasing off must be set before the renderer allocates its buffers.
-        self.model.vis.quality.offsamples = 0
-        self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, self.width)
-        self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, self.height)
-        self._renderer = mujoco.Renderer(self.model, self.height, self.width)
-        self._depth_renderer: mujoco.Renderer | None = None
-        self._seg_renderer: mujoco.Renderer | None = None
+        self._views = MujocoViews(self.model, self.data, self.camera_names, self.height, self.width, ROTATE_180)
         self._last_mw_obs: np.ndarray | None = None
         self.seed: int | None = None
 
@@ -113,9 +91,7 @@ class MetaWorldEnv(SimulatorStateEnv):
             raise RuntimeError(f"{self.task}: call reset(seed) before step()")
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (self.action_dim,):
-            raise ValueError(
-                f"{self.task}: action must have shape ({self.action_dim},), got {action.shape}"
-            )
+            raise ValueError(f"{self.task}: action must have shape ({self.action_dim},), got {action.shape}")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"{self.task}: action contains NaN or inf: {action}")
         mw_obs, reward, _, truncated, info = self._env.step(np.clip(action, -1.0, 1.0))
@@ -143,58 +119,30 @@ class MetaWorldEnv(SimulatorStateEnv):
         obs["mw_state"] = np.asarray(mw_obs, dtype=np.float32)  # (39,) Meta-World's own vector
         return obs
 
-    # -- rendering -----------------------------------------------------------------------
-    def _render_with(self, renderer: mujoco.Renderer, view: str) -> np.ndarray:
-        cam = self.camera_names[view]
-        renderer.update_scene(self.data, camera=cam)
-        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-        image = renderer.render()
-        if cam in ROTATE_180:
-            image = image[::-1, ::-1]
-        return np.ascontiguousarray(image)
-
+    # -- rendering, geometry and state: delegated to MujocoViews ---------------------------
     def render(self, view: str) -> np.ndarray:
-        return self._render_with(self._renderer, view)  # (H, W, 3) uint8
+        return self._views.render(view)  # (H, W, 3) uint8
 
     def render_depth(self, view: str) -> np.ndarray:
-        """(H, W) float32 depth along the optical axis, metres."""
-        if self._depth_renderer is None:
-            self._depth_renderer = mujoco.Renderer(self.model, self.height, self.width)
-            self._depth_renderer.enable_depth_rendering()
-        return self._render_with(self._depth_renderer, view).astype(np.float32)
+        return self._views.render_depth(view)  # (H, W) float32 metres
 
     def render_segmentation(self, view: str) -> np.ndarray:
-        """(H, W) int32 body id of each pixel; -1 where no geom is seen."""
-        if self._seg_renderer is None:
-            self._seg_renderer = mujoco.Renderer(self.model, self.height, self.width)
-            self._seg_renderer.enable_segmentation_rendering()
-        seg = self._render_with(self._seg_renderer, view)  # (H, W, 2): object id, object type
-        body = np.full(seg.shape[:2], -1, dtype=np.int32)
-        is_geom = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] >= 0)
-        body[is_geom] = self.model.geom_bodyid[seg[..., 0][is_geom]]
-        return body
+        return self._views.render_segmentation(view)  # (H, W) int32 body ids
 
     def camera_intrinsics(self, view: str) -> np.ndarray:
-        cam_id = self.model.camera(self.camera_names[view]).id
-        return intrinsics_from_fovy(float(self.model.cam_fovy[cam_id]), self.height, self.width)
+        return self._views.camera_intrinsics(view)
 
     def camera_extrinsics(self, view: str) -> np.ndarray:
-        cam = self.camera_names[view]
-        cam_id = self.model.camera(cam).id
-        return mujoco_camera_to_world(
-            self.data.cam_xpos[cam_id], self.data.cam_xmat[cam_id], cam in ROTATE_180
-        )
+        return self._views.camera_extrinsics(view)
 
-    # -- simulator state -------------------------------------------------------------------
+    def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._views.body_poses()
+
     def get_state(self) -> np.ndarray:
-        state = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC), dtype=np.float64)
-        mujoco.mj_getState(self.model, self.data, state, STATE_SPEC)
-        return state
+        return self._views.get_state()
 
     def set_state(self, state: np.ndarray) -> None:
-        mujoco.mj_setState(self.model, self.data, np.asarray(state, dtype=np.float64), STATE_SPEC)
-        mujoco.mj_forward(self.model, self.data)
+        self._views.set_state(state)
 
     def scene(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """What rebuilds this episode's scene: the model fields that `reset` randomizes
@@ -211,9 +159,7 @@ class MetaWorldEnv(SimulatorStateEnv):
             "simulator": "metaworld",
             "env_name": self.sim_name,
             "task_variation": self.variation,
-            "model_file": os.path.relpath(
-                self._env.model_name, os.path.dirname(metaworld.__file__)
-            ),
+            "model_file": os.path.relpath(self._env.model_name, os.path.dirname(metaworld.__file__)),
             "metaworld_version": _version("metaworld"),
             "mujoco_version": mujoco.__version__,
             "state_spec": STATE_SPEC,
@@ -227,9 +173,7 @@ class MetaWorldEnv(SimulatorStateEnv):
         for key in ("body_pos", "body_quat", "site_pos"):
             target = getattr(self.model, key)
             if target.shape != arrays[key].shape:
-                raise ValueError(
-                    f"stored sim/{key} has shape {arrays[key].shape}, this model has {target.shape}"
-                )
+                raise ValueError(f"stored sim/{key} has shape {arrays[key].shape}, this model has {target.shape}")
             target[:] = arrays[key]
         self._env._last_rand_vec = np.asarray(arrays["rand_vec"])
         self._last_mw_obs = None
@@ -250,15 +194,18 @@ class MetaWorldEnv(SimulatorStateEnv):
             raise ValueError(f"stored state spec {attrs.get('state_spec')} differs from this version's {STATE_SPEC}")
         cameras = dict(item.split("=", 1) for item in str(attrs["cameras"]).split(","))
         height, width = next(iter(episode.obs[f"{v}_rgb"] for v in cameras if f"{v}_rgb" in episode.obs)).shape[1:3]
-        env = cls(episode.task, image_size=(height, width), views=cameras, variation=int(attrs.get("task_variation", 0)))
+        env = cls(
+            episode.task,
+            image_size=(height, width),
+            views=cameras,
+            variation=int(attrs.get("task_variation", 0)),
+        )
         env.reset(int(episode.seed))
         env.restore_scene({key.removeprefix("scene/"): v for key, v in episode.sim.items() if key.startswith("scene/")})
         return env
 
     def close(self) -> None:
-        for renderer in (self._renderer, self._depth_renderer, self._seg_renderer):
-            if renderer is not None:
-                renderer.close()
+        self._views.close()
         self._env.close()
 
 

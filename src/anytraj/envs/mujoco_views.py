@@ -1,0 +1,122 @@
+"""Cameras, renders and full state of any MuJoCo scene: what envs and the exact tracker share.
+
+`MujocoViews` renders named views of a (model, data) pair fast (shadows, reflections and
+anti-aliasing off), upright, with depth and per-pixel body ids, and saves and restores the full
+simulator state. Meta-World's env uses it; so can a hand-built test scene or another MuJoCo
+simulator.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from anytraj.envs.camera import intrinsics_from_fovy, mujoco_camera_to_world
+
+# The full state stored per frame: robomimic's [time, qpos, qvel] first, then act and the
+# mocap targets (Meta-World drives the Sawyer hand through a mocap body).
+STATE_SPEC = int(
+    mujoco.mjtState.mjSTATE_FULLPHYSICS | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT
+)
+STATE_SPEC_NAME = "mjSTATE_FULLPHYSICS|mjSTATE_MOCAP_POS|mjSTATE_MOCAP_QUAT"
+
+
+class MujocoViews:
+    """Named camera views of one MuJoCo model, e.g. {"agentview": "corner2"}."""
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        cameras: dict[str, str],
+        height: int,
+        width: int,
+        rotate_180: frozenset[str] = frozenset(),
+    ) -> None:
+        self.model, self.data = model, data
+        self.cameras = dict(cameras)
+        self.height, self.width = height, width
+        self.rotate_180 = rotate_180  # camera names whose image MuJoCo renders upside-down
+        known = {model.camera(i).name for i in range(model.ncam)}
+        for view, cam in self.cameras.items():
+            if cam not in known:
+                raise ValueError(f"view {view!r}: camera {cam!r} not in the scene; cameras: {sorted(known)}")
+        # Anti-aliasing off must be set before a renderer allocates its buffers.
+        model.vis.quality.offsamples = 0
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+        self._rgb = mujoco.Renderer(model, height, width)
+        self._depth: mujoco.Renderer | None = None
+        self._seg: mujoco.Renderer | None = None
+
+    # -- rendering -----------------------------------------------------------------------
+    def _render_with(self, renderer: mujoco.Renderer, view: str) -> np.ndarray:
+        cam = self.cameras[view]
+        renderer.update_scene(self.data, camera=cam)
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        image = renderer.render()
+        if cam in self.rotate_180:
+            image = image[::-1, ::-1]
+        return np.ascontiguousarray(image)
+
+    def render(self, view: str) -> np.ndarray:
+        """(H, W, 3) uint8, upright."""
+        return self._render_with(self._rgb, view)
+
+    def render_depth(self, view: str) -> np.ndarray:
+        """(H, W) float32 depth along the optical axis, metres."""
+        if self._depth is None:
+            self._depth = mujoco.Renderer(self.model, self.height, self.width)
+            self._depth.enable_depth_rendering()
+        return self._render_with(self._depth, view).astype(np.float32)
+
+    def render_segmentation(self, view: str) -> np.ndarray:
+        """(H, W) int32 id of the body each pixel shows (geoms and sites); -1 where nothing is."""
+        if self._seg is None:
+            self._seg = mujoco.Renderer(self.model, self.height, self.width)
+            self._seg.enable_segmentation_rendering()
+        seg = self._render_with(self._seg, view)  # (H, W, 2): object id, object type
+        ids, types = seg[..., 0], seg[..., 1]
+        body = np.full(ids.shape, -1, dtype=np.int32)
+        is_geom = (types == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
+        is_site = (types == int(mujoco.mjtObj.mjOBJ_SITE)) & (ids >= 0)
+        body[is_geom] = self.model.geom_bodyid[ids[is_geom]]
+        body[is_site] = self.model.site_bodyid[ids[is_site]]
+        return body
+
+    # -- geometry ------------------------------------------------------------------------
+    def camera_intrinsics(self, view: str) -> np.ndarray:
+        """(3, 3) K in pixels of the upright image."""
+        cam_id = self.model.camera(self.cameras[view]).id
+        return intrinsics_from_fovy(float(self.model.cam_fovy[cam_id]), self.height, self.width)
+
+    def camera_extrinsics(self, view: str) -> np.ndarray:
+        """(4, 4) camera-to-world, OpenCV axes, of the current frame's upright camera."""
+        cam = self.cameras[view]
+        cam_id = self.model.camera(cam).id
+        return mujoco_camera_to_world(self.data.cam_xpos[cam_id], self.data.cam_xmat[cam_id], cam in self.rotate_180)
+
+    def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World positions (nbody, 3) and rotation matrices (nbody, 3, 3) of every body."""
+        return self.data.xpos.copy(), self.data.xmat.reshape(-1, 3, 3).copy()
+
+    # -- state ---------------------------------------------------------------------------
+    def get_state(self) -> np.ndarray:
+        state = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC), dtype=np.float64)
+        mujoco.mj_getState(self.model, self.data, state, STATE_SPEC)
+        return state
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Restore a state and recompute kinematics (nothing is integrated)."""
+        state = np.asarray(state, dtype=np.float64)
+        expected = mujoco.mj_stateSize(self.model, STATE_SPEC)
+        if state.shape != (expected,):
+            raise ValueError(f"simulator state must have shape ({expected},) for this model, got {state.shape}")
+        mujoco.mj_setState(self.model, self.data, state, STATE_SPEC)
+        mujoco.mj_forward(self.model, self.data)
+
+    def close(self) -> None:
+        for renderer in (self._rgb, self._depth, self._seg):
+            if renderer is not None:
+                renderer.close()
