@@ -21,9 +21,7 @@ VEL = np.array([0.75, 0.5])  # px / frame: sub-pixel, multiples of 1/4 (the supe
 SQUARE = 40  # px
 
 
-def moving_square_video(
-    start: np.ndarray = START, vel: np.ndarray = VEL, T: int = T, seed: int = 0
-) -> np.ndarray:
+def moving_square_video(start: np.ndarray = START, vel: np.ndarray = VEL, T: int = T, seed: int = 0) -> np.ndarray:
     """(T, 128, 128, 3) uint8: a textured square translating over a textured background."""
     ss = 4  # supersampling: motion in multiples of 1/ss px is an integer shift at this scale
     rng = np.random.default_rng(seed)
@@ -74,8 +72,8 @@ def errors_px(tracks: np.ndarray, offsets: np.ndarray, skip_t: int) -> np.ndarra
 
 @pytest.mark.parametrize("strategy", ["anchor", "chain"])
 def test_tracks_moving_square_to_sub_pixel_accuracy(video, strategy):
-    # Measured: anchor median 0.020 / mean 0.022 / max 0.064 px; chain 0.021 / 0.023 / 0.080 px.
-    # Thresholds leave 5x margin on the median and on the max.
+    # Measured: anchor median 0.020 / mean 0.021 / max 0.069 px; chain 0.021 / 0.022 / 0.073 px.
+    # The thresholds leave 5x margin on the median and 7x on the max.
     tracks, vis = LucasKanadeTracker(strategy=strategy).track(video, queries_at(square_points(INTERIOR, 0), 0))
     assert tracks.shape == (T, len(INTERIOR), 2) and tracks.dtype == np.float32
     assert vis.shape == (T, len(INTERIOR)) and vis.dtype == bool
@@ -103,14 +101,21 @@ def test_static_background_points_stay_put(video):
     assert np.abs(tracks * SIZE - points).max() < 0.1
 
 
-def test_background_point_covered_by_the_square_becomes_not_visible(video):
-    # The square's right/bottom edges pass (75, 76) px around frames 15-20.
-    tracks, vis = LucasKanadeTracker().track(video, queries_at(np.array([[75.0, 76.0]]), 0))
-    assert vis[:5, 0].all()
-    assert not vis[-1, 0]
+def test_background_point_covered_by_the_square_is_lost_with_the_template_check(video):
+    # The square's corner passes over (75, 76) px from frame 12 on (its edges reach x = 75 at
+    # t = 14.7 and y = 76 at t = 12). The forward-backward check alone keeps the point until
+    # frame 23 (the occluder moves coherently, so the round trip agrees); the template check
+    # loses it once the square covers a good part of its window.
+    point = np.array([[75.0, 76.0]])
+    _, vis_fb = LucasKanadeTracker().track(video, queries_at(point, 0))
+    assert vis_fb[:22, 0].all()
+    tracks, vis = LucasKanadeTracker(max_template_error=6.0).track(video, queries_at(point, 0))
+    assert vis[:8, 0].all()
     lost = np.flatnonzero(~vis[:, 0])[0]
-    assert not vis[lost:, 0].any()  # once lost, lost for good
+    assert lost <= 14
+    assert not vis[lost:, 0].any()  # once lost, lost for good, at its last good position
     np.testing.assert_array_equal(tracks[lost:, 0], np.broadcast_to(tracks[lost - 1, 0], (T - lost, 2)))
+    np.testing.assert_allclose(tracks[:lost, 0] * SIZE, np.broadcast_to(point, (lost, 2)), atol=1.0)
 
 
 def test_point_that_leaves_the_image_becomes_not_visible():
@@ -156,3 +161,5 @@ def test_bad_constructor_arguments_raise():
         LucasKanadeTracker(strategy="magic")
     with pytest.raises(ValueError, match="win_size"):
         LucasKanadeTracker(win_size=14)
+    with pytest.raises(ValueError, match="anchor"):
+        LucasKanadeTracker(strategy="chain", max_template_error=5.0)

@@ -8,6 +8,9 @@ simulator.
 
 from __future__ import annotations
 
+import atexit
+import weakref
+
 import mujoco
 import numpy as np
 
@@ -19,6 +22,17 @@ STATE_SPEC = int(
     mujoco.mjtState.mjSTATE_FULLPHYSICS | mujoco.mjtState.mjSTATE_MOCAP_POS | mujoco.mjtState.mjSTATE_MOCAP_QUAT
 )
 STATE_SPEC_NAME = "mjSTATE_FULLPHYSICS|mjSTATE_MOCAP_POS|mjSTATE_MOCAP_QUAT"
+
+# Renderers freed by the garbage collector during interpreter shutdown, after EGL itself is
+# terminated, print EGLError tracebacks. Close every live one at exit instead, from a hook
+# registered after MuJoCo's own EGL teardown hook (atexit runs hooks last-in, first-out).
+_LIVE: weakref.WeakSet[MujocoViews] = weakref.WeakSet()
+_hook_registered = False
+
+
+def _close_all() -> None:
+    for views in list(_LIVE):
+        views.close()
 
 
 class MujocoViews:
@@ -48,6 +62,11 @@ class MujocoViews:
         self._rgb = mujoco.Renderer(model, height, width)
         self._depth: mujoco.Renderer | None = None
         self._seg: mujoco.Renderer | None = None
+        global _hook_registered
+        _LIVE.add(self)
+        if not _hook_registered:
+            atexit.register(_close_all)
+            _hook_registered = True
 
     # -- rendering -----------------------------------------------------------------------
     def _render_with(self, renderer: mujoco.Renderer, view: str) -> np.ndarray:
@@ -120,3 +139,4 @@ class MujocoViews:
         for renderer in (self._rgb, self._depth, self._seg):
             if renderer is not None:
                 renderer.close()
+        self._rgb = self._depth = self._seg = None

@@ -30,6 +30,7 @@ class TrackContext:
     sim: dict[str, np.ndarray] = field(default_factory=dict)  # the episode's sim/ group
     sim_attrs: dict[str, Any] = field(default_factory=dict)
     source: str = ""  # "file.h5 demo_3", for error messages
+    episode: Any = None  # the whole `data.format.Episode`, for trackers that rebuild its scene
 
 
 class Tracker(ABC):
@@ -68,16 +69,12 @@ def make_tracker(name: str, **params: Any) -> Tracker:
     return TRACKERS[name](**params)
 
 
-def check_track_inputs(
-    video: np.ndarray, queries: np.ndarray, where: str = ""
-) -> tuple[np.ndarray, np.ndarray]:
+def check_track_inputs(video: np.ndarray, queries: np.ndarray, where: str = "") -> tuple[np.ndarray, np.ndarray]:
     """Validate the shared input contract; returns (video, queries as float64)."""
     prefix = f"{where}: " if where else ""
     video = np.asarray(video)
     if video.ndim != 4 or video.shape[-1] != 3 or video.dtype != np.uint8:
-        raise ValueError(
-            f"{prefix}video must be (T, H, W, 3) uint8, got {video.shape} {video.dtype}"
-        )
+        raise ValueError(f"{prefix}video must be (T, H, W, 3) uint8, got {video.shape} {video.dtype}")
     if video.shape[0] == 0:
         raise ValueError(f"{prefix}video has no frames")
     queries = np.asarray(queries, dtype=np.float64)
@@ -87,9 +84,7 @@ def check_track_inputs(
     bad_t = (t < 0) | (t > video.shape[0] - 1) | (t != np.round(t))
     if bad_t.any():
         i = int(np.flatnonzero(bad_t)[0])
-        raise ValueError(
-            f"{prefix}query {i} has frame index {t[i]}; expected an integer in [0, {video.shape[0] - 1}]"
-        )
+        raise ValueError(f"{prefix}query {i} has frame index {t[i]}; expected an integer in [0, {video.shape[0] - 1}]")
     bad_xy = ~np.all((xy >= 0.0) & (xy <= 1.0), axis=1)
     if bad_xy.any():
         i = int(np.flatnonzero(bad_xy)[0])

@@ -12,15 +12,21 @@ frame `k` (k = prev + 1 going forward, prev - 1 going backward):
    frame t_q (LK from t_q to k, initial flow = the chained estimate, a shallow pyramid), so
    errors do not accumulate step after step; the refinement must stay within
    `fb_threshold_px` of the chained estimate, otherwise the query-frame template no longer
-   matches (occlusion, appearance change).
+   matches; optionally (`max_template_error`) the mean absolute gray-level difference between
+   the query-frame template and the tracked patch must stay small too.
 
 A point is lost, for the rest of that direction, where LK's status is 0, a check fails, or it
 leaves the image; a lost point keeps its last tracked position with visibility False.
 
-Measured on the synthetic test video (a smoothed-noise square moving (0.75, 0.5) px/frame over a
-static smoothed-noise background, 128 px, 24 frames, gray-level noise std 3): median error
-0.020 px anchored vs 0.021 px chained over 24 frames, 0.020 vs 0.022 px over 48 frames
-(last-frame 0.018 vs 0.023 px: chaining drifts, anchoring does not), hence "anchor" by default.
+Measured on the synthetic test video (tests/test_lk.py: a smoothed-noise square moving
+(0.75, 0.5) px/frame over a static smoothed-noise background, 128 px, gray-level noise), 49
+points on the square, error over all frames but the query frame: over 24 frames, median / mean /
+max 0.020 / 0.021 / 0.069 px anchored against 0.021 / 0.022 / 0.073 px chained; over 48 frames,
+last-frame median 0.013 px anchored against 0.019 px chained (chaining drifts, anchoring does
+not). Hence "anchor" by default. Anchoring without the chained step (template matched from
+t_q to k, the previous estimate as initial flow) ended 17 px off after 23 frames at maxLevel=3
+(OpenCV ignored the initial flow, see `refine_level`), and at maxLevel=0-1 it lost points on
+fast motion (4.5 px/frame) that the chained guess keeps.
 """
 
 from __future__ import annotations
@@ -51,6 +57,13 @@ class LucasKanadeTracker(Tracker):
             larger than the window (maxLevel=3 with a 15 px window at 128 px returned the same
             result with and without the initial flow), and the refinement only corrects a
             sub-pixel residual anyway.
+        max_template_error: if set (strategy "anchor" only), also lose a point once the mean
+            absolute gray-level difference between its query-frame template and its tracked
+            window exceeds this. Off by default: the forward-backward check alone does not see
+            a point being covered by a surface that moves coherently (the round trip agrees),
+            but an absolute gray-level threshold depends on the video's contrast and lighting.
+            On the synthetic test video matching windows stay below 2.3, and 6 catches a
+            background point being covered by the moving square.
         max_iters, eps: LK termination criteria per pyramid level.
         min_eig_threshold: LK's texture test; windows flatter than this get status 0.
     """
@@ -62,6 +75,7 @@ class LucasKanadeTracker(Tracker):
         fb_threshold_px: float = 1.0,
         strategy: str = "anchor",
         refine_level: int = 1,
+        max_template_error: float | None = None,
         max_iters: int = 30,
         eps: float = 0.01,
         min_eig_threshold: float = 1e-4,
@@ -74,11 +88,14 @@ class LucasKanadeTracker(Tracker):
             raise ValueError(f"pyramid levels must be >= 0, got {max_level}, {refine_level}")
         if fb_threshold_px <= 0:
             raise ValueError(f"fb_threshold_px must be positive, got {fb_threshold_px}")
+        if max_template_error is not None and strategy != "anchor":
+            raise ValueError("max_template_error needs strategy='anchor' (it checks the anchor)")
         self.win_size = int(win_size)
         self.max_level = int(max_level)
         self.fb_threshold_px = float(fb_threshold_px)
         self.strategy = strategy
         self.refine_level = int(refine_level)
+        self.max_template_error = None if max_template_error is None else float(max_template_error)
         self.max_iters = int(max_iters)
         self.eps = float(eps)
         self.min_eig_threshold = float(min_eig_threshold)
@@ -90,6 +107,7 @@ class LucasKanadeTracker(Tracker):
             "fb_threshold_px": self.fb_threshold_px,
             "strategy": self.strategy,
             "refine_level": self.refine_level,
+            "max_template_error": self.max_template_error,
             "max_iters": self.max_iters,
             "eps": self.eps,
             "min_eig_threshold": self.min_eig_threshold,
@@ -164,10 +182,12 @@ class LucasKanadeTracker(Tracker):
         new = guess.reshape(-1, 2)
         if self.strategy == "anchor":
             p_anchor = np.ascontiguousarray(anchor, dtype=np.float32).reshape(-1, 1, 2)
-            refined, st_ref, _ = self._lk(gray[t0], gray[k], p_anchor, guess, self.refine_level)
+            refined, st_ref, err = self._lk(gray[t0], gray[k], p_anchor, guess, self.refine_level)
             refined = refined.reshape(-1, 2)
             shift = np.linalg.norm(refined - new, axis=-1)  # (M,) template vs chain disagreement
             ok &= (st_ref.ravel() == 1) & (shift <= self.fb_threshold_px)
+            if self.max_template_error is not None:
+                ok &= err.ravel() <= self.max_template_error  # mean |template - window|
             new = refined
         ok &= np.all(np.isfinite(new), axis=1)
         return new, ok
