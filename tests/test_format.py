@@ -294,9 +294,7 @@ BREAKERS: dict[str, tuple[Callable[[h5py.File], None], str]] = {
         f"demo_1: obs/agentview_rgb: expected shape (T, H, W, 3), found ({T1}, 16, 16)",
     ),
     "rgba": (
-        lambda f: _rewrite(
-            f, f"{D1_OBS}/eye_in_hand_rgb", np.zeros((T1, 16, 16, 4), dtype=np.uint8)
-        ),
+        lambda f: _rewrite(f, f"{D1_OBS}/eye_in_hand_rgb", np.zeros((T1, 16, 16, 4), dtype=np.uint8)),
         f"demo_1: obs/eye_in_hand_rgb: expected shape (T, H, W, 3), found ({T1}, 16, 16, 4)",
     ),
     "actions 1-D": (
@@ -317,8 +315,7 @@ BREAKERS: dict[str, tuple[Callable[[h5py.File], None], str]] = {
     ),
     "num_samples wrong": (
         lambda f: f[D1].attrs.__setitem__("num_samples", T1 + 1),
-        f"demo_1: obs/agentview_rgb: length mismatch: expected {T1 + 1} frames (num_samples), "
-        f"found {T1}",
+        f"demo_1: obs/agentview_rgb: length mismatch: expected {T1 + 1} frames (num_samples), found {T1}",
     ),
     "extrinsics short": (
         lambda f: _rewrite(f, f"{D1}/sim/agentview/extrinsics", np.zeros((3, 4, 4))),
@@ -443,9 +440,7 @@ def test_libero_style_file_opens(tmp_path: Path) -> None:
         assert ds.attrs("demo_0")["model_file"] == "<mujoco/>"
     summary = summarize(path)
     assert summary["format_version"] is None
-    assert summary["tasks"] == {
-        "": {"episodes": 2, "labeled": 1, "action_free": 1, "success": 2, "mean_length": 5.5}
-    }
+    assert summary["tasks"] == {"": {"episodes": 2, "labeled": 1, "action_free": 1, "success": 2, "mean_length": 5.5}}
     assert "external robomimic/LIBERO" in format_summary(summary)
 
 
@@ -503,8 +498,6 @@ def test_summarize(good_file: Path, episodes: list[Episode]) -> None:
     assert "views     agentview 16x16, eye_in_hand 16x16" in text
     assert "proprio   ee_pos 3, gripper_states 1" in text
     assert "splits    train 2, valid 1" in text
-    assert re.search(
-        r"^task\s+episodes\s+labeled\s+action-free\s+success\s+mean length$", text, re.M
-    )
+    assert re.search(r"^task\s+episodes\s+labeled\s+action-free\s+success\s+mean length$", text, re.M)
     assert re.search(r"^push\s+1\s+1\s+0\s+1\s+12\.0$", text, re.M)
     assert re.search(r"^reach\s+2\s+1\s+1\s+2\s+9\.0$", text, re.M)

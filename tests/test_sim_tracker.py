@@ -86,7 +86,7 @@ def test_visibility_turns_off_under_the_roof_and_back_on_after():
     xs = np.linspace(-0.3, 0.3, 25)
     scene, states = _scene_and_states(xs)
     centre_px = np.floor(_analytic_pixels(np.array([[-0.3, 0.0, 0.15]]))).astype(int)
-    tracks, vis = track_in_scene(scene, "top", states, _pixel_queries(centre_px))
+    _, vis = track_in_scene(scene, "top", states, _pixel_queries(centre_px))
     # Seen from 2 m up, the roof (half-width 0.06 m, 0.99 m from the camera) hides the point
     # (1.85 m from the camera) while |x| < 0.06 * 1.85 / 0.99 = 0.112 m.
     assert not vis[np.abs(xs) < 0.105, 0].any()

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 
 def _add_task_args(p: argparse.ArgumentParser, default_suite: str | None = "mw3") -> None:
     p.add_argument(
@@ -78,6 +80,90 @@ def cmd_bench_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_params(items: list[str] | None) -> dict:
+    """`--param win_size=21 --param strategy=chain` -> {"win_size": 21, "strategy": "chain"}."""
+    params = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--param {item!r}: expected NAME=VALUE")
+        key, value = item.split("=", 1)
+        try:
+            params[key] = json.loads(value)
+        except json.JSONDecodeError:
+            params[key] = value
+    return params
+
+
+def cmd_annotate(args: argparse.Namespace) -> int:
+    from anytraj.tracking.annotate import AnnotateConfig, annotate
+    from anytraj.tracking.sampling import SamplingConfig
+
+    sampling = SamplingConfig(
+        grid_size=args.grid_size,
+        variance_threshold=args.variance_threshold,
+        num_points=args.num_points,
+        noise_std=args.noise_std,
+    )
+    cfg = AnnotateConfig(
+        tracker=args.tracker,
+        tracker_params=_parse_params(args.param),
+        views=args.views.split(",") if args.views else None,
+        sampling=sampling,
+        seed=args.seed,
+    )
+    out = annotate(
+        args.dataset, cfg, out=args.out, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite
+    )
+    print(f"tracks written to {out}")
+    return 0
+
+
+def cmd_import_videos(args: argparse.Namespace) -> int:
+    from anytraj.data.video_import import import_videos
+
+    n = import_videos(args.folder, args.out, image_size=args.image_size, view=args.view, max_frames=args.max_frames)
+    print(f"imported {n} videos into {args.out} (action-free; annotate with --tracker lk)")
+    return 0
+
+
+def cmd_viz_tracks(args: argparse.Namespace) -> int:
+    from anytraj.data.format import Dataset
+    from anytraj.tracking.annotate import TrackSidecar, sidecar_path
+    from anytraj.viz.tracks import filtering_figure, overlay_tracks, write_video
+
+    with Dataset(args.dataset) as ds:
+        demo = _demo_name(ds, args.episode)
+        episode = ds.episode(demo, keys=[f"{args.view}_rgb"])
+        with TrackSidecar(args.tracks or sidecar_path(args.dataset)) as sidecar:
+            tracks, vis = sidecar.tracks(demo, args.view)
+            group = sidecar.group(demo, args.view)
+            grid, kept, queries = group["grid_queries"][()], group["kept"][()], group["queries"][()]
+            query_frame = int(group.attrs["query_frame"])
+    video = episode.obs[f"{args.view}_rgb"]
+    keep = np.random.default_rng(0).permutation(tracks.shape[1])[: args.max_points]
+    out = write_video(overlay_tracks(video, tracks[:, keep], vis[:, keep], tail=args.tail), args.out, fps=args.fps)
+    print(f"overlay video: {out}")
+    figure = Path(args.out).with_suffix(".filtering.png")
+    filtering_figure(video[query_frame], grid[:, 1:], kept, queries[:, 1:], figure)
+    print(f"point filtering figure (frame {query_frame}): {figure}")
+    return 0
+
+
+def _demo_name(ds, episode: str) -> str:
+    name = episode if str(episode).startswith("demo_") else f"demo_{episode}"
+    if name not in ds:
+        raise ValueError(f"{ds.path}: no episode {name!r}; it has {ds.demo_names[0]} .. {ds.demo_names[-1]}")
+    return name
+
+
+def cmd_bench_tracking(args: argparse.Namespace) -> int:
+    from anytraj.tracking.bench import bench_tracking, write_tracking_report
+
+    result = bench_tracking(args.dataset, episodes=args.episodes, grid=args.grid)
+    print(write_tracking_report(result, args.out, command=" ".join(["anytraj", *sys.argv[1:]])))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="anytraj",
@@ -118,6 +204,49 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tasks", help="list suites, tasks and their language instructions")
     p.set_defaults(func=cmd_tasks)
 
+    p = sub.add_parser("annotate", help="point tracks for every episode and view, into DATASET's .tracks.h5 sidecar")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--tracker", default="sim", help="sim (exact, needs stored simulator state), lk, or cotracker")
+    p.add_argument(
+        "--param", action="append", metavar="NAME=VALUE", help="tracker parameter, repeatable (e.g. win_size=21)"
+    )
+    p.add_argument("--views", default=None, help="comma-separated views (default: all)")
+    p.add_argument("--grid-size", type=int, default=20, help="n of the n x n grid sampled at a random frame")
+    p.add_argument(
+        "--variance-threshold",
+        type=float,
+        default=6e-4,
+        help="drop grid points whose position variance is below (normalized^2)",
+    )
+    p.add_argument("--num-points", type=int, default=400, help="points resampled around the moving ones and tracked")
+    p.add_argument("--noise-std", type=float, default=0.02, help="resampling noise, normalized units")
+    p.add_argument("--out", type=Path, default=None, help="sidecar path (default: DATASET with .tracks.h5)")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_annotate)
+
+    p = sub.add_parser("import-videos", help="a folder of mp4 files (+ instruction sidecars) -> an action-free dataset")
+    p.add_argument("folder", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--view", default="agentview")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.set_defaults(func=cmd_import_videos)
+
+    viz = sub.add_parser("viz", help="videos and figures").add_subparsers(dest="viz", required=True, metavar="VIZ")
+    p = viz.add_parser("tracks", help="overlay an episode's tracks on its video (+ the point-filtering figure)")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--episode", default="0", help="episode index or demo name")
+    p.add_argument("--view", default="agentview")
+    p.add_argument("--tracks", type=Path, default=None, help="sidecar (default: DATASET's .tracks.h5)")
+    p.add_argument("--out", type=Path, default=Path("tracks.mp4"))
+    p.add_argument("--max-points", type=int, default=64, help="draw at most this many tracks")
+    p.add_argument("--tail", type=int, default=8)
+    p.add_argument("--fps", type=int, default=10)
+    p.set_defaults(func=cmd_viz_tracks)
+
     bench = sub.add_parser("bench", help="measure throughput and latency").add_subparsers(
         dest="bench", required=True, metavar="BENCH"
     )
@@ -128,6 +257,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/collect.md"))
     p.set_defaults(func=cmd_bench_collect)
+    p = bench.add_parser("tracking", help="lk (and cotracker) against exact sim tracks: TAP metrics, throughput")
+    p.add_argument("--dataset", type=Path, default=Path("data/mw10.h5"))
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--grid", type=int, default=16)
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/tracking.md"))
+    p.set_defaults(func=cmd_bench_tracking)
     return parser
 
 

@@ -197,9 +197,7 @@ def validate_episode(ep: Episode, where: str) -> None:
             _fail(where, f"{key}: expected {kind_name}, found {type(value).__name__}")
     first = next(iter(ep.obs))
     actions = ep.actions if ep.actions is not None and ep.actions.size > 0 else None
-    _check_arrays(
-        where, ep.length, f"as obs/{first}", ep.obs, actions, ep.states, ep.sim, ep.has_actions
-    )
+    _check_arrays(where, ep.length, f"as obs/{first}", ep.obs, actions, ep.states, ep.sim, ep.has_actions)
 
 
 # --------------------------------------------------------------------------------------------
@@ -290,9 +288,7 @@ class DatasetWriter:
         self._open()
         unknown = [n for n in names if n not in self._lengths]
         if unknown:
-            raise DatasetFormatError(
-                f"{self.path}: mask/{split}: names demos that were not added: {unknown}"
-            )
+            raise DatasetFormatError(f"{self.path}: mask/{split}: names demos that were not added: {unknown}")
         mask = self._file.require_group("mask")
         if split in mask:
             del mask[split]
@@ -412,8 +408,7 @@ class Dataset:
         if self.format_version is not None and self.format_version not in SUPPORTED_FORMATS:
             _fail(
                 str(self.path),
-                f"data: unknown anytraj_format {self.format_version}, "
-                f"expected one of {sorted(SUPPORTED_FORMATS)}",
+                f"data: unknown anytraj_format {self.format_version}, expected one of {sorted(SUPPORTED_FORMATS)}",
             )
         self.native = self.format_version is not None
 
@@ -647,9 +642,7 @@ def summarize(path: str | os.PathLike) -> dict:
             a = ds.attrs(name)
             T = a["num_samples"]
             lengths.append(T)
-            t = tasks.setdefault(
-                a["task"], {"episodes": 0, "labeled": 0, "action_free": 0, "success": 0, "_T": 0}
-            )
+            t = tasks.setdefault(a["task"], {"episodes": 0, "labeled": 0, "action_free": 0, "success": 0, "_T": 0})
             t["episodes"] += 1
             t["labeled" if a["has_actions"] else "action_free"] += 1
             t["success"] += int(a["success"])
@@ -707,8 +700,7 @@ def format_summary(summary: dict) -> str:
         f"dataset   {s['path']}",
         f"format    {fmt}",
         f"env_args  {json.dumps(s['env_args'])}",
-        f"episodes  {s['episodes']} ({s['labeled']} labeled, {s['action_free']} action-free), "
-        f"{s['frames']} frames",
+        f"episodes  {s['episodes']} ({s['labeled']} labeled, {s['action_free']} action-free), {s['frames']} frames",
         f"length    min {length['min']} / mean {length['mean']:.1f} / max {length['max']}",
         "views     " + (", ".join(f"{v} {_fmt_size(x)}" for v, x in s["views"].items()) or "-"),
         "proprio   " + (", ".join(f"{k} {_fmt_size(d)}" for k, d in s["proprio"].items()) or "-"),

@@ -131,8 +131,7 @@ class LucasKanadeTracker(Tracker):
             idx = np.flatnonzero(query_t == t0)
             tracks_px[t0, idx] = start_px[idx]
             vis[t0, idx] = True  # a query is visible at its own frame by definition
-            for frames in (range(t0 + 1, T), range(t0 - 1, -1, -1)):
-                frames = list(frames)
+            for frames in (list(range(t0 + 1, T)), list(range(t0 - 1, -1, -1))):  # forward, backward
                 if not frames:
                     continue
                 pos, alive = self._track_direction(gray, t0, frames, start_px[idx])

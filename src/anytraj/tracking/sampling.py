@@ -101,20 +101,24 @@ def resample_around(points: np.ndarray, num: int, noise_std: float, rng: np.rand
 class SamplingConfig:
     """Point sampling for track annotation (paper 3.1). Defaults are for 128 px videos."""
 
-    # 20 x 20 = 400 grid points, 6.4 px apart at 128 px: fine enough to land several points
-    # on a small moving object (a Meta-World puck or button is ~10 px across).
+    # 20 x 20 = 400 grid points, 6.4 px apart at 128 px: an object 13 px across still gets
+    # about 4 of them, so small moving objects survive the filter.
     grid_size: int = 20
     # Normalized units squared. The official ATM code keeps points with var > 10 px^2 at
-    # 128 px (LIBERO), i.e. 10 / 128^2 = 6.1e-4: std > 3.2 px, a point that travels at least
-    # ~11 px (about 9% of the image) over the episode. Tracker jitter on static points
-    # (~0.02 px with Lucas-Kanade) is orders of magnitude below it.
+    # 128 px (LIBERO), i.e. 10 / 128^2 = 6.1e-4: std > 3.2 px, e.g. moving uniformly along a
+    # line of at least 11 px (var = length^2 / 12), 9% of the image, over the episode.
+    # Tracker jitter on static points (~0.02 px with Lucas-Kanade) is far below it.
     variance_threshold: float = 6e-4
     # Points tracked per episode and view after resampling; the track transformer draws its
-    # 32 per sample from these. 400 points x 100 frames is 0.36 MB (float32 + bool) per episode and view.
+    # 32 per sample from these. 400 points x 100 frames is 0.36 MB (float32 tracks + bool
+    # visibility) per episode and view.
     num_points: int = 400
-    # Normalized units: 0.05 = 6.4 px at 128 px, the official code's 5% of the image height,
-    # which spreads the points over the moving parts without reaching far into the background.
-    noise_std: float = 0.05
+    # Normalized units: 0.02 = 2.6 px at 128 px. The official code's 5 % of the image (6.4 px)
+    # scatters most points off thin robot links into static background: measured with the sim
+    # tracker on mw3 agentview episodes, the share of resampled points that move > 2 px was
+    # 37 % at 0.05, 54 % at 0.03, 67 % at 0.02 and 81 % at 0.01. 0.02 keeps two thirds on moving
+    # parts while still spreading them beyond the grid positions.
+    noise_std: float = 0.02
     seed: int = 0  # used when sample_and_track gets no rng
 
 

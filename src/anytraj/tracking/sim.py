@@ -101,7 +101,8 @@ def move_and_project(
     vis = np.zeros((T, len(bodies)), dtype=bool)
     for t in range(T):
         uv[t], z = project(world[t], frames.intrinsics, frames.extrinsics[t])
-        inside = (z > 0) & np.all((uv[t] >= 0) & (uv[t] < [W, H]), axis=1)
+        # The border counts as inside (with round-off slack: a query at y = 0 comes back at -1e-15).
+        inside = (z > 0) & np.all((uv[t] >= -1e-6) & (uv[t] <= np.array([W, H]) + 1e-6), axis=1)
         # The deepest of the (up to) four pixel centres around the point: a point on a
         # slanted surface or right at an edge is not hidden by its own neighbourhood.
         x0 = np.clip(np.floor(uv[t, :, 0] - 0.5).astype(int), 0, W - 1)

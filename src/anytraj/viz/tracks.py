@@ -49,11 +49,11 @@ def overlay_tracks(
 
     Returns: (T, H * scale, W * scale, 3) uint8.
     """
-    frames, points, vis, colors = _prepare(video, tracks, vis, scale, colors)
+    video, points, vis, colors = _prepare(video, tracks, vis, scale, colors)
     radius, thickness = _marker_size(scale)
-    out = np.empty_like(frames)
-    for t, frame in enumerate(frames):
-        canvas = frame.copy()
+    out = np.empty((len(video), video.shape[1] * scale, video.shape[2] * scale, 3), dtype=np.uint8)
+    for t, frame in enumerate(video):
+        canvas = _upscale(frame, scale)
         for age in range(min(tail, t), 0, -1):  # oldest segment first, so newer ones lie on top
             s = t - age + 1  # the segment from position s - 1 to s
             both = vis[s - 1] & vis[s]
@@ -84,15 +84,15 @@ def overlay_compare(
 
     Shapes as in `overlay_tracks`; returns (T, H * scale, W * scale, 3) uint8.
     """
-    frames, pred, vis, colors = _prepare(video, pred_tracks, vis, scale, colors)
+    video, pred, vis, colors = _prepare(video, pred_tracks, vis, scale, colors)
     true = _to_drawing_coords(np.asarray(true_tracks), video.shape[1:3], scale)
     if true.shape != pred.shape:
         raise ValueError(f"pred_tracks and true_tracks differ in shape: {pred.shape} vs {true.shape}")
     radius, thickness = _marker_size(scale)
     half = radius * _ONE
-    out = np.empty_like(frames)
-    for t, frame in enumerate(frames):
-        canvas = frame.copy()
+    out = np.empty((len(video), video.shape[1] * scale, video.shape[2] * scale, 3), dtype=np.uint8)
+    for t, frame in enumerate(video):
+        canvas = _upscale(frame, scale)
         for i in np.flatnonzero(vis[t]):
             color = colors[i]
             cv2.line(canvas, _pt(true[t, i]), _pt(pred[t, i]), color, 1, cv2.LINE_AA, _SHIFT)
@@ -189,7 +189,7 @@ def filtering_figure(
 def _prepare(
     video: np.ndarray, tracks: np.ndarray, vis: np.ndarray, scale: int, colors: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[int, int, int]]]:
-    """Validate, upscale frames, convert tracks to cv2 fixed-point coordinates, pick colours."""
+    """Validate, convert tracks to cv2 fixed-point coordinates of the upscaled frames, pick colours."""
     video, tracks, vis = np.asarray(video), np.asarray(tracks), np.asarray(vis, dtype=bool)
     if video.ndim != 4 or video.shape[-1] != 3 or video.dtype != np.uint8:
         raise ValueError(f"video must be (T, H, W, 3) uint8, got {video.shape} {video.dtype}")
@@ -204,9 +204,13 @@ def _prepare(
     colors = point_colors(N) if colors is None else np.asarray(colors, dtype=np.uint8)
     if colors.shape != (N, 3):
         raise ValueError(f"colors must be (N={N}, 3) uint8, got {colors.shape}")
-    frames = video.repeat(scale, axis=1).repeat(scale, axis=2)  # (T, H*s, W*s, 3) nearest
     points = _to_drawing_coords(tracks, (H, W), scale)
-    return frames, points, vis, [tuple(int(c) for c in rgb) for rgb in colors]
+    return video, points, vis, [tuple(int(c) for c in rgb) for rgb in colors]
+
+
+def _upscale(frame: np.ndarray, scale: int) -> np.ndarray:
+    """(H, W, 3) -> (H * scale, W * scale, 3), nearest-neighbour (a new array)."""
+    return frame.repeat(scale, axis=0).repeat(scale, axis=1)
 
 
 def _to_drawing_coords(tracks: np.ndarray, size: tuple[int, int], scale: int) -> np.ndarray:

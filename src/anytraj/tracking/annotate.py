@@ -1,0 +1,231 @@
+"""`anytraj annotate`: point tracks for every episode and view, into a sidecar file.
+
+The source dataset is only ever opened read-only. Tracks go to `<name>.tracks.h5`:
+
+    /                         attrs: tracker, tracker_params (JSON), sampling (JSON), source, views, anytraj_version
+    data/demo_<i>/<view>/tracks        (T, N, 2) float32 normalized (x, y)
+    data/demo_<i>/<view>/vis           (T, N) bool
+    data/demo_<i>/<view>/queries       (N, 3) float64 (t, x, y) the sampled queries
+    data/demo_<i>/<view>/grid_queries  (n*n, 3) the initial grid; `kept` (n*n,) bool its moving points
+    data/demo_<i>/<view>               attrs: query_frame, fell_back
+
+Each finished episode is written atomically to `<sidecar>.parts/`; a killed run resumes from
+there, and the parts are merged into the sidecar (temp file + rename) at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from tqdm.auto import tqdm
+
+from anytraj.data.format import Dataset
+from anytraj.tracking.base import TrackContext, make_tracker
+from anytraj.tracking.sampling import SamplingConfig, sample_and_track
+
+
+def sidecar_path(dataset: str | Path) -> Path:
+    """`data/mw10.h5` -> `data/mw10.tracks.h5`."""
+    dataset = Path(dataset)
+    return dataset.with_name(dataset.stem + ".tracks.h5")
+
+
+@dataclass
+class AnnotateConfig:
+    tracker: str = "sim"
+    tracker_params: dict[str, Any] = field(default_factory=dict)
+    views: list[str] | None = None  # None: every view of the dataset
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    seed: int = 0
+
+
+def _episode_rng(seed: int, demo: str, view_index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, int(demo.removeprefix("demo_")), view_index]))
+
+
+# -- worker side --------------------------------------------------------------------------
+_TRACKERS: dict = {}
+
+
+def _annotate_episode(dataset: str, demo: str, cfg_json: str, part: str) -> str:
+    cfg = _config_from_json(cfg_json)
+    key = (cfg.tracker, json.dumps(cfg.tracker_params, sort_keys=True))
+    if key not in _TRACKERS:
+        _TRACKERS[key] = make_tracker(cfg.tracker, **cfg.tracker_params)
+    tracker = _TRACKERS[key]
+    with Dataset(dataset, validate=False) as ds:
+        episode = ds.episode(demo)
+        views = cfg.views or ds.views()
+    tmp = f"{part}.tmp-{os.getpid()}"
+    with h5py.File(tmp, "w") as f:
+        for view_index, view in enumerate(views):
+            context = TrackContext(view=view, episode=episode, source=f"{dataset} {demo} {view}")
+            video = episode.obs[f"{view}_rgb"]  # (T, H, W, 3)
+            sampled = sample_and_track(tracker, video, context, cfg.sampling, _episode_rng(cfg.seed, demo, view_index))
+            g = f.create_group(view)
+            g.create_dataset("tracks", data=sampled.tracks.astype(np.float32), compression="gzip", compression_opts=4)
+            g.create_dataset("vis", data=sampled.vis.astype(bool), compression="gzip", compression_opts=4)
+            g.create_dataset("queries", data=sampled.queries)
+            g.create_dataset("grid_queries", data=sampled.grid_queries)
+            g.create_dataset("kept", data=sampled.kept)
+            g.attrs["query_frame"] = sampled.query_frame
+            g.attrs["fell_back"] = sampled.fell_back
+    os.replace(tmp, part)
+    return demo
+
+
+def _config_from_json(text: str) -> AnnotateConfig:
+    raw = json.loads(text)
+    raw["sampling"] = SamplingConfig(**raw["sampling"])
+    return AnnotateConfig(**raw)
+
+
+# -- driver side --------------------------------------------------------------------------
+def annotate(
+    dataset: str | Path,
+    cfg: AnnotateConfig,
+    out: str | Path | None = None,
+    workers: int = 1,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> Path:
+    """Track every episode and view of `dataset`; returns the sidecar path."""
+    dataset = Path(dataset)
+    out = Path(out) if out else sidecar_path(dataset)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass --overwrite to annotate again")
+    with Dataset(dataset) as ds:  # validate once, up front
+        demos = list(ds.demo_names)
+        views = cfg.views or ds.views()
+        unknown = [v for v in views if v not in ds.views()]
+        if unknown:
+            raise ValueError(f"{dataset}: no view(s) {unknown}; the dataset has {ds.views()}")
+        if cfg.tracker == "sim" and demos and ds.episode(demos[0], keys=[]).states is None:
+            raise ValueError(
+                f"{dataset} {demos[0]}: no stored simulator state, so the sim tracker cannot run; use --tracker lk"
+            )
+    make_tracker(cfg.tracker, **cfg.tracker_params)  # fail early on a bad name or parameter
+    cfg = AnnotateConfig(cfg.tracker, cfg.tracker_params, views, cfg.sampling, cfg.seed)
+    cfg_json = json.dumps(asdict(cfg), sort_keys=True)
+
+    parts = out.with_name(out.name + ".parts")
+    stamp = parts / "config.json"
+    if stamp.exists() and stamp.read_text() != cfg_json:
+        raise ValueError(f"{parts} holds an interrupted annotation with other options; delete it or use the same ones")
+    parts.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(cfg_json)
+
+    todo = [d for d in demos if not _part_ok(parts / f"{d}.h5", views)]
+    bar = tqdm(
+        total=len(demos),
+        initial=len(demos) - len(todo),
+        desc=f"annotate ({cfg.tracker})",
+        unit="ep",
+        disable=not progress,
+    )
+    if workers <= 1:
+        for demo in todo:
+            _annotate_episode(str(dataset), demo, cfg_json, str(parts / f"{demo}.h5"))
+            bar.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(_annotate_episode, str(dataset), d, cfg_json, str(parts / f"{d}.h5")) for d in todo]
+            for future in as_completed(futures):
+                future.result()
+                bar.update(1)
+    bar.close()
+    _merge(out, parts, demos, dataset, cfg)
+    shutil.rmtree(parts)
+    return out
+
+
+def _part_ok(path: Path, views: list[str]) -> bool:
+    try:
+        with h5py.File(path, "r") as f:
+            return all(f"{v}/tracks" in f and f"{v}/vis" in f for v in views)
+    except (OSError, KeyError):
+        return False
+
+
+def _merge(out: Path, parts: Path, demos: list[str], dataset: Path, cfg: AnnotateConfig) -> None:
+    import anytraj
+
+    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
+    try:
+        with h5py.File(tmp, "w") as dst:
+            data = dst.create_group("data")
+            for demo in demos:
+                with h5py.File(parts / f"{demo}.h5", "r") as src:
+                    group = data.create_group(demo)
+                    for view in src:
+                        src.copy(src[view], group, name=view)
+            dst.attrs.update(
+                {
+                    "tracker": cfg.tracker,
+                    "tracker_params": json.dumps(make_tracker(cfg.tracker, **cfg.tracker_params).params()),
+                    "sampling": json.dumps(asdict(cfg.sampling)),
+                    "seed": cfg.seed,
+                    "views": json.dumps(cfg.views),
+                    "source": dataset.name,
+                    "anytraj_version": anytraj.__version__,
+                }
+            )
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+class TrackSidecar:
+    """Read-only view of a `.tracks.h5` file, checked against its dataset."""
+
+    def __init__(self, path: str | Path, dataset: Dataset | None = None) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise FileNotFoundError(f"{self.path}: no track sidecar; run `anytraj annotate` on its dataset first")
+        self.file = h5py.File(self.path, "r")
+        if "data" not in self.file or "tracker" not in self.file.attrs:
+            raise ValueError(f"{self.path}: not a track sidecar (expected a 'data' group and a 'tracker' attribute)")
+        self.tracker = str(self.file.attrs["tracker"])
+        self.views: list[str] = json.loads(self.file.attrs["views"])
+        self.attrs = dict(self.file.attrs)
+        if dataset is not None:
+            missing = [d for d in dataset.demo_names if d not in self.file["data"]]
+            if missing:
+                raise ValueError(f"{self.path}: no tracks for {missing[:5]} of {dataset.path}; annotate it again")
+            for demo in dataset.demo_names:
+                for view in self.views:
+                    T = self.file[f"data/{demo}/{view}/tracks"].shape[0]
+                    if dataset.length(demo) != T:
+                        raise ValueError(
+                            f"{self.path} {demo}/{view}: tracks have {T} frames, the episode has {dataset.length(demo)}"
+                        )
+
+    def tracks(self, demo: str, view: str) -> tuple[np.ndarray, np.ndarray]:
+        """(T, N, 2) float32 normalized tracks and (T, N) bool visibility."""
+        key = f"data/{demo}/{view}"
+        if key not in self.file:
+            raise KeyError(f"{self.path}: no tracks for {demo} view {view!r} (views: {self.views})")
+        g = self.file[key]
+        return g["tracks"][()], g["vis"][()]
+
+    def group(self, demo: str, view: str) -> h5py.Group:
+        return self.file[f"data/{demo}/{view}"]
+
+    def close(self) -> None:
+        self.file.close()
+
+    def __enter__(self) -> TrackSidecar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

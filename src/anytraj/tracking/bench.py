@@ -1,0 +1,146 @@
+"""`anytraj bench tracking`: score trackers against exact simulator tracks, and time them."""
+
+from __future__ import annotations
+
+import platform
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from anytraj.data.format import Dataset
+from anytraj.tracking.base import TRACKERS, TrackContext, make_tracker
+from anytraj.tracking.metrics import aggregate, tap_metrics
+from anytraj.tracking.sampling import grid_queries
+
+MOVING_PX = 2.0  # a point "moves" when its ground-truth track leaves a 2 px radius
+
+
+def _cotracker_available() -> bool:
+    try:
+        import cotracker  # noqa: F401
+    except ImportError:
+        return False
+    import os
+
+    return bool(os.environ.get("ANYTRAJ_COTRACKER_CHECKPOINT"))
+
+
+def bench_tracking(
+    dataset: str | Path, episodes: int = 10, grid: int = 16, views: list[str] | None = None, progress: bool = True
+) -> dict:
+    """Run `sim` (ground truth) and every other available tracker on a grid of queries at
+    frame 0 of the first `episodes` episodes (spread over tasks) of `dataset`."""
+    names = ["lk"] + (["cotracker"] if _cotracker_available() else [])
+    trackers = {"sim": make_tracker("sim"), **{n: make_tracker(n) for n in names}}
+    seconds = dict.fromkeys(trackers, 0.0)
+    point_frames = dict.fromkeys(trackers, 0)
+    results: dict[str, dict[str, list]] = {n: {"all": [], "moving": []} for n in names}
+    with Dataset(dataset) as ds:
+        views = views or ds.views()
+        by_task: dict[str, list[str]] = {}
+        for demo in ds.demo_names:
+            by_task.setdefault(str(ds.attrs(demo)["task"]), []).append(demo)
+        # Round-robin over tasks so a small benchmark still covers every task.
+        chosen = [d for group in zip(*by_task.values(), strict=False) for d in group][:episodes]
+        for demo in tqdm(chosen, desc="bench tracking", unit="ep", disable=not progress):
+            episode = ds.episode(demo)
+            for view in views:
+                video = episode.obs[f"{view}_rgb"]
+                queries = grid_queries(grid, 0)
+                context = TrackContext(view=view, episode=episode, source=f"{ds.path} {demo} {view}")
+                out = {}
+                for name, tracker in trackers.items():
+                    start = time.perf_counter()
+                    out[name] = tracker.track(video, queries, context)
+                    seconds[name] += time.perf_counter() - start
+                    point_frames[name] += len(queries) * len(video)
+                gt_tracks, gt_vis = out["sim"]
+                H, W = video.shape[1:3]
+                motion = np.linalg.norm((gt_tracks - gt_tracks[:1]) * [W, H], axis=-1).max(axis=0)  # (N,) px
+                moving = motion > MOVING_PX
+                q_frames = queries[:, 0].astype(int)
+                for name in names:
+                    pred, pred_vis = out[name]
+                    results[name]["all"].append(tap_metrics(pred, pred_vis, gt_tracks, gt_vis, (H, W), q_frames))
+                    if moving.any():
+                        results[name]["moving"].append(
+                            tap_metrics(
+                                pred[:, moving],
+                                pred_vis[:, moving],
+                                gt_tracks[:, moving],
+                                gt_vis[:, moving],
+                                (H, W),
+                                q_frames[moving],
+                            )
+                        )
+        image_size = ds.episode(chosen[0], keys=[f"{views[0]}_rgb"]).obs[f"{views[0]}_rgb"].shape[1:3]
+    return {
+        "dataset": str(dataset),
+        "episodes": len(chosen),
+        "views": views,
+        "grid": grid,
+        "image_size": list(image_size),
+        "metrics": {n: {k: aggregate(v) for k, v in r.items() if v} for n, r in results.items()},
+        "throughput": {n: point_frames[n] / seconds[n] for n in trackers},
+        "trackers": {n: t.params() for n, t in trackers.items()},
+        "registered": sorted(TRACKERS),
+        "machine": f"{platform.machine()}, {_cpus()} cores",
+    }
+
+
+def _cpus() -> int:
+    import os
+
+    return os.cpu_count() or 1
+
+
+def write_tracking_report(result: dict, out: Path, command: str) -> str:
+    keys = [
+        ("average_pts_within_thresh", "δ_avg"),
+        ("pts_within_1", "<1 px"),
+        ("pts_within_4", "<4 px"),
+        ("occlusion_accuracy", "OA"),
+        ("average_jaccard", "AJ"),
+        ("median_error_px", "median err (px, native)"),
+    ]
+    lines = [
+        "# Tracker accuracy against exact simulator tracks",
+        "",
+        f"Command: `{command}`  ",
+        f"Date: {date.today().isoformat()}  ",
+        f"Machine: {result['machine']}  ",
+        f"Data: {result['dataset']}, {result['episodes']} episodes (round-robin over tasks), views "
+        f"{', '.join(result['views'])}, {result['image_size'][0]}x{result['image_size'][1]} px; queries: a "
+        f"{result['grid']}x{result['grid']} grid at frame 0, tracked over the whole episode.",
+        "",
+        "Ground truth is the `sim` tracker (exact geometry and visibility from the stored MuJoCo state). "
+        "TAP-Vid metrics: positions rescaled to 256x256, thresholds 1/2/4/8/16 px, query frame excluded. "
+        f"'moving' keeps the points whose true track leaves a {MOVING_PX:g} px radius (static background is "
+        "trivially right for any tracker).",
+        "",
+        "| tracker | points | " + " | ".join(label for _, label in keys) + " |",
+        "|---|---|" + "---:|" * len(keys),
+    ]
+    for name, subsets in result["metrics"].items():
+        for subset, m in subsets.items():
+            cells = " | ".join(f"{m.get(k, float('nan')):.3f}" for k, _ in keys)
+            lines.append(f"| {name} | {subset} | {cells} |")
+    lines += ["", "Throughput (point-frames per second, one process; `sim` includes re-rendering depth per frame):", ""]
+    lines += ["| tracker | point-frames/s |", "|---|---:|"]
+    for name, rate in result["throughput"].items():
+        lines.append(f"| {name} | {rate:,.0f} |")
+    if "cotracker" not in result["throughput"]:
+        lines += [
+            "",
+            "`cotracker` was not measured: the package and a local checkpoint are not available on this machine.",
+        ]
+    lines += ["", "Tracker parameters: " + ", ".join(f"`{n}` {p}" for n, p in result["trackers"].items()), ""]
+    text = "\n".join(lines)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(text)
+    tmp.replace(out)
+    return text
