@@ -25,3 +25,14 @@ def tiny_dataset(tmp_path_factory, tiny_config) -> str:
     out = tmp_path_factory.mktemp("data") / "tiny.h5"
     collect(out, tiny_config, workers=1, progress=False)
     return str(out)
+
+
+@pytest.fixture(scope="session")
+def tiny_tracks(tiny_dataset) -> str:
+    """Exact sim tracks of the tiny dataset, in its default sidecar (`tiny.tracks.h5`)."""
+    from anytraj.tracking.annotate import AnnotateConfig, annotate
+    from anytraj.tracking.sampling import SamplingConfig
+
+    return str(
+        annotate(tiny_dataset, AnnotateConfig(sampling=SamplingConfig(grid_size=8, num_points=48)), progress=False)
+    )

@@ -1,0 +1,118 @@
+"""Training windows for the track transformer: (image at t, instruction, K points' next H steps).
+
+One sample = one episode, one view, one query frame t of an annotated dataset (action-free
+episodes included). Its K points are drawn from the points visible at t; their positions
+t..t+H-1 are the target, padded by repeating the last frame at the episode end. With
+`augment`, ColorJitter changes the image and RandomShift moves image and tracks together.
+All randomness comes from (seed, epoch, index), so any order, worker count or resume point
+sees the same samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from anytraj.data.augment import color_jitter, random_shift
+from anytraj.data.format import Dataset
+from anytraj.tracking.annotate import TrackSidecar, sidecar_path
+
+
+@dataclass
+class WindowConfig:
+    num_points: int = 32  # K points per sample
+    horizon: int = 16  # H steps t..t+H-1
+    augment: bool = False
+    shift_pad: int = 4  # RandomShift: up to this many pixels each way (DrQ uses 4 at 84 px)
+    color_jitter: bool = True
+    seed: int = 0
+
+
+def window(tracks: np.ndarray, vis: np.ndarray, t: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """(T, N, 2), (T, N) -> positions and visibility at t..t+H-1 (H, N, 2), (H, N), last frame repeated."""
+    steps = np.minimum(np.arange(t, t + horizon), len(tracks) - 1)
+    return tracks[steps], vis[steps]
+
+
+class TrackWindowDataset(torch.utils.data.Dataset):
+    """Map-style dataset of track-transformer samples (see module docstring).
+
+    Items: "image" (3, H, W) float32 in [0, 1], "text_emb" (D,), "tracks" (K, horizon, 2)
+    normalized, "vis" (K, horizon) bool, plus "index".
+    """
+
+    def __init__(
+        self,
+        dataset: str | Path,
+        demos: list[str],
+        text_embeddings: dict[str, np.ndarray],
+        cfg: WindowConfig,
+        views: list[str] | None = None,
+        tracks: str | Path | None = None,
+    ) -> None:
+        self.path = Path(dataset)
+        self.cfg = cfg
+        self.epoch = 0
+        with Dataset(self.path) as ds, TrackSidecar(tracks or sidecar_path(self.path), ds) as sidecar:
+            self.views = views or sidecar.views
+            missing = [v for v in self.views if v not in sidecar.views]
+            if missing:
+                raise ValueError(f"{sidecar.path}: no tracks for view(s) {missing}; it has {sidecar.views}")
+            self.instructions = {d: str(ds.attrs(d)["instruction"]) for d in demos}
+            self.tasks = {d: str(ds.attrs(d)["task"]) for d in demos}
+            unknown = sorted({i for i in self.instructions.values() if i not in text_embeddings})
+            if unknown:
+                raise ValueError(f"no text embedding for instruction(s) {unknown[:3]}")
+            self.text = {d: np.asarray(text_embeddings[i], dtype=np.float32) for d, i in self.instructions.items()}
+            # Tracks are small (hundreds of MB for mw10): keep them in memory; images stay on disk.
+            self.tracks: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {
+                (d, v): sidecar.tracks(d, v) for d in demos for v in self.views
+            }
+            self.image_size = ds.episode(demos[0], keys=[f"{self.views[0]}_rgb"]).obs[f"{self.views[0]}_rgb"].shape[1:3]
+        # (demo, view, t) for every frame: the flat sample index.
+        self.samples = [(d, v, t) for d in demos for v in self.views for t in range(len(self.tracks[(d, v)][0]))]
+        self._file: h5py.File | None = None  # opened lazily, once per worker process
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def _image(self, demo: str, view: str, t: int) -> np.ndarray:
+        if self._file is None:
+            self._file = h5py.File(self.path, "r")
+        return self._file[f"data/{demo}/obs/{view}_rgb"][t]  # (H, W, 3) uint8
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        demo, view, t = self.samples[index]
+        rng = np.random.default_rng([self.cfg.seed, self.epoch, index])
+        image = self._image(demo, view, t).astype(np.float32) / 255.0
+        all_tracks, all_vis = self.tracks[(demo, view)]
+        tracks, vis = window(all_tracks, all_vis, t, self.cfg.horizon)  # (H, N, 2), (H, N)
+        # K points among those visible at the query frame (all points if none is visible).
+        candidates = np.flatnonzero(vis[0]) if vis[0].any() else np.arange(vis.shape[1])
+        chosen = rng.choice(candidates, size=self.cfg.num_points, replace=len(candidates) < self.cfg.num_points)
+        tracks, vis = tracks[:, chosen].transpose(1, 0, 2), vis[:, chosen].T  # (K, H, 2), (K, H)
+        if self.cfg.augment:
+            image, dx, dy = random_shift(image, self.cfg.shift_pad, rng)
+            H, W = image.shape[:2]
+            tracks = tracks + np.array([dx / W, dy / H], dtype=np.float32)
+            if self.cfg.color_jitter:
+                image = color_jitter(image, rng)
+        return {
+            "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
+            "text_emb": torch.from_numpy(self.text[demo]),
+            "tracks": torch.from_numpy(np.ascontiguousarray(tracks, dtype=np.float32)),
+            "vis": torch.from_numpy(np.ascontiguousarray(vis)),
+            "index": torch.tensor(index),
+        }
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_file"] = None  # h5py handles do not cross process boundaries
+        return state

@@ -1,0 +1,75 @@
+"""Track-transformer training windows: shapes, padding, visibility of chosen points, aligned shift."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from anytraj.data.augment import color_jitter, random_shift
+from anytraj.data.format import Dataset
+from anytraj.data.track_windows import TrackWindowDataset, WindowConfig, window
+
+
+def _embeddings(dataset: str) -> dict[str, np.ndarray]:
+    with Dataset(dataset) as ds:
+        instructions = {str(ds.attrs(d)["instruction"]) for d in ds.demo_names}
+    return {text: np.full(8, i, dtype=np.float32) for i, text in enumerate(sorted(instructions))}
+
+
+def test_window_pads_with_the_last_frame():
+    tracks = np.arange(5, dtype=np.float32)[:, None, None].repeat(2, 2)  # (5, 1, 2)
+    vis = np.ones((5, 1), dtype=bool)
+    w, v = window(tracks, vis, 3, 4)
+    np.testing.assert_array_equal(w[:, 0, 0], [3, 4, 4, 4])
+    assert v.shape == (4, 1)
+
+
+def test_random_shift_moves_image_and_points_together():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        image = np.zeros((32, 40, 3), dtype=np.float32)
+        i, j = rng.integers(6, 26), rng.integers(6, 34)  # a bright pixel away from the padding
+        image[i, j] = 1.0
+        shifted, dx, dy = random_shift(image, 4, rng)
+        point = np.array([(j + 0.5) / 40, (i + 0.5) / 32]) + [dx / 40, dy / 32]
+        y, x = np.argwhere(shifted[..., 0] == 1.0)[0]
+        np.testing.assert_allclose(point, [(x + 0.5) / 40, (y + 0.5) / 32])
+
+
+def test_color_jitter_keeps_range_and_is_seeded():
+    image = np.random.default_rng(1).uniform(size=(16, 16, 3)).astype(np.float32)
+    a = color_jitter(image, np.random.default_rng(5))
+    b = color_jitter(image, np.random.default_rng(5))
+    np.testing.assert_array_equal(a, b)
+    assert a.min() >= 0 and a.max() <= 1 and not np.allclose(a, image)
+
+
+def test_samples_hold_visible_points_and_are_reproducible(tiny_dataset, tiny_tracks):
+    with Dataset(tiny_dataset) as ds:
+        demos = ds.demo_names
+        total = sum(ds.length(d) for d in demos)
+    data = TrackWindowDataset(tiny_dataset, demos, _embeddings(tiny_dataset), WindowConfig(num_points=16, augment=True))
+    assert len(data) == 2 * total  # every frame of both views
+    item = data[5]
+    assert item["image"].shape == (3, 64, 64) and item["image"].min() >= 0 and item["image"].max() <= 1
+    assert item["tracks"].shape == (16, 16, 2) and item["vis"].shape == (16, 16)
+    assert item["vis"][:, 0].all(), "every chosen point is visible at the query frame"
+    again = data[5]
+    for key in item:
+        assert (item[key] == again[key]).all()
+    data.set_epoch(1)
+    assert not (data[5]["tracks"] == item["tracks"]).all(), "a new epoch draws new points and shifts"
+
+
+def test_unaugmented_tracks_start_at_the_annotated_positions(tiny_dataset, tiny_tracks):
+    from anytraj.tracking.annotate import TrackSidecar
+
+    with Dataset(tiny_dataset) as ds:
+        demo = ds.demo_names[0]
+    data = TrackWindowDataset(
+        tiny_dataset, [demo], _embeddings(tiny_dataset), WindowConfig(num_points=8), views=["agentview"]
+    )
+    with TrackSidecar(tiny_tracks) as sidecar:
+        tracks, _ = sidecar.tracks(demo, "agentview")
+    item = data[3]  # frame 3
+    start = item["tracks"][:, 0].numpy()  # (K, 2)
+    assert all(np.any(np.all(np.isclose(tracks[3], p), axis=1)) for p in start)
