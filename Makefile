@@ -7,7 +7,7 @@ export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: demo test lint format install bench-collect clean
+.PHONY: demo test lint format install bench-collect bench-tracking clean
 
 install: $(STAMP)
 
@@ -24,6 +24,8 @@ demo: $(STAMP)
 	$(BIN)/anytraj collect --suite mw3 --episodes-per-task 4 --labeled-per-task 2 \
 		--out data/demo/mw3.h5 --workers 2 --overwrite
 	$(BIN)/anytraj info data/demo/mw3.h5
+	$(BIN)/anytraj annotate data/demo/mw3.h5 --tracker sim --workers 2 --overwrite
+	$(BIN)/anytraj viz tracks data/demo/mw3.h5 --episode 0 --view agentview --out data/demo/tracks_agentview.mp4
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests
@@ -39,6 +41,9 @@ format: $(STAMP)
 
 bench-collect: $(STAMP)
 	$(BIN)/anytraj bench collect
+
+bench-tracking: $(STAMP)
+	$(BIN)/anytraj bench tracking --dataset data/mw10.h5
 
 clean:
 	rm -rf $(VENV) data/demo .pytest_cache .ruff_cache

@@ -1,0 +1,114 @@
+"""How well does a track transformer predict the future? `anytraj eval-tracks`.
+
+On held-out episodes, at query frames spaced `stride` apart, K points visible at the query
+frame are drawn from the ground-truth tracks; the model predicts their next H positions from the
+image and the instruction alone. Errors are in pixels of the image, over visible future steps
+only: ADE (mean over steps t+1..t+H-1) and FDE (the last step), against the trivial predictor
+"every point stays where it is".
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from anytraj.data.format import Dataset
+from anytraj.data.track_windows import window
+from anytraj.tracking.annotate import TrackSidecar, sidecar_path
+
+
+@dataclass
+class TrackErrors:
+    ade_px: float
+    fde_px: float
+    stay_ade_px: float
+    stay_fde_px: float
+    windows: int
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self.__dict__)
+
+
+def displacement_errors(pred: np.ndarray, true: np.ndarray, vis: np.ndarray, size: tuple[int, int]) -> tuple[float, float, int, int]:
+    """Sums of per-step pixel errors over visible future steps (B, K, H, 2) -> (ade_sum, fde_sum, ade_n, fde_n)."""
+    H_img, W_img = size
+    err = np.linalg.norm((pred - true) * [W_img, H_img], axis=-1)[..., 1:]  # (B, K, H-1): step t itself is given
+    v = vis[..., 1:]
+    return float(err[v].sum()), float(err[..., -1][v[..., -1]].sum()), int(v.sum()), int(v[..., -1].sum())
+
+
+@torch.no_grad()
+def evaluate_track_model(
+    model: torch.nn.Module,
+    dataset: str | Path,
+    demos: list[str],
+    text_embeddings: dict[str, np.ndarray],
+    views: list[str],
+    num_points: int = 32,
+    stride: int = 4,
+    seed: int = 0,
+    batch_size: int = 64,
+    tracks: str | Path | None = None,
+    progress: bool = True,
+) -> dict[str, dict[str, float]]:
+    """Per-task and overall ("all") TrackErrors as dicts."""
+    model.eval()
+    horizon = model.config.horizon
+    rng = np.random.default_rng(seed)
+    sums: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(9))  # ade, fde, n_ade, n_fde, stay_ade, stay_fde, _, _, windows
+    with Dataset(dataset) as ds, TrackSidecar(tracks or sidecar_path(dataset), ds) as sidecar:
+        for demo in tqdm(demos, desc="eval tracks", unit="ep", disable=not progress):
+            task = str(ds.attrs(demo)["task"])
+            text = np.asarray(text_embeddings[str(ds.attrs(demo)["instruction"])], dtype=np.float32)
+            for view in views:
+                frames = ds.episode(demo, keys=[f"{view}_rgb"]).obs[f"{view}_rgb"]  # (T, H, W, 3)
+                all_tracks, all_vis = sidecar.tracks(demo, view)
+                starts = list(range(0, len(frames) - 1, stride))
+                for b in range(0, len(starts), batch_size):
+                    chunk = starts[b : b + batch_size]
+                    images, queries, trues, viss = [], [], [], []
+                    for t in chunk:
+                        tr, vi = window(all_tracks, all_vis, t, horizon)  # (H, N, 2), (H, N)
+                        candidates = np.flatnonzero(vi[0]) if vi[0].any() else np.arange(vi.shape[1])
+                        idx = rng.choice(candidates, size=num_points, replace=len(candidates) < num_points)
+                        trues.append(tr[:, idx].transpose(1, 0, 2))
+                        viss.append(vi[:, idx].T)
+                        queries.append(tr[0, idx])
+                        images.append(frames[t])
+                    image = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
+                    pred = model.predict(
+                        image, torch.from_numpy(np.stack([text] * len(chunk))), torch.from_numpy(np.stack(queries))
+                    )
+                    pred = pred.float().numpy()  # (B, K, H, 2)
+                    true, vis = np.stack(trues), np.stack(viss)
+                    stay = np.repeat(true[:, :, :1], horizon, axis=2)
+                    a = displacement_errors(pred, true, vis, frames.shape[1:3])
+                    s = displacement_errors(stay, true, vis, frames.shape[1:3])
+                    for key in (task, "all"):
+                        sums[key] += [a[0], a[1], a[2], a[3], s[0], s[1], 0, 0, len(chunk)]
+    results = {}
+    for key, v in sums.items():
+        results[key] = TrackErrors(
+            ade_px=v[0] / max(v[2], 1),
+            fde_px=v[1] / max(v[3], 1),
+            stay_ade_px=v[4] / max(v[2], 1),
+            stay_fde_px=v[5] / max(v[3], 1),
+            windows=int(v[8]),
+        ).as_dict()
+    return dict(sorted(results.items(), key=lambda kv: (kv[0] == "all", kv[0])))
+
+
+def format_track_errors(results: dict[str, dict[str, float]]) -> str:
+    lines = [
+        f"{'task':24s} {'windows':>8s} {'ADE px':>8s} {'stay ADE':>9s} {'FDE px':>8s} {'stay FDE':>9s}",
+    ]
+    for task, r in results.items():
+        lines.append(
+            f"{task:24s} {r['windows']:8d} {r['ade_px']:8.2f} {r['stay_ade_px']:9.2f} {r['fde_px']:8.2f} {r['stay_fde_px']:9.2f}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,111 @@
+"""`anytraj bench tracks`: size, FLOPs and latency of the track transformer presets.
+
+The matmul peak is measured in the same run (2048 x 2048 fp32 and bf16 matmuls), so the
+achieved FLOP/s of the model can be read as a fraction of what this machine can do.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from datetime import date
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+
+def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
+    """Sustained FLOP/s of an n x n matmul in `dtype`."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    for _ in range(2):
+        a @ b
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n**3 * repeats / (time.perf_counter() - start)
+
+
+def _latency(fn, repeats: int) -> float:
+    for _ in range(3):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    times.sort()
+    return times[len(times) // 2]  # median, seconds
+
+
+@torch.inference_mode()
+def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repeats: int = 30) -> dict:
+    from anytraj.models.configuration_track_transformer import config_from_preset
+    from anytraj.models.modeling_track_transformer import TrackTransformer
+
+    torch.manual_seed(0)
+    peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    rows = []
+    for name in presets:
+        cfg = config_from_preset(name)
+        model = TrackTransformer(cfg).eval()
+        for views in (1, 2):
+            image = torch.rand(views, 3, cfg.image_size, cfg.image_size)
+            text = torch.randn(views, cfg.text_dim)
+            points = torch.rand(views, cfg.num_points, 2)
+            with FlopCounterMode(display=False) as counter:
+                model.predict(image, text, points)
+            flops = counter.get_total_flops()
+            for precision in ("fp32", "bf16"):
+
+                def run(precision=precision, image=image, text=text, points=points):
+                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+                        return model.predict(image, text, points)
+
+                seconds = _latency(run, repeats)
+                rows.append(
+                    {
+                        "preset": name,
+                        "params": sum(p.numel() for p in model.parameters()),
+                        "views": views,
+                        "precision": precision,
+                        "gflops": flops / 1e9,
+                        "latency_ms": seconds * 1e3,
+                        "achieved_gflops_s": flops / seconds / 1e9,
+                        "fraction_of_peak": flops / seconds / peaks[precision],
+                    }
+                )
+    return {"peaks_gflops_s": {k: v / 1e9 for k, v in peaks.items()}, "rows": rows, "threads": torch.get_num_threads()}
+
+
+def write_track_transformer_report(result: dict, out: Path, command: str) -> str:
+    peaks = result["peaks_gflops_s"]
+    lines = [
+        "# Track transformer compute",
+        "",
+        f"Command: `{command}`  ",
+        f"Date: {date.today().isoformat()}  ",
+        f"Machine: {platform.machine()}, {result['threads']} torch threads, torch {torch.__version__}  ",
+        f"Matmul peak measured in the same run (2048x2048): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s.",
+        "",
+        "One generation = one `predict` call: images (one per view) + instruction + 32 query points -> 16 future steps. "
+        "Batch 1 per view; two views are one batch of 2. FLOPs from `torch.utils.flop_counter`; latency is the median.",
+        "",
+        "| preset | params | views | precision | GFLOPs | latency (ms) | achieved GFLOP/s | of matmul peak |",
+        "|---|---:|---:|---|---:|---:|---:|---:|",
+    ]
+    for r in result["rows"]:
+        lines.append(
+            f"| {r['preset']} | {r['params'] / 1e6:.2f} M | {r['views']} | {r['precision']} | {r['gflops']:.3f} | "
+            f"{r['latency_ms']:.2f} | {r['achieved_gflops_s']:.0f} | {r['fraction_of_peak']:.0%} |"
+        )
+    target = [r for r in result["rows"] if r["preset"] == "paper" and r["views"] == 2 and r["precision"] == "bf16"]
+    if target:
+        ms = target[0]["latency_ms"]
+        lines += ["", f"Target (paper preset, two views, bf16, <= 15 ms): **{'met' if ms <= 15 else 'NOT met'}** ({ms:.1f} ms)."]
+    text = "\n".join(lines) + "\n"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(text)
+    tmp.replace(out)
+    return text

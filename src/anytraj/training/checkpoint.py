@@ -1,0 +1,378 @@
+"""Self-describing checkpoints, the model registry, and the training state for resume.
+
+A checkpoint is a folder:
+
+    model.safetensors   the state dict (tied tensors stored once, aliases in its metadata)
+    config.json         {"model_type", "model_config", "anytraj_version", **extra}
+
+`extra` carries whatever evaluation needs besides the weights (normalization stats, dataset
+and shape metadata, the env/suite, the training config), so `load_checkpoint(dir)` rebuilds
+everything from the folder alone. Loading never unpickles: weights come from safetensors,
+the config from JSON, the class from the registry (never from a class name in the file).
+
+A folder is written as a hidden temporary folder and renamed into place, so a half-written
+checkpoint never exists under the real name. The training state (optimizer, schedule, RNG
+states, counters) is a `torch.save` file read back with `weights_only=True`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import safetensors
+import safetensors.torch
+import torch
+from torch import nn
+
+import anytraj
+
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+TRAINING_STATE_FILE = "training_state.pt"
+RESERVED_KEYS = ("model_type", "model_config", "anytraj_version")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder exists but does not describe a loadable model."""
+
+
+# ----------------------------------------------------------------------------- registry
+
+_REGISTRY: dict[str, tuple[type, type[nn.Module]]] = {}
+
+
+def register_model(name: str, config_cls: type, model_cls: type[nn.Module]) -> None:
+    """Make `model_cls(config_cls.from_dict(d))` loadable from checkpoints of type `name`.
+
+    Registering the same (name, classes) again is a no-op (modules may be re-imported); a
+    different pair under a taken name is an error.
+    """
+    for what in ("from_dict", "to_dict"):
+        if not callable(getattr(config_cls, what, None)):
+            raise TypeError(f"{config_cls.__name__} needs a {what}() method to be registered")
+    known = _REGISTRY.get(name)
+    if known is not None and known != (config_cls, model_cls):
+        raise ValueError(f"model type {name!r} is already registered to {known[1].__name__}")
+    for other, (_, cls) in _REGISTRY.items():
+        if cls is model_cls and other != name:
+            raise ValueError(f"{model_cls.__name__} is already registered as {other!r}")
+    _REGISTRY[name] = (config_cls, model_cls)
+
+
+def registered_models() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def unwrap_model(model: nn.Module) -> nn.Module:
+    """The bare model inside DistributedDataParallel and/or torch.compile wrappers."""
+    while True:
+        if isinstance(model, nn.parallel.DistributedDataParallel):
+            model = model.module
+        elif hasattr(model, "_orig_mod"):  # torch.compile
+            model = model._orig_mod
+        else:
+            return model
+
+
+def model_type_of(model: nn.Module) -> str:
+    """The registered name of a model's class; raises if it was never registered."""
+    cls = type(unwrap_model(model))
+    for name, (_, model_cls) in _REGISTRY.items():
+        if model_cls is cls:
+            return name
+    raise ValueError(f"{cls.__name__} is not a registered model: call register_model(name, ConfigCls, {cls.__name__})")
+
+
+def _lookup(name: str, where: Path) -> tuple[type, type[nn.Module]]:
+    if name not in _REGISTRY:
+        # The project's models register themselves on import; a fixed module, never a name from the file.
+        importlib.import_module("anytraj.models")
+    if name not in _REGISTRY:
+        raise CheckpointError(f"{where}: model_type {name!r} is not registered (known: {registered_models()})")
+    return _REGISTRY[name]
+
+
+# ----------------------------------------------------------------------------- atomic writes
+
+
+@contextmanager
+def atomic_folder(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary sibling folder to fill; on success it replaces `path`, on error it is removed.
+
+    POSIX cannot rename a folder over a non-empty one, so an existing folder is first moved
+    to `.<name>.old` and deleted after the swap: a crash between the two renames leaves the
+    previous checkpoint complete under `.<name>.old`, never a partial one under `<name>`.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        yield tmp
+        if path.exists():
+            old = path.parent / f".{path.name}.old"
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _fsync(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def _write_json(path: Path, obj: dict[str, Any]) -> None:
+    tmp = _tmp_name(path)
+    # allow_nan=False: config.json must stay plain JSON that any reader accepts.
+    tmp.write_text(json.dumps(obj, indent=2, allow_nan=False, default=_to_json) + "\n")
+    _fsync(tmp)
+    os.replace(tmp, path)
+
+
+def _to_json(obj: Any) -> Any:
+    """Turn the usual metadata types (tensors, arrays, numpy scalars, paths, dataclasses) into JSON."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu().tolist()
+    if isinstance(obj, np.ndarray | np.generic):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    if isinstance(obj, tuple | set):
+        return list(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
+
+
+# ----------------------------------------------------------------------------- weights
+
+
+def _dedupe_shared(state: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """safetensors refuses tensors that share memory: store each tied tensor once.
+
+    Exact aliases (tied weights: same storage, offset, shape, strides) become {dropped: kept}
+    entries; tensors that only overlap part of a storage are copied.
+    """
+    tensors: dict[str, torch.Tensor] = {}
+    aliases: dict[str, str] = {}
+    seen: dict[tuple, str] = {}
+    for name in sorted(state):
+        t = state[name].detach()
+        if t.numel() > 0:
+            view = (t.device, t.untyped_storage().data_ptr(), t.storage_offset(), t.shape, t.stride(), t.dtype)
+            if view in seen:
+                aliases[name] = seen[view]
+                continue
+            seen[view] = name
+        tensors[name] = t
+    users: dict[tuple, int] = {}
+    for t in tensors.values():
+        if t.numel() > 0:
+            key = (t.device, t.untyped_storage().data_ptr())
+            users[key] = users.get(key, 0) + 1
+    out = {}
+    for name, t in tensors.items():
+        shared = t.numel() > 0 and users[(t.device, t.untyped_storage().data_ptr())] > 1
+        out[name] = (t.clone() if shared else t).contiguous().cpu()
+    return out, aliases
+
+
+def _write_model_files(folder: Path, model: nn.Module, extra: dict[str, Any]) -> None:
+    model = unwrap_model(model)
+    clash = sorted(set(extra) & set(RESERVED_KEYS))
+    if clash:
+        raise ValueError(f"checkpoint extra must not set {clash}: those keys describe the model")
+    tensors, aliases = _dedupe_shared(model.state_dict())
+    weights = folder / WEIGHTS_FILE
+    tmp = _tmp_name(weights)
+    safetensors.torch.save_file(tensors, str(tmp), metadata={"format": "pt", "aliases": json.dumps(aliases)})
+    _fsync(tmp)
+    os.replace(tmp, weights)
+    config = {
+        "model_type": model_type_of(model),
+        "model_config": model.config.to_dict(),
+        "anytraj_version": anytraj.__version__,
+        **extra,
+    }
+    _write_json(folder / CONFIG_FILE, config)
+
+
+def save_checkpoint(directory: str | Path, model: nn.Module, extra: dict[str, Any] | None = None) -> Path:
+    """Write `directory/{model.safetensors, config.json}` atomically; returns the folder."""
+    directory = Path(directory)
+    with atomic_folder(directory) as tmp:
+        _write_model_files(tmp, model, extra or {})
+    return directory
+
+
+def read_config(directory: str | Path) -> dict[str, Any]:
+    """The parsed config.json of a checkpoint folder, checked for the keys every checkpoint has."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"checkpoint folder {directory} does not exist")
+    for name in (CONFIG_FILE, WEIGHTS_FILE):
+        if not (directory / name).is_file():
+            raise FileNotFoundError(f"checkpoint folder {directory} has no {name}")
+    try:
+        config = json.loads((directory / CONFIG_FILE).read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{directory / CONFIG_FILE} is not valid JSON: {e}") from e
+    if not isinstance(config, dict) or not isinstance(config.get("model_type"), str):
+        raise CheckpointError(f"{directory / CONFIG_FILE} has no model_type")
+    if not isinstance(config.get("model_config"), dict):
+        raise CheckpointError(f"{directory / CONFIG_FILE} has no model_config object")
+    return config
+
+
+def load_weights(directory: str | Path, model: nn.Module) -> None:
+    """Load `directory/model.safetensors` into `model`, checking names and shapes first."""
+    directory = Path(directory)
+    path = directory / WEIGHTS_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint folder {directory} has no {WEIGHTS_FILE}")
+    try:
+        state = safetensors.torch.load_file(str(path))
+        with safetensors.safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except Exception as e:  # safetensors raises its own error type on a corrupt file
+        raise CheckpointError(f"{path} cannot be read: {e}") from e
+    for alias, kept in json.loads(metadata.get("aliases", "{}")).items():
+        state[alias] = state[kept]
+
+    model = unwrap_model(model)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    shapes = [
+        f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in state and state[k].shape != v.shape
+    ]
+    if missing or unexpected or shapes:
+        problems = []
+        if missing:
+            problems.append(f"missing keys {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+        if unexpected:
+            problems.append(f"unexpected keys {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
+        if shapes:
+            problems.append(f"shape mismatches {shapes[:5]}{' ...' if len(shapes) > 5 else ''}")
+        raise CheckpointError(f"{path} does not fit {type(model).__name__}: " + "; ".join(problems))
+    model.load_state_dict(state, strict=True)
+
+
+def load_checkpoint(
+    directory: str | Path, expected_type: str | None = None, *, device: str | torch.device = "cpu"
+) -> tuple[nn.Module, dict[str, Any]]:
+    """Rebuild the model saved in `directory`; returns (model in eval mode on `device`, config.json).
+
+    Raises FileNotFoundError for a missing folder or file and CheckpointError (a ValueError)
+    for another model type than `expected_type`, a model_config with unknown fields, or
+    weights that do not fit the model; every message names the folder.
+    """
+    directory = Path(directory)
+    config = read_config(directory)
+    model_type = config["model_type"]
+    if expected_type is not None and model_type != expected_type:
+        raise CheckpointError(f"{directory} holds a {model_type!r} checkpoint, expected {expected_type!r}")
+    config_cls, model_cls = _lookup(model_type, directory)
+    try:
+        model_config = config_cls.from_dict(config["model_config"])
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(f"{directory / CONFIG_FILE}: model_config does not fit {config_cls.__name__}: {e}") from e
+    model = model_cls(model_config)
+    load_weights(directory, model)
+    return model.to(device).eval(), config
+
+
+# ----------------------------------------------------------------------------- training state
+
+
+@dataclass
+class TrainingState:
+    """Where a run stands: counters, best validation loss, per-rank RNG states, loop metadata."""
+
+    step: int = 0  # optimizer steps done
+    epoch: int = 0  # the epoch in progress
+    batch_in_epoch: int = 0  # global batches of that epoch already consumed
+    best_metric: float | None = None  # lowest validation loss so far
+    rng_states: list[dict[str, Any]] = field(default_factory=list)  # one `capture_rng_states()` per rank
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def save_training_state(
+    path: str | Path,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    step: int,
+    epoch: int,
+    batch_in_epoch: int,
+    rng_states: list[dict[str, Any]],
+    best_metric: float | None,
+    extra: dict[str, Any] | None = None,
+) -> None:
+    """Atomically `torch.save` everything a resume needs besides the weights.
+
+    Only tensors, numbers, strings, lists, tuples and dicts go in, so `load_training_state`
+    can read it with `weights_only=True` (no code is unpickled).
+    """
+    path = Path(path)
+    state = {
+        "format_version": 1,
+        "step": int(step),
+        "epoch": int(epoch),
+        "batch_in_epoch": int(batch_in_epoch),
+        "best_metric": None if best_metric is None else float(best_metric),
+        "rng_states": list(rng_states),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "extra": dict(extra or {}),
+    }
+    tmp = _tmp_name(path)
+    torch.save(state, tmp)
+    _fsync(tmp)
+    os.replace(tmp, path)
+
+
+def load_training_state(
+    path: str | Path,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
+) -> TrainingState:
+    """Read a training state (weights_only) and load it into the optimizer and scheduler when given."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no training state at {path}")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if optimizer is not None:
+        optimizer.load_state_dict(state["optimizer"])
+    if scheduler is not None:
+        scheduler.load_state_dict(state["scheduler"])
+    return TrainingState(
+        step=state["step"],
+        epoch=state["epoch"],
+        batch_in_epoch=state["batch_in_epoch"],
+        best_metric=state["best_metric"],
+        rng_states=state["rng_states"],
+        extra=state["extra"],
+    )
