@@ -164,6 +164,106 @@ def cmd_bench_tracking(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_config(args: argparse.Namespace, **defaults):
+    from anytraj.training.config import TrainConfig
+
+    values = {
+        "out_dir": str(args.out),
+        "epochs": args.epochs,
+        "max_steps": args.max_steps,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "precision": args.precision,
+        "seed": args.seed,
+        "num_workers": args.num_workers,
+        "progress": not args.quiet,
+        "tensorboard": not args.no_tensorboard,
+        "wandb": args.wandb,
+    }
+    values.update({k: v for k, v in defaults.items() if getattr(args, k, None) is None})
+    values = {k: v for k, v in values.items() if v is not None}
+    return TrainConfig(**values)
+
+
+def _add_train_args(p: argparse.ArgumentParser, lr: float, batch_size: int, epochs: int) -> None:
+    p.add_argument("--out", type=Path, required=True, help="run folder: best/, last/, resume/, tb/")
+    p.add_argument("--epochs", type=int, default=epochs)
+    p.add_argument(
+        "--max-steps", type=int, default=None, help="stop after this many optimizer steps (overrides --epochs)"
+    )
+    p.add_argument("--batch-size", type=int, default=batch_size, help="global batch over all processes")
+    p.add_argument("--lr", type=float, default=lr)
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto")
+    p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out exactly")
+    p.add_argument("--no-tensorboard", action="store_true")
+    p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (opt-in)")
+    p.add_argument("--quiet", action="store_true")
+
+
+def cmd_train_tracks(args: argparse.Namespace) -> int:
+    from anytraj.training.track_transformer import train_track_transformer
+
+    overrides = _parse_params(args.set)
+    result = train_track_transformer(
+        args.dataset,
+        _train_config(args, warmup_epochs=args.warmup_epochs),
+        preset=args.preset,
+        model_overrides=overrides,
+        max_train_episodes=args.max_train_episodes,
+        resume=args.resume,
+    )
+    print(f"trained {result.step} steps ({result.precision}); best: {result.best_path}; last: {result.last_path}")
+    print(json.dumps({k: round(v, 5) for k, v in result.final_metrics.items()}))
+    return 0
+
+
+def cmd_eval_tracks(args: argparse.Namespace) -> int:
+    from anytraj.data.format import Dataset
+    from anytraj.evaluation.track_prediction import evaluate_track_model, format_track_errors
+    from anytraj.text.encoder import TextEncoderConfig, embed_instructions
+    from anytraj.training.track_transformer import load_track_transformer, split_demos
+
+    model, meta = load_track_transformer(args.checkpoint)
+    with Dataset(args.dataset) as ds:
+        demos = split_demos(ds, args.split)[: args.max_episodes]
+        instructions = sorted({str(ds.attrs(d)["instruction"]) for d in demos})
+    embeddings = embed_instructions(instructions, TextEncoderConfig(**meta["text_encoder"]))
+    views = args.views.split(",") if args.views else meta["dataset"]["views"]
+    results = evaluate_track_model(model, args.dataset, demos, embeddings, views, stride=args.stride, seed=args.seed)
+    print(f"{args.checkpoint} on {len(demos)} '{args.split}' episodes of {args.dataset}, views {', '.join(views)}")
+    print(format_track_errors(results))
+    if args.json:
+        _write_json(
+            args.json, {"checkpoint": str(args.checkpoint), "split": args.split, "views": views, "results": results}
+        )
+    return 0
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
+
+
+def cmd_viz_predict(args: argparse.Namespace) -> int:
+    from anytraj.viz.predictions import prediction_video
+
+    out = prediction_video(args.checkpoint, args.dataset, args.episode, args.view, args.out, num_points=args.num_points)
+    print(f"predicted (filled) vs true (hollow) tracks: {out}")
+    return 0
+
+
+def cmd_bench_tracks(args: argparse.Namespace) -> int:
+    from anytraj.models.bench import bench_track_transformer, write_track_transformer_report
+
+    result = bench_track_transformer(repeats=args.repeats)
+    print(write_track_transformer_report(result, args.out, command=" ".join(["anytraj", *sys.argv[1:]])))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="anytraj",
@@ -235,6 +335,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None)
     p.set_defaults(func=cmd_import_videos)
 
+    p = sub.add_parser("train-tracks", help="pre-train the track transformer on an annotated dataset (all videos)")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--preset", default="small", help="small (CPU default) or paper")
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a model config field, repeatable")
+    p.add_argument(
+        "--warmup-epochs", type=float, default=None, help="linear warm-up (default: TrainConfig's, the paper's 5)"
+    )
+    p.add_argument("--max-train-episodes", type=int, default=None, help="use only the first N training episodes")
+    _add_train_args(p, lr=1e-4, batch_size=64, epochs=10)
+    p.set_defaults(func=cmd_train_tracks)
+
+    p = sub.add_parser("eval-tracks", help="ADE/FDE of predicted tracks on held-out episodes vs 'points stay still'")
+    p.add_argument("checkpoint", type=Path, help="a checkpoint folder, e.g. runs/tt/best")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--split", default="valid", help="valid (default), train, all, ...")
+    p.add_argument("--views", default=None)
+    p.add_argument("--stride", type=int, default=4, help="query frames this far apart")
+    p.add_argument("--max-episodes", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    p.set_defaults(func=cmd_eval_tracks)
+
     viz = sub.add_parser("viz", help="videos and figures").add_subparsers(dest="viz", required=True, metavar="VIZ")
     p = viz.add_parser("tracks", help="overlay an episode's tracks on its video (+ the point-filtering figure)")
     p.add_argument("dataset", type=Path)
@@ -246,6 +368,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tail", type=int, default=8)
     p.add_argument("--fps", type=int, default=10)
     p.set_defaults(func=cmd_viz_tracks)
+    p = viz.add_parser("predict", help="video of a track transformer's predicted vs true tracks on an episode")
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--episode", default="0")
+    p.add_argument("--view", default="agentview")
+    p.add_argument("--num-points", type=int, default=32)
+    p.add_argument("--out", type=Path, default=Path("predict.mp4"))
+    p.set_defaults(func=cmd_viz_predict)
 
     bench = sub.add_parser("bench", help="measure throughput and latency").add_subparsers(
         dest="bench", required=True, metavar="BENCH"
@@ -263,6 +393,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", type=int, default=16)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/tracking.md"))
     p.set_defaults(func=cmd_bench_tracking)
+    p = bench.add_parser(
+        "tracks", help="track transformer: params, FLOPs, latency (fp32/bf16, 1/2 views) vs matmul peak"
+    )
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/track_transformer.md"))
+    p.set_defaults(func=cmd_bench_tracks)
     return parser
 
 

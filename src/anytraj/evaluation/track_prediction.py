@@ -34,7 +34,9 @@ class TrackErrors:
         return dict(self.__dict__)
 
 
-def displacement_errors(pred: np.ndarray, true: np.ndarray, vis: np.ndarray, size: tuple[int, int]) -> tuple[float, float, int, int]:
+def displacement_errors(
+    pred: np.ndarray, true: np.ndarray, vis: np.ndarray, size: tuple[int, int]
+) -> tuple[float, float, int, int]:
     """Sums of per-step pixel errors over visible future steps (B, K, H, 2) -> (ade_sum, fde_sum, ade_n, fde_n)."""
     H_img, W_img = size
     err = np.linalg.norm((pred - true) * [W_img, H_img], axis=-1)[..., 1:]  # (B, K, H-1): step t itself is given
@@ -60,7 +62,9 @@ def evaluate_track_model(
     model.eval()
     horizon = model.config.horizon
     rng = np.random.default_rng(seed)
-    sums: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(9))  # ade, fde, n_ade, n_fde, stay_ade, stay_fde, _, _, windows
+    sums: dict[str, np.ndarray] = defaultdict(
+        lambda: np.zeros(9)
+    )  # ade, fde, n_ade, n_fde, stay_ade, stay_fde, _, _, windows
     with Dataset(dataset) as ds, TrackSidecar(tracks or sidecar_path(dataset), ds) as sidecar:
         for demo in tqdm(demos, desc="eval tracks", unit="ep", disable=not progress):
             task = str(ds.attrs(demo)["task"])

@@ -58,7 +58,7 @@ def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repea
             flops = counter.get_total_flops()
             for precision in ("fp32", "bf16"):
 
-                def run(precision=precision, image=image, text=text, points=points):
+                def run(precision=precision, image=image, text=text, points=points, model=model):
                     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
                         return model.predict(image, text, points)
 
@@ -102,7 +102,10 @@ def write_track_transformer_report(result: dict, out: Path, command: str) -> str
     target = [r for r in result["rows"] if r["preset"] == "paper" and r["views"] == 2 and r["precision"] == "bf16"]
     if target:
         ms = target[0]["latency_ms"]
-        lines += ["", f"Target (paper preset, two views, bf16, <= 15 ms): **{'met' if ms <= 15 else 'NOT met'}** ({ms:.1f} ms)."]
+        lines += [
+            "",
+            f"Target (paper preset, two views, bf16, <= 15 ms): **{'met' if ms <= 15 else 'NOT met'}** ({ms:.1f} ms).",
+        ]
     text = "\n".join(lines) + "\n"
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
+import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from torch import nn
 
 from anytraj.models.configuration_track_transformer import TrackTransformerConfig
@@ -34,7 +34,9 @@ def sincos_pos_embed_2d(dim: int, grid: int) -> torch.Tensor:
     """Fixed MAE-style 2-D sin-cos position embedding -> (grid * grid, dim), row-major (y, then x)."""
     assert dim % 4 == 0
     omega = 1.0 / 10000 ** (torch.arange(dim // 4, dtype=torch.float64) / (dim // 4))  # (D/4,)
-    ys, xs = torch.meshgrid(torch.arange(grid, dtype=torch.float64), torch.arange(grid, dtype=torch.float64), indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.arange(grid, dtype=torch.float64), torch.arange(grid, dtype=torch.float64), indexing="ij"
+    )
     out_y = ys.reshape(-1, 1) * omega  # (G*G, D/4)
     out_x = xs.reshape(-1, 1) * omega  # (G*G, D/4)
     emb = torch.cat([out_y.sin(), out_y.cos(), out_x.sin(), out_x.cos()], dim=1)  # (G*G, D)
@@ -150,7 +152,7 @@ class TrackTransformer(nn.Module):
         # zero offsets at init: the model starts from "every point stays where it is"
         nn.init.zeros_(self.track_head.weight)
         nn.init.zeros_(self.track_head.bias)
-        assert P == self.image_pos.shape[1]
+        assert self.image_pos.shape[1] == P
 
     @staticmethod
     def _init_weights(m: nn.Module) -> None:
@@ -234,7 +236,9 @@ class TrackTransformer(nn.Module):
         c = self.config
         want = (c.in_channels, c.image_size, c.image_size)
         if image.ndim != 4 or tuple(image.shape[1:]) != want:
-            raise ValueError(f"image must be (B, {', '.join(map(str, want))}) float in [0, 1], got {tuple(image.shape)}")
+            raise ValueError(
+                f"image must be (B, {', '.join(map(str, want))}) float in [0, 1], got {tuple(image.shape)}"
+            )
         if text_emb.shape != (image.shape[0], c.text_dim):
             raise ValueError(f"text_emb must be (B, {c.text_dim}), got {tuple(text_emb.shape)}")
         if tracks is not None and (tracks.ndim != 4 or tracks.shape[2:] != (c.horizon, 2)):
@@ -246,7 +250,9 @@ class TrackTransformer(nn.Module):
         """The tracks (B, K, H, 2) that `forward` predicts for this batch (only tracks[:, :, 0] is read)."""
         self._check_batch(batch["image"], batch["text_emb"], batch["tracks"])
         mask = self.image_mask(batch["image"].shape[0], mask_images, generator, batch["image"].device)
-        tracks, _ = self._predict(self.normalize_image(batch["image"]), batch["text_emb"], batch["tracks"][:, :, 0], mask)
+        tracks, _ = self._predict(
+            self.normalize_image(batch["image"]), batch["text_emb"], batch["tracks"][:, :, 0], mask
+        )
         return tracks
 
     @torch.no_grad()
@@ -296,10 +302,7 @@ class TrackTransformer(nn.Module):
 
         # image loss: MSE on the masked patches (on all of them when nothing is masked)
         patch_err = (patches - patchify(image_n.float(), c.patch_size)).pow(2).mean(-1)  # (B, P)
-        if mask.any():
-            image_loss = (patch_err * mask).sum() / mask.sum()
-        else:
-            image_loss = patch_err.mean()
+        image_loss = (patch_err * mask).sum() / mask.sum() if mask.any() else patch_err.mean()
 
         loss = c.track_loss_weight * track_loss + c.image_loss_weight * image_loss
 

@@ -37,7 +37,7 @@ def bench_tracking(
     trackers = {"sim": make_tracker("sim"), **{n: make_tracker(n) for n in names}}
     seconds = dict.fromkeys(trackers, 0.0)
     point_frames = dict.fromkeys(trackers, 0)
-    results: dict[str, dict[str, list]] = {n: {"all": [], "moving": []} for n in names}
+    results: dict[str, dict[str, list]] = {n: {} for n in names}  # tracker -> "view / subset" -> per-episode metrics
     with Dataset(dataset) as ds:
         views = views or ds.views()
         by_task: dict[str, list[str]] = {}
@@ -121,7 +121,7 @@ def write_tracking_report(result: dict, out: Path, command: str) -> str:
         f"'moving' keeps the points whose true track leaves a {MOVING_PX:g} px radius (static background is "
         "trivially right for any tracker).",
         "",
-        "| tracker | points | " + " | ".join(label for _, label in keys) + " |",
+        "| tracker | view, points | " + " | ".join(label for _, label in keys) + " |",
         "|---|---|" + "---:|" * len(keys),
     ]
     for name, subsets in result["metrics"].items():

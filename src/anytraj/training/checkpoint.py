@@ -198,7 +198,8 @@ def _dedupe_shared(state: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tens
     return out, aliases
 
 
-def _write_model_files(folder: Path, model: nn.Module, extra: dict[str, Any]) -> None:
+def write_checkpoint_files(folder: Path, model: nn.Module, extra: dict[str, Any]) -> None:
+    """Write model.safetensors + config.json into an existing folder (each file via temp + rename)."""
     model = unwrap_model(model)
     clash = sorted(set(extra) & set(RESERVED_KEYS))
     if clash:
@@ -222,7 +223,7 @@ def save_checkpoint(directory: str | Path, model: nn.Module, extra: dict[str, An
     """Write `directory/{model.safetensors, config.json}` atomically; returns the folder."""
     directory = Path(directory)
     with atomic_folder(directory) as tmp:
-        _write_model_files(tmp, model, extra or {})
+        write_checkpoint_files(tmp, model, extra or {})
     return directory
 
 

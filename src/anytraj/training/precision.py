@@ -1,0 +1,104 @@
+"""Choosing fp32 or bf16 autocast, and the autocast context itself.
+
+On this project's CPUs bf16 matmuls run ~5x faster (AMX), but small models are dominated by
+element-wise ops and autocast's casts, where bf16 can be slower. So "auto" on CPU times one
+forward+backward of a real batch in each precision and keeps bf16 only when it is clearly
+faster: bf16 costs precision, so a gain inside timing noise is not worth it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from anytraj.training.distributed import DistEnv
+from anytraj.training.rng import capture_rng_states, restore_rng_states
+
+logger = logging.getLogger(__name__)
+
+# bf16 must take at most this fraction of the fp32 time to be chosen.
+BF16_MAX_TIME_RATIO = 0.9
+# Samples of the untimed warm-up pass that precedes each timed pass.
+WARMUP_SAMPLES = 4
+
+
+def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
+    if precision == "bf16":
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def _forward_backward(model: nn.Module, batch: dict[str, Any], precision: str, device: torch.device) -> float:
+    start = time.perf_counter()
+    with autocast(precision, device):
+        loss, _ = model(batch)
+    loss.backward()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    seconds = time.perf_counter() - start
+    for p in model.parameters():
+        p.grad = None
+    return seconds
+
+
+def _time_step(model: nn.Module, batch: dict[str, Any], precision: str, device: torch.device) -> float:
+    """Seconds for one forward+backward of `batch`, after an untimed warm-up on a few of its
+    samples that pays the one-time costs (library init, kernel selection) at a fraction of a step."""
+    few = {k: v[:WARMUP_SAMPLES] if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+    _forward_backward(model, few, precision, device)
+    return _forward_backward(model, batch, precision, device)
+
+
+def measure_step_times(model: nn.Module, batch: dict[str, Any], device: torch.device) -> dict[str, float]:
+    """{"fp32": s, "bf16": s} for `model` (unwrapped, on device) on `batch`, without side effects.
+
+    Costs about two training steps at startup (one timed pass per precision).
+
+    Dropout draws from the global RNG and BatchNorm updates running stats, so both are saved
+    and restored: a run with "auto" trains exactly like one given the chosen precision.
+    """
+    rng = capture_rng_states()
+    buffers = [b.detach().clone() for b in model.buffers()]
+    was_training = model.training
+    model.train()
+    try:
+        return {p: _time_step(model, batch, p, device) for p in ("fp32", "bf16")}
+    finally:
+        with torch.no_grad():
+            for b, saved in zip(model.buffers(), buffers, strict=True):
+                b.copy_(saved)
+        model.train(was_training)
+        restore_rng_states(rng)
+
+
+def resolve_precision(
+    requested: str, model: nn.Module, batch: dict[str, Any] | None, device: torch.device, env: DistEnv
+) -> str:
+    """The precision to train with: "fp32" or "bf16". Every rank returns the same choice."""
+    if requested != "auto":
+        return requested
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    if device.type != "cpu" or batch is None:
+        return "fp32"
+    times = measure_step_times(model, batch, device)
+    if env.is_distributed:
+        # Sum the ranks' timings so they cannot pick differently.
+        t = torch.tensor([times["fp32"], times["bf16"]], dtype=torch.float64)
+        dist.all_reduce(t)
+        times = {"fp32": t[0].item(), "bf16": t[1].item()}
+    choice = "bf16" if times["bf16"] <= BF16_MAX_TIME_RATIO * times["fp32"] else "fp32"
+    if env.is_main:
+        logger.info(
+            "precision auto -> %s (one forward+backward: fp32 %.1f ms, bf16 %.1f ms)",
+            choice,
+            1000 * times["fp32"],
+            1000 * times["bf16"],
+        )
+    return choice

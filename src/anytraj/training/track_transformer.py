@@ -1,0 +1,97 @@
+"""Train and load the track transformer on an annotated dataset (`anytraj train-tracks`).
+
+Every episode's video is used, action-free ones included (that is the point of ATM); the
+dataset's `valid` split is held out for the best-checkpoint choice and for `eval-tracks`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from anytraj.data.format import Dataset
+from anytraj.data.track_windows import TrackWindowDataset, WindowConfig
+from anytraj.models.configuration_track_transformer import TrackTransformerConfig, config_from_preset
+from anytraj.models.modeling_track_transformer import TrackTransformer
+from anytraj.text.encoder import TextEncoderConfig, embed_instructions
+from anytraj.training.checkpoint import load_checkpoint, register_model
+from anytraj.training.config import TrainConfig
+from anytraj.training.loop import TrainResult, train
+
+MODEL_TYPE = "track_transformer"
+register_model(MODEL_TYPE, TrackTransformerConfig, TrackTransformer)
+
+
+def split_demos(ds: Dataset, split: str) -> list[str]:
+    """Demo names of a split; `all` is every episode."""
+    if split == "all":
+        return list(ds.demo_names)
+    if split not in ds.splits():
+        raise ValueError(f"{ds.path}: no split {split!r}; it has {ds.splits()} (or use 'all')")
+    return ds.mask(split)
+
+
+def train_track_transformer(
+    dataset: str | Path,
+    train_cfg: TrainConfig,
+    preset: str = "small",
+    model_overrides: dict[str, Any] | None = None,
+    window_cfg: WindowConfig | None = None,
+    text_cfg: TextEncoderConfig | None = None,
+    views: list[str] | None = None,
+    tracks: str | Path | None = None,
+    max_train_episodes: int | None = None,
+    resume: bool = False,
+    on_step: Any = None,
+) -> TrainResult:
+    """Fit a track transformer; checkpoints land in `train_cfg.out_dir` ("best", "last")."""
+    dataset = Path(dataset)
+    text_cfg = text_cfg or TextEncoderConfig()
+    with Dataset(dataset) as ds:
+        train_demos = split_demos(ds, "train")[:max_train_episodes]
+        valid_demos = ds.mask("valid") if "valid" in ds.splits() else []
+        instructions = sorted({str(ds.attrs(d)["instruction"]) for d in ds.demo_names})
+        views = views or ds.views()
+        image_size = ds.episode(ds.demo_names[0], keys=[f"{views[0]}_rgb"]).obs[f"{views[0]}_rgb"].shape[1]
+    out = Path(train_cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    embeddings = embed_instructions(instructions, text_cfg, cache_path=out / "text_cache.json")
+    text_dim = len(next(iter(embeddings.values())))
+    model_cfg = config_from_preset(preset, image_size=image_size, text_dim=text_dim, **(model_overrides or {}))
+    window_cfg = window_cfg or WindowConfig(
+        num_points=model_cfg.num_points, horizon=model_cfg.horizon, augment=True, seed=train_cfg.seed
+    )
+    if (window_cfg.num_points, window_cfg.horizon) != (model_cfg.num_points, model_cfg.horizon):
+        raise ValueError(f"window {window_cfg} does not match the model's num_points/horizon")
+    train_set = TrackWindowDataset(dataset, train_demos, embeddings, window_cfg, views=views, tracks=tracks)
+    valid_set = None
+    if valid_demos:
+        valid_window = WindowConfig(**{**asdict(window_cfg), "augment": False})
+        valid_set = TrackWindowDataset(dataset, valid_demos, embeddings, valid_window, views=views, tracks=tracks)
+    torch.manual_seed(train_cfg.seed)  # same seed, same initial weights
+    model = TrackTransformer(model_cfg)
+    extra = {
+        "preset": preset,
+        "dataset": {
+            "path": str(dataset),
+            "views": views,
+            "image_size": image_size,
+            "train_episodes": len(train_demos),
+            "valid_episodes": len(valid_demos),
+            "tasks": sorted(set(train_set.tasks.values())),
+        },
+        "text_encoder": asdict(text_cfg),
+        "window": asdict(window_cfg),
+        "train": train_cfg.to_dict(),
+    }
+    return train(model, train_set, valid_set, train_cfg, checkpoint_extra=extra, resume=resume, on_step=on_step)
+
+
+def load_track_transformer(checkpoint: str | Path) -> tuple[TrackTransformer, dict[str, Any]]:
+    """A trained track transformer (eval mode) and its config.json, from `model.safetensors` only."""
+    model, meta = load_checkpoint(checkpoint, expected_type=MODEL_TYPE)
+    model.eval()
+    return model, meta
