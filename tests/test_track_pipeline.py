@@ -35,8 +35,8 @@ def trained(tiny_dataset, tiny_tracks, tmp_path_factory):
 
 
 def test_training_writes_self_describing_checkpoints(trained, tiny_dataset):
-    result, out = trained
-    model, meta = load_track_transformer(result.last_path)
+    result, _out = trained
+    _model, meta = load_track_transformer(result.last_path)
     assert meta["model_type"] == "track_transformer" and meta["dataset"]["views"] == ["agentview", "eye_in_hand"]
     assert meta["model_config"]["dim"] == 32 and meta["text_encoder"]["pooling"] == "mean"
     assert sorted(p.name for p in result.last_path.iterdir()) == ["config.json", "model.safetensors"]
@@ -61,7 +61,7 @@ def test_resume_after_interruption_is_bit_identical(tiny_dataset, tiny_tracks, t
 
 def test_eval_reports_errors_against_staying_still(trained, tiny_dataset):
     result, _ = trained
-    model, meta = load_track_transformer(result.last_path)
+    model, _meta = load_track_transformer(result.last_path)
     with Dataset(tiny_dataset) as ds:
         demos = ds.demo_names[:2]
         instructions = sorted({str(ds.attrs(d)["instruction"]) for d in demos})
