@@ -6,3 +6,10 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"
+
+
+def load_policy(path):
+    """Rebuild a trained policy (see `anytraj.evaluation.policy_runtime.load_policy`)."""
+    from anytraj.evaluation.policy_runtime import load_policy as _load_policy
+
+    return _load_policy(path)

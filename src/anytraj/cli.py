@@ -164,7 +164,8 @@ def cmd_bench_tracking(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train_config(args: argparse.Namespace, **defaults):
+def _train_config(args: argparse.Namespace, **fixed):
+    """TrainConfig from the shared training flags; `fixed` adds per-command values (None = TrainConfig's default)."""
     from anytraj.training.config import TrainConfig
 
     values = {
@@ -180,7 +181,7 @@ def _train_config(args: argparse.Namespace, **defaults):
         "tensorboard": not args.no_tensorboard,
         "wandb": args.wandb,
     }
-    values.update({k: v for k, v in defaults.items() if getattr(args, k, None) is None})
+    values.update(fixed)
     values = {k: v for k, v in values.items() if v is not None}
     return TrainConfig(**values)
 
@@ -261,6 +262,46 @@ def cmd_bench_tracks(args: argparse.Namespace) -> int:
 
     result = bench_track_transformer(repeats=args.repeats)
     print(write_track_transformer_report(result, args.out, command=" ".join(["anytraj", *sys.argv[1:]])))
+    return 0
+
+
+def cmd_train_policy(args: argparse.Namespace) -> int:
+    from anytraj.training.policy import train_policy
+
+    result = train_policy(
+        args.dataset,
+        _train_config(args, warmup_epochs=0.0, grad_clip=100.0, weight_decay=1e-4),
+        tracks_ckpt=args.tracks_ckpt,
+        preset=args.preset,
+        bc=args.bc,
+        labeled_per_task=args.labeled_per_task,
+        model_overrides=_parse_params(args.set),
+        resume=args.resume,
+    )
+    print(f"trained {result.step} steps ({result.precision}); policy: {result.last_path}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from anytraj.envs.tasks import resolve_tasks
+    from anytraj.evaluation.rollout import EvalConfig, evaluate, format_results, write_results
+
+    cfg = EvalConfig(
+        tasks=resolve_tasks(args.suite, args.tasks),
+        episodes=args.episodes,
+        seed=args.seed,
+        horizon=args.horizon,
+        videos=args.videos,
+    )
+    out = args.out or Path(args.checkpoint) / f"eval_seed{args.seed}.json"
+    result = evaluate(
+        args.checkpoint, cfg, workers=args.workers, video_dir=out.with_suffix("") if args.videos else None
+    )
+    print(
+        f"{result['method']} policy {args.checkpoint}: {cfg.episodes} episodes per task, horizon {cfg.horizon}, seed {cfg.seed}"
+    )
+    print(format_results(result))
+    print(f"results: {write_results(result, out)}")
     return 0
 
 
@@ -356,6 +397,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
     p.set_defaults(func=cmd_eval_tracks)
+
+    p = sub.add_parser(
+        "train-policy", help="train a track-guided policy (ATM) or its BC baseline on the labeled episodes"
+    )
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--tracks-ckpt", type=Path, default=None, help="trained track transformer, e.g. runs/tt/best (ATM)")
+    p.add_argument("--bc", action="store_true", help="the BC baseline: tracks zeroed, the instruction as input")
+    p.add_argument("--labeled-per-task", type=int, default=10)
+    p.add_argument("--preset", default="small", help="small (CPU default) or paper")
+    p.add_argument(
+        "--set", action="append", metavar="FIELD=VALUE", help="override a policy config field (e.g. track_length=8)"
+    )
+    _add_train_args(p, lr=5e-4, batch_size=64, epochs=20)
+    p.set_defaults(func=cmd_train_policy)
+
+    p = sub.add_parser("eval", help="closed-loop success rate of a policy in Meta-World")
+    p.add_argument("checkpoint", type=Path, help="a policy checkpoint folder, e.g. runs/atm/last")
+    _add_task_args(p, default_suite="mw10")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per task")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--horizon", type=int, default=200, help="steps per episode before it counts as a failure")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument(
+        "--videos", type=int, default=0, help="save this many rollout videos per task (with predicted tracks)"
+    )
+    p.add_argument("--out", type=Path, default=None, help="results JSON (default: CHECKPOINT/eval_seed<seed>.json)")
+    p.set_defaults(func=cmd_eval)
 
     viz = sub.add_parser("viz", help="videos and figures").add_subparsers(dest="viz", required=True, metavar="VIZ")
     p = viz.add_parser("tracks", help="overlay an episode's tracks on its video (+ the point-filtering figure)")

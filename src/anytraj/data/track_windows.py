@@ -32,10 +32,15 @@ class WindowConfig:
     seed: int = 0
 
 
+# Occluded points may sit far outside the image (a point behind the wrist camera projects
+# anywhere): targets are clamped to one image beyond each border so they cannot dominate the loss.
+TRACK_RANGE = (-1.0, 2.0)
+
+
 def window(tracks: np.ndarray, vis: np.ndarray, t: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     """(T, N, 2), (T, N) -> positions and visibility at t..t+H-1 (H, N, 2), (H, N), last frame repeated."""
     steps = np.minimum(np.arange(t, t + horizon), len(tracks) - 1)
-    return tracks[steps], vis[steps]
+    return np.clip(tracks[steps], *TRACK_RANGE), vis[steps]
 
 
 class TrackWindowDataset(torch.utils.data.Dataset):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 import tempfile
 import time
@@ -88,6 +89,8 @@ def write_collect_report(result: dict, out: Path, command: str) -> str:
         "",
         f"Command: `{command}`  ",
         f"Date: {date.today().isoformat()}  ",
+        f"Load average (1 min) when the report was written: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
+        "(other jobs on the machine slow the throughput numbers).  ",
         f"Machine: {result['machine']}; MuJoCo rendering headless, 2 cameras at {result['image_size']} px, "
         "shadows/reflections/anti-aliasing off.  ",
         f"Tasks: {', '.join(result['tasks'])}; {result['episodes_per_task']} expert episodes per task.",

@@ -6,6 +6,7 @@ achieved FLOP/s of the model can be read as a fraction of what this machine can 
 
 from __future__ import annotations
 
+import os
 import platform
 import time
 from datetime import date
@@ -85,6 +86,8 @@ def write_track_transformer_report(result: dict, out: Path, command: str) -> str
         "",
         f"Command: `{command}`  ",
         f"Date: {date.today().isoformat()}  ",
+        f"Load average (1 min) when the report was written: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
+        "(other jobs on the machine slow the throughput numbers).  ",
         f"Machine: {platform.machine()}, {result['threads']} torch threads, torch {torch.__version__}  ",
         f"Matmul peak measured in the same run (2048x2048): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s.",
         "",

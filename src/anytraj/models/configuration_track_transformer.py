@@ -44,8 +44,12 @@ class TrackTransformerConfig:
     heads: int = 8
     # MLP hidden width = mlp_ratio * dim.
     mlp_ratio: int = 4
-    # Dropout on attention weights, attention output and MLP output (training only).
+    # Dropout on the attention output and the MLP output (training only).
     dropout: float = 0.2
+    # Dropout on the attention weights themselves. Off by default: any value > 0 sends
+    # scaled_dot_product_attention down its unfused math path on CPU, where drawing the mask
+    # alone took a third of a training step (measured: small preset, batch 64, bf16).
+    attn_dropout: float = 0.0
 
     # -- masking and inputs from elsewhere --
     # Fraction of image patches replaced by the learned mask token during training
@@ -81,6 +85,8 @@ class TrackTransformerConfig:
             raise ValueError(f"mask_ratio must be in [0, 1), got {self.mask_ratio}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if not 0.0 <= self.attn_dropout < 1.0:
+            raise ValueError(f"attn_dropout must be in [0, 1), got {self.attn_dropout}")
         for name in ("track_loss_weight", "image_loss_weight", "invisible_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrackTransformerConfig.{name} must be >= 0, got {getattr(self, name)}")

@@ -56,7 +56,9 @@ class SelfAttention(nn.Module):
         B, N, _ = x.shape
         h, hd = self.heads, self.head_dim
         q, k, v = self.qkv(x).view(B, N, 3, h, hd).permute(2, 0, 3, 1, 4)  # 3 x (B, h, N, hd)
-        p = self.dropout if self.training else 0.0
+        # No dropout on the attention weights: any p > 0 sends SDPA down its slow unfused path on
+        # CPU (a third of a training step in the track transformer); outputs keep their dropout.
+        p = 0.0
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)  # (B, h, N, hd)
         y = y.transpose(1, 2).reshape(B, N, h * hd)  # (B, N, h*hd)
         return self.resid_dropout(self.proj(y))  # (B, N, D)

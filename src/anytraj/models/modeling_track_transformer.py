@@ -64,10 +64,10 @@ def unpatchify(patches: torch.Tensor, patch_size: int, channels: int = 3) -> tor
 class SelfAttention(nn.Module):
     """Bidirectional multi-head self-attention (no mask)."""
 
-    def __init__(self, dim: int, heads: int, dropout: float) -> None:
+    def __init__(self, dim: int, heads: int, dropout: float, attn_dropout: float = 0.0) -> None:
         super().__init__()
         self.heads = heads
-        self.dropout = dropout
+        self.attn_dropout = attn_dropout
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
         self.resid_dropout = nn.Dropout(dropout)
@@ -78,7 +78,9 @@ class SelfAttention(nn.Module):
         q = q.view(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
         k = k.view(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
         v = v.view(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)  # (B, h, N, D/h)
+        y = F.scaled_dot_product_attention(
+            q, k, v, dropout_p=self.attn_dropout if self.training else 0.0
+        )  # (B, h, N, D/h)
         y = y.transpose(1, 2).reshape(B, N, D)  # (B, N, D)
         return self.resid_dropout(self.proj(y))
 
@@ -97,10 +99,10 @@ class MLP(nn.Module):
 class Block(nn.Module):
     """Pre-norm transformer block: x + attn(LN(x)), then x + mlp(LN(x))."""
 
-    def __init__(self, dim: int, heads: int, mlp_ratio: int, dropout: float) -> None:
+    def __init__(self, dim: int, heads: int, mlp_ratio: int, dropout: float, attn_dropout: float = 0.0) -> None:
         super().__init__()
         self.ln_1 = nn.LayerNorm(dim)
-        self.attn = SelfAttention(dim, heads, dropout)
+        self.attn = SelfAttention(dim, heads, dropout, attn_dropout)
         self.ln_2 = nn.LayerNorm(dim)
         self.mlp = MLP(dim, mlp_ratio, dropout)
 
@@ -139,7 +141,7 @@ class TrackTransformer(nn.Module):
         self.track_type = nn.Parameter(torch.zeros(1, 1, D))  # (1, 1, D)
 
         # transformer
-        self.blocks = nn.ModuleList([Block(D, c.heads, c.mlp_ratio, c.dropout) for _ in range(c.depth)])
+        self.blocks = nn.ModuleList([Block(D, c.heads, c.mlp_ratio, c.dropout, c.attn_dropout) for _ in range(c.depth)])
         self.ln_f = nn.LayerNorm(D)
 
         # heads

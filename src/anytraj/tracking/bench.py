@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 import time
 from datetime import date
@@ -64,18 +65,18 @@ def bench_tracking(
                 q_frames = queries[:, 0].astype(int)
                 for name in names:
                     pred, pred_vis = out[name]
-                    results[name]["all"].append(tap_metrics(pred, pred_vis, gt_tracks, gt_vis, (H, W), q_frames))
-                    if moving.any():
-                        results[name]["moving"].append(
-                            tap_metrics(
-                                pred[:, moving],
-                                pred_vis[:, moving],
-                                gt_tracks[:, moving],
-                                gt_vis[:, moving],
+                    per_subset = {"all points": np.ones_like(moving), "moving points": moving}
+                    for subset, keep in per_subset.items():
+                        if keep.any():
+                            m = tap_metrics(
+                                pred[:, keep],
+                                pred_vis[:, keep],
+                                gt_tracks[:, keep],
+                                gt_vis[:, keep],
                                 (H, W),
-                                q_frames[moving],
+                                q_frames[keep],
                             )
-                        )
+                            results[name].setdefault(f"{view}, {subset}", []).append(m)
         image_size = ds.episode(chosen[0], keys=[f"{views[0]}_rgb"]).obs[f"{views[0]}_rgb"].shape[1:3]
     return {
         "dataset": str(dataset),
@@ -111,6 +112,8 @@ def write_tracking_report(result: dict, out: Path, command: str) -> str:
         "",
         f"Command: `{command}`  ",
         f"Date: {date.today().isoformat()}  ",
+        f"Load average (1 min) when the report was written: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
+        "(other jobs on the machine slow the throughput numbers).  ",
         f"Machine: {result['machine']}  ",
         f"Data: {result['dataset']}, {result['episodes']} episodes (round-robin over tasks), views "
         f"{', '.join(result['views'])}, {result['image_size'][0]}x{result['image_size'][1]} px; queries: a "

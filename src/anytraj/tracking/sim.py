@@ -99,8 +99,10 @@ def move_and_project(
     world = np.einsum("tnij,nj->tni", rot, local) + frames.body_pos[:, bodies]  # (T, N, 3)
     uv = np.empty((T, len(bodies), 2))
     vis = np.zeros((T, len(bodies)), dtype=bool)
+    in_front = np.zeros((T, len(bodies)), dtype=bool)
     for t in range(T):
         uv[t], z = project(world[t], frames.intrinsics, frames.extrinsics[t])
+        in_front[t] = z > 1e-3
         # The border counts as inside (with round-off slack: a query at y = 0 comes back at -1e-15).
         inside = (z > 0) & np.all((uv[t] >= -1e-6) & (uv[t] <= np.array([W, H]) + 1e-6), axis=1)
         # The deepest of the (up to) four pixel centres around the point: a point on a
@@ -112,6 +114,14 @@ def move_and_project(
         surface = np.maximum.reduce([d[y0, x0], d[y0, x1], d[y1, x0], d[y1, x1]])
         tol = params.depth_abs_tol + params.depth_rel_tol * np.abs(z)
         vis[t] = inside & (z - surface <= tol)
+    # A point behind the camera (the wrist camera turns away) has no meaningful projection:
+    # it keeps its last position in front of the camera (or its first, before it ever was).
+    for t in range(1, T):
+        uv[t] = np.where(in_front[t][:, None], uv[t], uv[t - 1])
+        in_front[t] |= in_front[t - 1]
+    for t in range(T - 2, -1, -1):
+        uv[t] = np.where(in_front[t][:, None], uv[t], uv[t + 1])
+        in_front[t] |= in_front[t + 1]
     return uv, vis, world
 
 

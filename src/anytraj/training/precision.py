@@ -1,15 +1,17 @@
 """Choosing fp32 or bf16 autocast, and the autocast context itself.
 
 On this project's CPUs bf16 matmuls run ~5x faster (AMX), but small models are dominated by
-element-wise ops and autocast's casts, where bf16 can be slower. So "auto" on CPU times one
-forward+backward of a real batch in each precision and keeps bf16 only when it is clearly
-faster: bf16 costs precision, so a gain inside timing noise is not worth it.
+element-wise ops and autocast's casts, where bf16 can be slower. So "auto" on CPU times a
+forward+backward of a real training batch in each precision (after a tiny warm-up pass, the
+fastest of TIMED_REPEATS interleaved passes) and keeps bf16 only when it is clearly faster:
+bf16 costs precision, so a gain inside timing noise is not worth it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import time
 from typing import Any
 
@@ -24,8 +26,12 @@ logger = logging.getLogger(__name__)
 
 # bf16 must take at most this fraction of the fp32 time to be chosen.
 BF16_MAX_TIME_RATIO = 0.9
-# Samples of the untimed warm-up pass that precedes each timed pass.
+# Samples of the untimed warm-up pass per precision: it pays the one-time costs (library init,
+# kernel selection) at a fraction of a step.
 WARMUP_SAMPLES = 4
+# Timed full-batch passes per precision, interleaved; the fastest counts, so a burst of load
+# from other processes during one pass does not decide.
+TIMED_REPEATS = 2
 
 
 def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
@@ -47,28 +53,25 @@ def _forward_backward(model: nn.Module, batch: dict[str, Any], precision: str, d
     return seconds
 
 
-def _time_step(model: nn.Module, batch: dict[str, Any], precision: str, device: torch.device) -> float:
-    """Seconds for one forward+backward of `batch`, after an untimed warm-up on a few of its
-    samples that pays the one-time costs (library init, kernel selection) at a fraction of a step."""
-    few = {k: v[:WARMUP_SAMPLES] if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-    _forward_backward(model, few, precision, device)
-    return _forward_backward(model, batch, precision, device)
-
-
 def measure_step_times(model: nn.Module, batch: dict[str, Any], device: torch.device) -> dict[str, float]:
     """{"fp32": s, "bf16": s} for `model` (unwrapped, on device) on `batch`, without side effects.
 
-    Costs about two training steps at startup (one timed pass per precision).
-
-    Dropout draws from the global RNG and BatchNorm updates running stats, so both are saved
-    and restored: a run with "auto" trains exactly like one given the chosen precision.
+    Costs about 2 * TIMED_REPEATS training steps at startup.
     """
     rng = capture_rng_states()
     buffers = [b.detach().clone() for b in model.buffers()]
     was_training = model.training
     model.train()
+    precisions = ("fp32", "bf16")
     try:
-        return {p: _time_step(model, batch, p, device) for p in ("fp32", "bf16")}
+        few = {k: v[:WARMUP_SAMPLES] if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        for p in precisions:
+            _forward_backward(model, few, p, device)
+        times = {p: math.inf for p in precisions}
+        for _ in range(TIMED_REPEATS):
+            for p in precisions:
+                times[p] = min(times[p], _forward_backward(model, batch, p, device))
+        return times
     finally:
         with torch.no_grad():
             for b, saved in zip(model.buffers(), buffers, strict=True):

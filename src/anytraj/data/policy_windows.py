@@ -1,0 +1,188 @@
+"""Training windows for the track-guided policy, and the cache of predicted tracks it needs.
+
+The frozen track transformer's predictions for the fixed 32-point grid are computed once for
+every frame and view of the training episodes (`predict_grid_tracks`), then read from memory;
+RandomShift moves a sample's images and its cached tracks by the same pixels.
+
+One sample = one labeled episode and an end frame t: the `frame_history` frames t-F+1..t (the
+start of an episode is padded by repeating frame 0, those steps masked out of the loss), both
+views, proprio, actions and the cached tracks of each frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from anytraj.data.augment import color_jitter, random_shift
+from anytraj.data.format import Dataset
+from anytraj.tracking.sampling import fixed_policy_grid
+
+PROPRIO_KEYS = ("joint_states", "gripper_states")  # the official ATM policy's proprio: joints + gripper
+
+
+@torch.no_grad()
+def predict_grid_tracks(
+    model: torch.nn.Module, frames: np.ndarray, text_emb: np.ndarray, num_points: int = 32, batch_size: int = 64
+) -> np.ndarray:
+    """(T, H, W, 3) uint8 frames of one view -> (T, K, horizon, 2) predicted tracks of the fixed grid."""
+    grid = torch.from_numpy(fixed_policy_grid(num_points).astype(np.float32))  # (K, 2)
+    text = torch.from_numpy(np.asarray(text_emb, dtype=np.float32))
+    out = []
+    for start in range(0, len(frames), batch_size):
+        chunk = torch.from_numpy(frames[start : start + batch_size]).permute(0, 3, 1, 2).float() / 255.0
+        B = len(chunk)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            pred = model.predict(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
+        out.append(pred.float().numpy())
+    return np.concatenate(out).astype(np.float32)
+
+
+def build_track_cache(
+    model: torch.nn.Module | None,
+    dataset: str | Path,
+    demos: list[str],
+    views: list[str],
+    text_embeddings: dict[str, np.ndarray],
+    num_points: int = 32,
+    horizon: int = 16,
+    progress: bool = True,
+) -> dict[str, np.ndarray]:
+    """demo -> (T, V, K, horizon, 2) predicted grid tracks; zeros when `model` is None (BC)."""
+    cache = {}
+    with Dataset(dataset) as ds:
+        for demo in tqdm(demos, desc="predict tracks", unit="ep", disable=not progress or model is None):
+            T = ds.length(demo)
+            if model is None:
+                cache[demo] = np.zeros((T, len(views), num_points, horizon, 2), dtype=np.float32)
+                continue
+            ep = ds.episode(demo, keys=[f"{v}_rgb" for v in views])
+            text = text_embeddings[str(ds.attrs(demo)["instruction"])]
+            per_view = [predict_grid_tracks(model, ep.obs[f"{v}_rgb"], text, num_points) for v in views]
+            cache[demo] = np.stack(per_view, axis=1)  # (T, V, K, H, 2)
+    return cache
+
+
+@dataclass
+class Normalizer:
+    """Per-dimension (x - mean) / std, fitted on the training data and saved with the policy."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, values: np.ndarray) -> Normalizer:
+        return cls(values.mean(axis=0).astype(np.float32), np.maximum(values.std(axis=0), 1e-3).astype(np.float32))
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.mean) / self.std).astype(np.float32)
+
+    def unnormalize(self, x: np.ndarray) -> np.ndarray:
+        return (x * self.std + self.mean).astype(np.float32)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Normalizer:
+        return cls(np.asarray(d["mean"], dtype=np.float32), np.asarray(d["std"], dtype=np.float32))
+
+
+def proprio_of(obs: dict[str, np.ndarray]) -> np.ndarray:
+    """(..., P) the policy's proprio vector from an observation dict (per frame or stacked)."""
+    missing = [k for k in PROPRIO_KEYS if k not in obs]
+    if missing:
+        raise ValueError(f"observation lacks proprio key(s) {missing}; the policy reads {list(PROPRIO_KEYS)}")
+    return np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=-1)
+
+
+@dataclass
+class PolicyWindowConfig:
+    frame_history: int = 10
+    augment: bool = True
+    shift_pad: int = 4
+    color_jitter: bool = True
+    seed: int = 0
+
+
+class PolicyWindowDataset(torch.utils.data.Dataset):
+    """Items: "images" (F, V, 3, H, W), "proprio" (F, P), "actions" (F, A), "action_mask" (F,),
+    "tracks" (F, V, K, horizon, 2), "text_emb" (D,)."""
+
+    def __init__(
+        self,
+        dataset: str | Path,
+        demos: list[str],
+        views: list[str],
+        track_cache: dict[str, np.ndarray],
+        text_embeddings: dict[str, np.ndarray],
+        action_norm: Normalizer,
+        proprio_norm: Normalizer,
+        cfg: PolicyWindowConfig,
+    ) -> None:
+        self.path, self.views, self.cfg, self.epoch = Path(dataset), views, cfg, 0
+        self.tracks = track_cache
+        with Dataset(self.path) as ds:
+            self.data = {}
+            for demo in demos:
+                if not ds.attrs(demo)["has_actions"]:
+                    raise ValueError(f"{self.path} {demo}: action-free episode given to policy training")
+                ep = ds.episode(demo, keys=list(PROPRIO_KEYS))
+                self.data[demo] = (
+                    action_norm.normalize(ep.actions),  # (T, A)
+                    proprio_norm.normalize(proprio_of(ep.obs)),  # (T, P)
+                    np.asarray(text_embeddings[ep.instruction], dtype=np.float32),
+                )
+        self.samples = [(d, t) for d in demos for t in range(len(self.data[d][0]))]
+        self._file: h5py.File | None = None
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        demo, t = self.samples[index]
+        rng = np.random.default_rng([self.cfg.seed, self.epoch, index])
+        if self._file is None:
+            self._file = h5py.File(self.path, "r")
+        F = self.cfg.frame_history
+        steps = np.arange(t - F + 1, t + 1)
+        mask = steps >= 0
+        steps = np.maximum(steps, 0)  # pad the episode start with frame 0
+        actions, proprio, text = self.data[demo]
+        tracks = self.tracks[demo][steps].copy()  # (F, V, K, H, 2)
+        images = []
+        for v, view in enumerate(self.views):
+            frames = self._file[f"data/{demo}/obs/{view}_rgb"][steps[0] : steps[-1] + 1][
+                steps - steps[0]
+            ]  # (F, H, W, 3)
+            frames = frames.astype(np.float32) / 255.0
+            if self.cfg.augment:
+                # One shift per view and sample: the whole history moves together, tracks with it.
+                stacked = frames.transpose(1, 2, 0, 3).reshape(frames.shape[1], frames.shape[2], -1)
+                stacked, dx, dy = random_shift(stacked, self.cfg.shift_pad, rng)
+                frames = stacked.reshape(frames.shape[1], frames.shape[2], F, 3).transpose(2, 0, 1, 3)
+                tracks[:, v] += np.array([dx / frames.shape[2], dy / frames.shape[1]], dtype=np.float32)
+                if self.cfg.color_jitter:
+                    frames = color_jitter(frames, rng)
+            images.append(frames.transpose(0, 3, 1, 2))  # (F, 3, H, W)
+        return {
+            "images": torch.from_numpy(np.ascontiguousarray(np.stack(images, axis=1))),  # (F, V, 3, H, W)
+            "proprio": torch.from_numpy(proprio[steps]),
+            "actions": torch.from_numpy(actions[steps]),
+            "action_mask": torch.from_numpy(mask),
+            "tracks": torch.from_numpy(tracks),
+            "text_emb": torch.from_numpy(text),
+        }
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_file"] = None
+        return state

@@ -1,0 +1,182 @@
+"""Closed-loop evaluation in Meta-World (`anytraj eval`).
+
+Every (task, episode) gets fresh seeded object and goal positions from the evaluation seed
+stream, which never produces a collection seed, so no evaluation scene was seen in training.
+An episode succeeds when Meta-World's `info["success"]` is true at any step within the
+horizon (default 200 steps: over twice the mean expert length of the slowest MT10 task,
+peg-insert-side at 122, and far cheaper on a CPU than Meta-World's 500).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from anytraj.envs.collect import EVAL_STREAM, episode_seed
+
+DEFAULT_HORIZON = 200
+
+
+@dataclass
+class EvalConfig:
+    tasks: list[str]
+    episodes: int = 20
+    seed: int = 0
+    horizon: int = DEFAULT_HORIZON
+    videos: int = 0  # rollout videos saved per task (the first K episodes), with predicted tracks
+
+
+_POLICIES: dict = {}
+_ENVS: dict = {}
+
+
+def _policy(path: str):
+    from anytraj.evaluation.policy_runtime import load_policy
+
+    if path not in _POLICIES:
+        import torch
+
+        torch.set_num_threads(1)  # one process per core: threads would only fight each other
+        _POLICIES[path] = load_policy(path)
+    return _POLICIES[path]
+
+
+def rollout(policy, env, seed: int, horizon: int, record: bool = False) -> tuple[bool, int, list[np.ndarray]]:
+    """One closed-loop episode: (success, steps, frames with predicted tracks if `record`)."""
+    from anytraj.viz.tracks import overlay_tracks
+
+    policy.reset(env.instruction)
+    obs = env.reset(seed)
+    frames = []
+    for step in range(horizon):
+        action = policy.select_action(obs)
+        if record:
+            view = policy.views[0]
+            tracks = policy.last_tracks[0].transpose(1, 0, 2)  # (horizon, K, 2): the predicted future
+            frames.append(
+                overlay_tracks(obs[f"{view}_rgb"][None], tracks[:1], np.ones((1, tracks.shape[1]), bool), tail=0)[0]
+            )
+            _draw_future(frames[-1], policy.last_tracks[0])
+        obs, _, done, info = env.step(action)
+        if info["success"]:
+            return True, step + 1, frames
+        if done:
+            break
+    return False, horizon, frames
+
+
+def _draw_future(canvas: np.ndarray, tracks: np.ndarray) -> None:
+    """Predicted future (K, horizon, 2) of every grid point as a polyline on an upscaled frame."""
+    import cv2
+
+    from anytraj.viz.tracks import point_colors
+
+    size = np.array(canvas.shape[1::-1])
+    for k, color in enumerate(point_colors(len(tracks))):
+        cv2.polylines(
+            canvas, [(tracks[k] * size).astype(np.int32)], False, tuple(int(c) for c in color), 1, cv2.LINE_AA
+        )
+
+
+def _eval_unit(policy_path: str, task: str, episode: int, cfg_dict: dict, video_dir: str | None) -> dict:
+    from anytraj.envs.metaworld_env import MetaWorldEnv
+    from anytraj.viz.tracks import write_video
+
+    cfg = EvalConfig(**cfg_dict)
+    policy = _policy(policy_path)
+    key = (task, policy_path)
+    if key not in _ENVS:
+        env_kwargs = policy.meta["env"].get("env_kwargs", {})
+        views = {v: env_kwargs.get("views", {}).get(v, v) for v in policy.views}
+        _ENVS[key] = MetaWorldEnv(task, image_size=policy.config.image_size, views=views, max_steps=max(cfg.horizon, 1))
+    env = _ENVS[key]
+    seed = episode_seed(cfg.seed, task, episode, 0, stream=EVAL_STREAM)
+    record = video_dir is not None and episode < cfg.videos
+    start = time.perf_counter()
+    success, steps, frames = rollout(policy, env, seed, cfg.horizon, record)
+    video = None
+    if record and frames:
+        video = str(
+            write_video(
+                np.stack(frames), Path(video_dir) / f"{task}_ep{episode:02d}_{'success' if success else 'fail'}.mp4"
+            )
+        )
+    return {"task": task, "episode": episode, "seed": seed, "success": success, "steps": steps,
+            "seconds": time.perf_counter() - start, "video": video}  # fmt: skip
+
+
+def evaluate(
+    policy_path: str | Path,
+    cfg: EvalConfig,
+    workers: int = 1,
+    video_dir: str | Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """Roll out every task `cfg.episodes` times; per-task and mean success as a JSON-ready dict."""
+    from anytraj.evaluation.policy_runtime import load_policy
+
+    policy_path = str(Path(policy_path).resolve())
+    meta = load_policy(policy_path).meta  # fail early on a broken checkpoint, in this process
+    trained_views = meta["views"]
+    units = [(t, e) for t in cfg.tasks for e in range(cfg.episodes)]
+    cfg_dict = asdict(cfg)
+    vdir = str(video_dir) if video_dir and cfg.videos > 0 else None
+    if vdir:
+        os.makedirs(vdir, exist_ok=True)
+    results = []
+    bar = tqdm(total=len(units), desc="eval", unit="ep", disable=not progress)
+    start = time.perf_counter()
+    if workers <= 1:
+        for t, e in units:
+            results.append(_eval_unit(policy_path, t, e, cfg_dict, vdir))
+            bar.update(1)
+            bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(_eval_unit, policy_path, t, e, cfg_dict, vdir) for t, e in units]
+            for future in as_completed(futures):
+                results.append(future.result())
+                bar.update(1)
+                bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
+    bar.close()
+    results.sort(key=lambda r: (cfg.tasks.index(r["task"]), r["episode"]))
+    tasks = {}
+    for task in cfg.tasks:
+        mine = [r for r in results if r["task"] == task]
+        successes = sum(r["success"] for r in mine)
+        tasks[task] = {"episodes": len(mine), "successes": int(successes), "success_rate": successes / len(mine)}
+    return {
+        "policy": policy_path,
+        "method": meta.get("method", "atm"),
+        "views": trained_views,
+        "config": cfg_dict,
+        "tasks": tasks,
+        "mean_success": float(np.mean([v["success_rate"] for v in tasks.values()])),
+        "episodes": results,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def format_results(result: dict) -> str:
+    lines = [f"{'task':24s} {'success':>8s} {'episodes':>9s}"]
+    for task, r in result["tasks"].items():
+        lines.append(f"{task:24s} {r['success_rate']:8.0%} {r['episodes']:9d}")
+    lines.append(f"{'mean':24s} {result['mean_success']:8.0%}")
+    return "\n".join(lines)
+
+
+def write_results(result: dict, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    tmp.replace(path)
+    return path

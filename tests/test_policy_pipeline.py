@@ -1,0 +1,121 @@
+"""Policy end to end on the tiny dataset: train ATM and BC, load in a fresh process, act, evaluate."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from anytraj import load_policy
+from anytraj.data.format import Dataset
+from anytraj.data.policy_windows import Normalizer, PolicyWindowConfig, PolicyWindowDataset
+from anytraj.envs.metaworld_env import MetaWorldEnv
+from anytraj.training.config import TrainConfig
+from anytraj.training.policy import labeled_demos, train_policy
+from anytraj.training.track_transformer import train_track_transformer
+
+TINY_TT = {"dim": 32, "depth": 1, "heads": 2}
+TINY_POLICY = {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32, "temporal_depth": 1,
+               "temporal_heads": 2, "head_hidden": 64, "frame_history": 3}  # fmt: skip
+
+
+def _cfg(out, steps: int) -> TrainConfig:
+    return TrainConfig(out_dir=str(out), max_steps=steps, batch_size=8, lr=1e-3, warmup_steps=1, precision="fp32",
+                       progress=False, tensorboard=False, log_every=2)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def policies(tiny_dataset, tiny_tracks, tmp_path_factory):
+    root = tmp_path_factory.mktemp("policy")
+    tt = train_track_transformer(tiny_dataset, _cfg(root / "tt", 4), model_overrides=TINY_TT)
+    atm = train_policy(
+        tiny_dataset, _cfg(root / "atm", 4), tracks_ckpt=tt.last_path, labeled_per_task=1, model_overrides=TINY_POLICY
+    )
+    bc = train_policy(
+        tiny_dataset, _cfg(root / "bc", 4), tracks_ckpt=None, bc=True, labeled_per_task=1, model_overrides=TINY_POLICY
+    )
+    return {"atm": atm.last_path, "bc": bc.last_path, "tt": tt.last_path}
+
+
+def test_run_folder_is_self_contained(policies):
+    meta = json.loads((policies["atm"] / "config.json").read_text())
+    assert meta["method"] == "atm" and meta["track_transformer"] == "../track_transformer"
+    assert (policies["atm"].parent / "track_transformer" / "model.safetensors").exists()
+    assert json.loads((policies["bc"] / "config.json").read_text())["track_transformer"] is None
+    assert set(meta["normalization"]) >= {"actions", "proprio"}
+
+
+def test_select_action_is_deterministic_and_in_range(policies):
+    env = MetaWorldEnv("reach", image_size=64)
+    for kind in ("atm", "bc"):
+        runs = []
+        for _ in range(2):
+            policy = load_policy(policies[kind])
+            policy.reset(env.instruction)
+            obs = env.reset(11)
+            actions = []
+            for _ in range(4):
+                actions.append(policy.select_action(obs))
+                obs, *_ = env.step(actions[-1])
+            runs.append(np.stack(actions))
+        np.testing.assert_array_equal(runs[0], runs[1])
+        assert runs[0].shape == (4, 4) and np.all(np.abs(runs[0]) <= 1)
+    assert policy.last_tracks.shape == (2, 32, 16, 2)
+
+
+def test_checkpoint_loads_in_a_fresh_process_and_evaluates(policies, tmp_path):
+    out = tmp_path / "eval.json"
+    args = [sys.executable, "-m", "anytraj.cli", "eval", str(policies["atm"]), "--tasks", "reach", "--episodes", "1",
+            "--horizon", "6", "--videos", "1", "--out", str(out)]  # fmt: skip
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert result["tasks"]["reach"]["episodes"] == 1 and result["method"] == "atm"
+    assert result["episodes"][0]["video"] and (tmp_path / "eval").exists()
+
+
+def test_views_that_do_not_match_give_a_clear_error(policies):
+    policy = load_policy(policies["bc"])
+    policy.reset("reach the goal")
+    with pytest.raises(ValueError, match="eye_in_hand_rgb"):
+        policy.select_action(
+            {
+                "agentview_rgb": np.zeros((64, 64, 3), np.uint8),
+                "joint_states": np.zeros(7),
+                "gripper_states": np.zeros(1),
+            }
+        )
+
+
+def test_atm_needs_a_track_transformer(tiny_dataset, tmp_path):
+    with pytest.raises(ValueError, match="--tracks-ckpt"):
+        train_policy(tiny_dataset, _cfg(tmp_path, 1), tracks_ckpt=None, labeled_per_task=1)
+
+
+def test_random_shift_moves_images_and_cached_tracks_together(tiny_dataset):
+    with Dataset(tiny_dataset) as ds:
+        demos = labeled_demos(ds, 1)[:1]
+        T = ds.length(demos[0])
+        instruction = str(ds.attrs(demos[0])["instruction"])
+    rng = np.random.default_rng(0)
+    cache = {demos[0]: rng.uniform(0.2, 0.8, size=(T, 2, 32, 16, 2)).astype(np.float32)}
+    norm = Normalizer(np.zeros(8, np.float32), np.ones(8, np.float32))
+    cfg = PolicyWindowConfig(frame_history=2, augment=False, color_jitter=False)
+    args = (tiny_dataset, demos, ["agentview", "eye_in_hand"], cache, {instruction: np.zeros(4)})
+    plain = PolicyWindowDataset(*args, Normalizer(np.zeros(4, np.float32), np.ones(4, np.float32)), norm, cfg)
+    shifted = PolicyWindowDataset(
+        *args, Normalizer(np.zeros(4, np.float32), np.ones(4, np.float32)), norm, replace(cfg, augment=True)
+    )
+    a, b = plain[10], shifted[10]
+    for v in range(2):
+        delta = (b["tracks"][:, v] - a["tracks"][:, v]).reshape(-1, 2)
+        dx, dy = (delta[0] * 64).round().int().tolist()
+        assert torch.allclose(delta, delta[0].expand_as(delta), atol=1e-6)
+        # The image moved by the same pixels: compare the interior, away from the replicated border.
+        img_a, img_b = a["images"][:, v], b["images"][:, v]
+        assert torch.equal(img_b[..., 8 + dy : 56 + dy, 8 + dx : 56 + dx], img_a[..., 8:56, 8:56])
