@@ -305,6 +305,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_policy(args: argparse.Namespace) -> int:
+    from anytraj.evaluation.bench_policy import bench_policy, write_policy_report
+
+    result = bench_policy(repeats=args.repeats)
+    print(write_policy_report(result, args.out, command=" ".join(["anytraj", *sys.argv[1:]])))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="anytraj",
@@ -467,6 +475,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/track_transformer.md"))
     p.set_defaults(func=cmd_bench_tracks)
+    p = bench.add_parser("policy", help="one control step split into track transformer, policy and env time")
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/policy.md"))
+    p.set_defaults(func=cmd_bench_policy)
     return parser
 
 
