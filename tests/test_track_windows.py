@@ -16,11 +16,17 @@ def _embeddings(dataset: str) -> dict[str, np.ndarray]:
 
 
 def test_window_pads_with_the_last_frame():
-    tracks = np.arange(5, dtype=np.float32)[:, None, None].repeat(2, 2)  # (5, 1, 2)
+    tracks = 0.1 * np.arange(5, dtype=np.float32)[:, None, None].repeat(2, 2)  # (5, 1, 2)
     vis = np.ones((5, 1), dtype=bool)
     w, v = window(tracks, vis, 3, 4)
-    np.testing.assert_array_equal(w[:, 0, 0], [3, 4, 4, 4])
+    np.testing.assert_allclose(w[:, 0, 0], [0.3, 0.4, 0.4, 0.4])
     assert v.shape == (4, 1)
+
+
+def test_window_clamps_far_away_occluded_positions():
+    tracks = np.array([[[0.5, 0.5]], [[7e4, -3e3]]], dtype=np.float32)  # a point behind the camera
+    w, _ = window(tracks, np.array([[True], [False]]), 0, 2)
+    assert w.min() >= -1.0 and w.max() <= 2.0
 
 
 def test_random_shift_moves_image_and_points_together():
