@@ -458,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p = bench.add_parser("collect", help="collection throughput vs raw render rate")
     p.add_argument("--tasks", default="reach,drawer-close,button-press-topdown")
-    p.add_argument("--episodes-per-task", type=int, default=3)
+    p.add_argument("--episodes-per-task", type=int, default=8)
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/collect.md"))

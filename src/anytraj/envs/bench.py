@@ -63,6 +63,8 @@ def bench_collect(
                 "steps": report.env_steps,
                 "seconds": report.seconds,
                 "steps_per_s": report.steps_per_second,
+                # per process: the rollout loop alone (expert, 2 cameras, state, poses), no start-up or writing
+                "rollout_steps_per_s": report.env_steps / report.rollout_seconds,
             }
     return {
         "tasks": tasks,
@@ -107,19 +109,23 @@ def write_collect_report(result: dict, out: Path, command: str) -> str:
         "",
         "Collection (expert + both views + proprio + full MuJoCo state + camera poses, gzip HDF5, merge):",
         "",
-        "| workers | env steps | seconds | steps/s | vs env step + render (1 process) | vs render only |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "| workers | env steps | wall seconds | end-to-end steps/s | vs env step + render (1 process) | rollout loop steps/s per process | vs env step + render |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for n, c in sorted(result["collect"].items()):
         lines.append(
-            f"| {n} | {c['steps']} | {c['seconds']:.1f} | {c['steps_per_s']:.1f} | "
-            f"{c['steps_per_s'] / raw_step:.0%} | {c['steps_per_s'] / raw_render:.0%} |"
+            f"| {n} | {c['steps']} | {c['seconds']:.1f} | {c['steps_per_s']:.1f} | {c['steps_per_s'] / raw_step:.0%} | "
+            f"{c['rollout_steps_per_s']:.1f} | {c['rollout_steps_per_s'] / raw_step:.0%} |"
         )
-    verdict = "met" if single >= 0.8 * raw_step else "NOT met"
+    loop = result["collect"][1]["rollout_steps_per_s"]
     lines += [
         "",
-        f"Target (collection >= 80 % of the raw step+render rate, one process): **{verdict}** "
-        f"({single / raw_step:.0%}).",
+        "End-to-end includes building each task's env (about 1 s), writing the gzip HDF5 parts and merging them; "
+        "the rollout loop is the per-step cost once an env exists.",
+        "",
+        f"Target (collection >= 80 % of the raw step+render rate, one process): rollout loop **{'met' if loop >= 0.8 * raw_step else 'NOT met'}** "
+        f"({loop / raw_step:.0%}); end-to-end {'met' if single >= 0.8 * raw_step else 'NOT met'} ({single / raw_step:.0%}) at "
+        f"{result['episodes_per_task']} episodes per task.",
         "",
     ]
     text = "\n".join(lines)

@@ -62,6 +62,7 @@ class CollectReport:
     failed_attempts: int  # expert rollouts that did not succeed and were retried with a new seed
     failed_by_task: dict[str, int] = field(default_factory=dict)
     env_steps: int = 0
+    rollout_seconds: float = 0.0  # summed over workers: time inside expert rollouts (no env start-up, no writing)
     seconds: float = 0.0
     resumed_units: int = 0
 
@@ -133,16 +134,24 @@ def _collect_unit(cfg_dict: dict, task: str, episode: int, part_path: str) -> di
     if task not in _ENVS:
         _ENVS[task] = MetaWorldEnv(task, image_size=cfg.image_size, max_steps=cfg.max_steps)
     env = _ENVS[task]
-    steps = 0
+    steps, rollout_seconds = 0, 0.0
     for attempt in range(cfg.max_attempts):
         seed = episode_seed(cfg.seed, task, episode, attempt)
+        start = time.perf_counter()
         ep, success = rollout_expert(env, seed, cfg.max_steps, cfg.steps_after_success)
+        rollout_seconds += time.perf_counter() - start
         steps += ep.length
         if success:
             ep.sim_attrs["attempt"] = attempt
             with DatasetWriter(part_path, env_args={"part_of": task}) as writer:
                 writer.add(ep, name="demo_0")
-            return {"task": task, "episode": episode, "failed": attempt, "steps": steps}
+            return {
+                "task": task,
+                "episode": episode,
+                "failed": attempt,
+                "steps": steps,
+                "rollout_seconds": rollout_seconds,
+            }
     raise RuntimeError(
         f"{task} episode {episode}: the expert failed {cfg.max_attempts} times in a row "
         f"(seeds from episode_seed({cfg.seed}, {task!r}, {episode}, 0..{cfg.max_attempts - 1}))"
@@ -217,6 +226,7 @@ def collect(
         report.failed_attempts += result["failed"]
         report.failed_by_task[result["task"]] += result["failed"]
         report.env_steps += result["steps"]
+        report.rollout_seconds += result["rollout_seconds"]
         bar.update(1)
         bar.set_postfix(
             retried=report.failed_attempts,
