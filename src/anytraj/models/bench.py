@@ -15,6 +15,10 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+# Training samples per epoch of the mw10 `train` split (550 episodes x 2 views x every frame),
+# as `anytraj train-tracks data/mw10.h5` reports it (1390 steps of 64).
+MW10_TRAIN_SAMPLES = 1390 * 64
+
 
 def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
     """Sustained FLOP/s of an n x n matmul in `dtype`."""
@@ -76,7 +80,42 @@ def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repea
                         "fraction_of_peak": flops / seconds / peaks[precision],
                     }
                 )
-    return {"peaks_gflops_s": {k: v / 1e9 for k, v in peaks.items()}, "rows": rows, "threads": torch.get_num_threads()}
+    training = [train_throughput(name, precision) for name in presets for precision in ("fp32", "bf16")]
+    return {
+        "peaks_gflops_s": {k: v / 1e9 for k, v in peaks.items()},
+        "rows": rows,
+        "training": training,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def train_throughput(preset: str, precision: str, batch_size: int = 64, steps: int = 4) -> dict:
+    """Training samples/s (forward + backward + AdamW step, image masking on) at one batch size."""
+    from anytraj.models.configuration_track_transformer import config_from_preset
+    from anytraj.models.modeling_track_transformer import TrackTransformer
+
+    with torch.inference_mode(False):
+        torch.manual_seed(0)
+        cfg = config_from_preset(preset)
+        model = TrackTransformer(cfg).train()
+        optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+        B = batch_size
+        batch = {
+            "image": torch.rand(B, 3, cfg.image_size, cfg.image_size),
+            "text_emb": torch.randn(B, cfg.text_dim),
+            "tracks": torch.rand(B, cfg.num_points, cfg.horizon, 2),
+            "vis": torch.ones(B, cfg.num_points, cfg.horizon, dtype=torch.bool),
+        }
+        times = []
+        for _ in range(steps + 1):
+            start = time.perf_counter()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+                loss, _ = model(batch)
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad()
+            times.append(time.perf_counter() - start)
+    return {"preset": preset, "precision": precision, "batch_size": B, "samples_per_s": B / min(times[1:])}
 
 
 def write_track_transformer_report(result: dict, out: Path, command: str) -> str:
@@ -101,6 +140,18 @@ def write_track_transformer_report(result: dict, out: Path, command: str) -> str
         lines.append(
             f"| {r['preset']} | {r['params'] / 1e6:.2f} M | {r['views']} | {r['precision']} | {r['gflops']:.3f} | "
             f"{r['latency_ms']:.2f} | {r['achieved_gflops_s']:.0f} | {r['fraction_of_peak']:.0%} |"
+        )
+    lines += [
+        "",
+        "Training throughput (forward + backward + AdamW, batch 64, image masking on; best of 4 steps). "
+        f"An epoch of the mw10 training split is {MW10_TRAIN_SAMPLES:,} samples (550 episodes x 2 views x every frame):",
+        "",
+        "| preset | precision | samples/s | one mw10 epoch (min) |",
+        "|---|---|---:|---:|",
+    ]
+    for r in result.get("training", []):
+        lines.append(
+            f"| {r['preset']} | {r['precision']} | {r['samples_per_s']:.0f} | {MW10_TRAIN_SAMPLES / r['samples_per_s'] / 60:.0f} |"
         )
     target = [r for r in result["rows"] if r["preset"] == "paper" and r["views"] == 2 and r["precision"] == "bf16"]
     if target:
