@@ -243,10 +243,9 @@ def cmd_eval_tracks(args: argparse.Namespace) -> int:
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
+    from anytraj.config_io import write_json_atomic
+
+    write_json_atomic(path, obj)
 
 
 def cmd_viz_predict(args: argparse.Namespace) -> int:

@@ -9,6 +9,7 @@ import time
 from datetime import date
 from pathlib import Path
 
+from anytraj.config_io import write_text_atomic
 from anytraj.envs.collect import CollectConfig, collect, episode_seed
 
 DEFAULT_TASKS = ["reach", "drawer-close", "button-press-topdown"]
@@ -129,8 +130,5 @@ def write_collect_report(result: dict, out: Path, command: str) -> str:
         "",
     ]
     text = "\n".join(lines)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(text)
-    tmp.replace(out)
+    write_text_atomic(out, text)
     return text

@@ -4,23 +4,19 @@ from __future__ import annotations
 
 import os
 import platform
-import time
 from datetime import date
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from anytraj.config_io import write_text_atomic
+
 
 def _median_ms(fn, repeats: int) -> float:
-    for _ in range(2):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+    from anytraj.models.bench import median_latency
+
+    return 1e3 * median_latency(fn, repeats)
 
 
 @torch.inference_mode()
@@ -100,8 +96,5 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
         )
     lines += ["", "A BC policy skips the track transformer column.", ""]
     text = "\n".join(lines)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(text)
-    tmp.replace(out)
+    write_text_atomic(out, text)
     return text

@@ -9,7 +9,6 @@ peg-insert-side at 122, and far cheaper on a CPU than Meta-World's 500).
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from anytraj.config_io import write_json_atomic
 from anytraj.envs.collect import EVAL_STREAM, episode_seed
 
 DEFAULT_HORIZON = 200
@@ -174,9 +174,4 @@ def format_results(result: dict) -> str:
 
 
 def write_results(result: dict, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(path)
-    return path
+    return write_json_atomic(path, result)

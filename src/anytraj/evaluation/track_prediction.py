@@ -62,9 +62,8 @@ def evaluate_track_model(
     model.eval()
     horizon = model.config.horizon
     rng = np.random.default_rng(seed)
-    sums: dict[str, np.ndarray] = defaultdict(
-        lambda: np.zeros(9)
-    )  # ade, fde, n_ade, n_fde, stay_ade, stay_fde, _, _, windows
+    # Per task (and "all"): [model ADE sum, model FDE sum, ADE count, FDE count, stay ADE sum, stay FDE sum, windows]
+    sums: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(7))
     with Dataset(dataset) as ds, TrackSidecar(tracks or sidecar_path(dataset), ds) as sidecar:
         for demo in tqdm(demos, desc="eval tracks", unit="ep", disable=not progress):
             task = str(ds.attrs(demo)["task"])
@@ -94,7 +93,7 @@ def evaluate_track_model(
                     a = displacement_errors(pred, true, vis, frames.shape[1:3])
                     s = displacement_errors(stay, true, vis, frames.shape[1:3])
                     for key in (task, "all"):
-                        sums[key] += [a[0], a[1], a[2], a[3], s[0], s[1], 0, 0, len(chunk)]
+                        sums[key] += [a[0], a[1], a[2], a[3], s[0], s[1], len(chunk)]
     results = {}
     for key, v in sums.items():
         results[key] = TrackErrors(
@@ -102,7 +101,7 @@ def evaluate_track_model(
             fde_px=v[1] / max(v[3], 1),
             stay_ade_px=v[4] / max(v[2], 1),
             stay_fde_px=v[5] / max(v[3], 1),
-            windows=int(v[8]),
+            windows=int(v[6]),
         ).as_dict()
     return dict(sorted(results.items(), key=lambda kv: (kv[0] == "all", kv[0])))
 

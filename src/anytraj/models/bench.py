@@ -15,6 +15,8 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from anytraj.config_io import write_text_atomic
+
 # Training samples per epoch of the mw10 `train` split (550 episodes x 2 views x every frame),
 # as `anytraj train-tracks data/mw10.h5` reports it (1390 steps of 64).
 MW10_TRAIN_SAMPLES = 1390 * 64
@@ -31,7 +33,8 @@ def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - start)
 
 
-def _latency(fn, repeats: int) -> float:
+def median_latency(fn, repeats: int) -> float:
+    """Median seconds of `fn()` over `repeats` calls, after 3 warm-up calls."""
     for _ in range(3):
         fn()
     times = []
@@ -67,7 +70,7 @@ def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repea
                     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
                         return model.predict(image, text, points)
 
-                seconds = _latency(run, repeats)
+                seconds = median_latency(run, repeats)
                 rows.append(
                     {
                         "preset": name,
@@ -161,8 +164,5 @@ def write_track_transformer_report(result: dict, out: Path, command: str) -> str
             f"Target (paper preset, two views, bf16, <= 15 ms): **{'met' if ms <= 15 else 'NOT met'}** ({ms:.1f} ms).",
         ]
     text = "\n".join(lines) + "\n"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(text)
-    tmp.replace(out)
+    write_text_atomic(out, text)
     return text

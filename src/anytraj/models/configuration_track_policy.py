@@ -12,9 +12,10 @@ transformer (4 layers, 6 heads of 64, MLP 256), a conv stem (7 x 7, stride 2, 64
 from __future__ import annotations
 
 import dataclasses
-import typing
 from dataclasses import dataclass
 from typing import Any
+
+from anytraj.config_io import dataclass_from_dict
 
 
 @dataclass
@@ -156,21 +157,7 @@ class TrackPolicyConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrackPolicyConfig:
         """Build from a dict (e.g. a checkpoint's config.json); unknown fields and wrong types raise ValueError."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown TrackPolicyConfig field(s): {unknown}; known fields: {sorted(known)}")
-        hints = typing.get_type_hints(cls)
-        for name, value in d.items():
-            want = hints[name]
-            ok = isinstance(value, float | int) if want is float else isinstance(value, want)
-            if isinstance(value, bool) and want is not bool:
-                ok = False
-            if not ok:
-                raise ValueError(
-                    f"TrackPolicyConfig.{name} must be {want.__name__}, got {type(value).__name__} {value!r}"
-                )
-        return cls(**{k: float(v) if hints[k] is float else v for k, v in d.items()})
+        return dataclass_from_dict(cls, d)
 
 
 # Field overrides on top of the defaults. "paper" = the official ATM policy's widths (the defaults);

@@ -8,9 +8,10 @@ instruction token, 32 points x 16 steps in track patches of 4 (128 tokens) = 193
 from __future__ import annotations
 
 import dataclasses
-import typing
 from dataclasses import dataclass
 from typing import Any
+
+from anytraj.config_io import dataclass_from_dict
 
 
 @dataclass
@@ -112,21 +113,7 @@ class TrackTransformerConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrackTransformerConfig:
         """Build from a dict (e.g. a checkpoint's config.json); unknown fields and wrong types raise ValueError."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown TrackTransformerConfig field(s): {unknown}; known fields: {sorted(known)}")
-        hints = typing.get_type_hints(cls)
-        for name, value in d.items():
-            want = hints[name]
-            ok = isinstance(value, float | int) if want is float else isinstance(value, want)
-            if isinstance(value, bool) and want is not bool:
-                ok = False
-            if not ok:
-                raise ValueError(
-                    f"TrackTransformerConfig.{name} must be {want.__name__}, got {type(value).__name__} {value!r}"
-                )
-        return cls(**{k: float(v) if hints[k] is float else v for k, v in d.items()})
+        return dataclass_from_dict(cls, d)
 
 
 # Field overrides on top of the defaults. "paper" = the paper's model (~15 M parameters);

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from anytraj.config_io import write_text_atomic
 from anytraj.data.format import Dataset
 from anytraj.tracking.base import TRACKERS, TrackContext, make_tracker
 from anytraj.tracking.metrics import aggregate, tap_metrics
@@ -142,8 +143,5 @@ def write_tracking_report(result: dict, out: Path, command: str) -> str:
         ]
     lines += ["", "Tracker parameters: " + ", ".join(f"`{n}` {p}" for n, p in result["trackers"].items()), ""]
     text = "\n".join(lines)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(text)
-    tmp.replace(out)
+    write_text_atomic(out, text)
     return text
