@@ -403,6 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-episodes", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    p.add_argument("--markdown", type=Path, default=None, help="also write a report with the command and date")
     p.set_defaults(func=cmd_eval_tracks)
 
     p = sub.add_parser(

@@ -120,7 +120,12 @@ class TrackTransformerConfig:
 # "small" = the CPU default for this machine.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    "small": {"dim": 128, "depth": 4, "heads": 4, "dropout": 0.1},
+    # small: dim 128 / depth 4 trains at ~135 samples/s here (bf16, `anytraj bench tracks`), so an
+    # mw10 epoch takes ~11 min. Its track loss weight is raised from the paper's 10: in normalized
+    # coordinates the track MSE (~3e-3) is ~100x below the image loss, and in a short CPU run with
+    # weight 10 the train track error stayed flat at ~6 px for 450 steps while the image loss fell
+    # 3x (runs/tt_mw10_w10_aborted); 300 puts both terms on the same scale at the start.
+    "small": {"dim": 128, "depth": 4, "heads": 4, "dropout": 0.1, "track_loss_weight": 300.0},
 }
 
 
