@@ -83,9 +83,10 @@ def test_displacement_errors_count_visible_future_steps_only():
 def test_cli_eval_and_prediction_video(trained, tiny_dataset, tmp_path, capsys):
     result, _ = trained
     assert main(["eval-tracks", str(result.last_path), tiny_dataset, "--split", "all", "--stride", "16",
-                 "--json", str(tmp_path / "e.json")]) == 0  # fmt: skip
+                 "--json", str(tmp_path / "e.json"), "--markdown", str(tmp_path / "e.md")]) == 0  # fmt: skip
     assert "stay ADE" in capsys.readouterr().out
     assert json.loads((tmp_path / "e.json").read_text())["results"]["all"]["windows"] > 0
+    assert "stay ADE" in (tmp_path / "e.md").read_text() and "all (agentview)" in (tmp_path / "e.md").read_text()
     video = tmp_path / "predict.mp4"
     assert main(["viz", "predict", str(result.last_path), tiny_dataset, "--episode", "0", "--out", str(video)]) == 0
     with Dataset(tiny_dataset) as ds:

@@ -239,7 +239,37 @@ def cmd_eval_tracks(args: argparse.Namespace) -> int:
         _write_json(
             args.json, {"checkpoint": str(args.checkpoint), "split": args.split, "views": views, "results": results}
         )
+    if args.markdown:
+        write_track_report(args, meta, demos, views, results)
     return 0
+
+
+def write_track_report(args: argparse.Namespace, meta: dict, demos: list[str], views: list[str], results: dict) -> None:
+    from datetime import date
+
+    from anytraj.config_io import write_text_atomic
+    from anytraj.evaluation.track_prediction import format_track_errors
+
+    training = meta.get("training", {})
+    lines = [
+        "# Track transformer: predicted vs true tracks on held-out episodes",
+        "",
+        f"Command: `anytraj {' '.join(sys.argv[1:])}`  ",
+        f"Date: {date.today().isoformat()}  ",
+        f"Checkpoint: `{args.checkpoint}` (preset `{meta.get('preset')}`, {training.get('step', '?')} steps, "
+        f"trained on {meta['dataset']['train_episodes']} episodes of `{meta['dataset']['path']}`)  ",
+        f"Evaluated on: {len(demos)} '{args.split}' episodes, views {', '.join(views)}, a query frame every "
+        f"{args.stride} steps, 32 points visible at the query frame per window.",
+        "",
+        "Errors in pixels at 128 px over visible future steps: ADE = mean over the 15 predicted steps, FDE = the "
+        "16th. 'stay' is the trivial predictor that every point stays where it is.",
+        "",
+        "```",
+        format_track_errors(results),
+        "```",
+        "",
+    ]
+    write_text_atomic(args.markdown, "\n".join(lines))
 
 
 def _write_json(path: Path, obj: dict) -> None:

@@ -92,7 +92,7 @@ def evaluate_track_model(
                     stay = np.repeat(true[:, :, :1], horizon, axis=2)
                     a = displacement_errors(pred, true, vis, frames.shape[1:3])
                     s = displacement_errors(stay, true, vis, frames.shape[1:3])
-                    for key in (task, "all"):
+                    for key in (task, f"all ({view})", "all"):
                         sums[key] += [a[0], a[1], a[2], a[3], s[0], s[1], len(chunk)]
     results = {}
     for key, v in sums.items():
@@ -103,7 +103,7 @@ def evaluate_track_model(
             stay_fde_px=v[5] / max(v[3], 1),
             windows=int(v[6]),
         ).as_dict()
-    return dict(sorted(results.items(), key=lambda kv: (kv[0] == "all", kv[0])))
+    return dict(sorted(results.items(), key=lambda kv: (kv[0].startswith("all"), kv[0] == "all", kv[0])))
 
 
 def format_track_errors(results: dict[str, dict[str, float]]) -> str:
