@@ -21,6 +21,8 @@ from anytraj.data.format import Dataset
 from anytraj.data.track_windows import window
 from anytraj.tracking.annotate import TrackSidecar, sidecar_path
 
+MOVING_PX = 1.0  # a point whose true 16-step track leaves this radius counts as moving
+
 
 @dataclass
 class TrackErrors:
@@ -94,6 +96,15 @@ def evaluate_track_model(
                     s = displacement_errors(stay, true, vis, frames.shape[1:3])
                     for key in (task, f"all ({view})", "all"):
                         sums[key] += [a[0], a[1], a[2], a[3], s[0], s[1], len(chunk)]
+                    # Moving vs static points (true track leaves a 1 px radius or not): a model can
+                    # look good on average while adding spurious motion to points that stay put.
+                    size = np.array(frames.shape[2:0:-1])  # (W, H)
+                    moving = np.linalg.norm((true - true[:, :, :1]) * size, axis=-1).max(axis=2) > MOVING_PX  # (B, K)
+                    for name, keep in (("moving", moving), ("static", ~moving)):
+                        kept_vis = vis & keep[..., None]
+                        a = displacement_errors(pred, true, kept_vis, frames.shape[1:3])
+                        s = displacement_errors(stay, true, kept_vis, frames.shape[1:3])
+                        sums[f"{view}, {name} points"] += [a[0], a[1], a[2], a[3], s[0], s[1], len(chunk)]
     results = {}
     for key, v in sums.items():
         results[key] = TrackErrors(
@@ -103,15 +114,19 @@ def evaluate_track_model(
             stay_fde_px=v[5] / max(v[3], 1),
             windows=int(v[6]),
         ).as_dict()
-    return dict(sorted(results.items(), key=lambda kv: (kv[0].startswith("all"), kv[0] == "all", kv[0])))
+
+    def order(key: str) -> tuple:
+        return (key.startswith("all") or "points" in key, "points" in key, key == "all", key)
+
+    return dict(sorted(results.items(), key=lambda kv: order(kv[0])))
 
 
 def format_track_errors(results: dict[str, dict[str, float]]) -> str:
     lines = [
-        f"{'task':24s} {'windows':>8s} {'ADE px':>8s} {'stay ADE':>9s} {'FDE px':>8s} {'stay FDE':>9s}",
+        f"{'task':28s} {'windows':>8s} {'ADE px':>8s} {'stay ADE':>9s} {'FDE px':>8s} {'stay FDE':>9s}",
     ]
     for task, r in results.items():
         lines.append(
-            f"{task:24s} {r['windows']:8d} {r['ade_px']:8.2f} {r['stay_ade_px']:9.2f} {r['fde_px']:8.2f} {r['stay_fde_px']:9.2f}"
+            f"{task:28s} {r['windows']:8d} {r['ade_px']:8.2f} {r['stay_ade_px']:9.2f} {r['fde_px']:8.2f} {r['stay_fde_px']:9.2f}"
         )
     return "\n".join(lines)
