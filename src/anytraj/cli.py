@@ -213,6 +213,7 @@ def cmd_train_tracks(args: argparse.Namespace) -> int:
         preset=args.preset,
         model_overrides=overrides,
         max_train_episodes=args.max_train_episodes,
+        views=args.views.split(",") if args.views else None,
         resume=args.resume,
     )
     print(f"trained {result.step} steps ({result.precision}); best: {result.best_path}; last: {result.last_path}")
@@ -421,6 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--warmup-epochs", type=float, default=None, help="linear warm-up (default: TrainConfig's, the paper's 5)"
     )
     p.add_argument("--max-train-episodes", type=int, default=None, help="use only the first N training episodes")
+    p.add_argument("--views", default=None, help="comma-separated views to train on (default: all)")
     _add_train_args(p, lr=1e-4, batch_size=64, epochs=10)
     p.set_defaults(func=cmd_train_tracks)
 
