@@ -8,12 +8,12 @@ image's left/top edge, so normalized = px / 128.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
 from anytraj.tracking.base import TRACKERS
 from anytraj.tracking.lk import LucasKanadeTracker
+from synthetic_video import moving_square_video as synthetic_video
 
 SIZE, T = 128, 24
 START = np.array([24.0, 30.0])  # square's top-left corner at frame 0, px
@@ -22,28 +22,8 @@ SQUARE = 40  # px
 
 
 def moving_square_video(start: np.ndarray = START, vel: np.ndarray = VEL, T: int = T, seed: int = 0) -> np.ndarray:
-    """(T, 128, 128, 3) uint8: a textured square translating over a textured background."""
-    ss = 4  # supersampling: motion in multiples of 1/ss px is an integer shift at this scale
-    rng = np.random.default_rng(seed)
-
-    def texture(side: int) -> np.ndarray:  # smoothed noise in [0, 1], sigma 1.5 px
-        tex = cv2.GaussianBlur(rng.uniform(0, 1, (side * ss, side * ss)).astype(np.float32), (0, 0), 1.5 * ss)
-        return (tex - tex.min()) / (tex.max() - tex.min())
-
-    background, square = 0.1 + 0.8 * texture(SIZE), texture(SQUARE)
-    frames = []
-    for t in range(T):
-        img = background.copy()
-        x0, y0 = np.round((start + vel * t) * ss).astype(int)
-        x1, y1 = x0 + SQUARE * ss, y0 + SQUARE * ss
-        cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, SIZE * ss), min(y1, SIZE * ss)
-        if cx1 > cx0 and cy1 > cy0:
-            img[cy0:cy1, cx0:cx1] = square[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
-        small = cv2.resize(img, (SIZE, SIZE), interpolation=cv2.INTER_AREA) * 255
-        small = small + rng.normal(0, 3.0, small.shape)  # sensor noise, 3 gray levels
-        gray = np.clip(small, 0, 255)
-        frames.append(np.stack([gray, 0.8 * gray, 255 - gray], axis=-1).astype(np.uint8))
-    return np.stack(frames)
+    """(T, 128, 128, 3) uint8: a textured square translating over a textured background, 3 gray levels of sensor noise."""
+    return synthetic_video(start, vel, T, seed, sensor_noise=3.0, colored=True)
 
 
 def square_points(offsets: np.ndarray, t: int, start: np.ndarray = START, vel: np.ndarray = VEL):

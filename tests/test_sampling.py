@@ -4,7 +4,6 @@ textured background)."""
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
@@ -19,6 +18,7 @@ from anytraj.tracking.sampling import (
     resample_around,
     sample_and_track,
 )
+from synthetic_video import moving_square_video as synthetic_video
 
 SIZE, T = 128, 24
 START, VEL, SQUARE = np.array([24.0, 30.0]), np.array([0.75, 0.5]), 40  # px, px / frame, px
@@ -26,22 +26,7 @@ START, VEL, SQUARE = np.array([24.0, 30.0]), np.array([0.75, 0.5]), 40  # px, px
 
 def moving_square_video(seed: int = 0) -> np.ndarray:
     """(T, 128, 128, 3) uint8; the same construction as in test_lk.py, without sensor noise."""
-    ss = 4  # supersampling: 1/4 px motion is an integer shift at this scale
-    rng = np.random.default_rng(seed)
-
-    def texture(side: int) -> np.ndarray:
-        tex = cv2.GaussianBlur(rng.uniform(0, 1, (side * ss, side * ss)).astype(np.float32), (0, 0), 1.5 * ss)
-        return (tex - tex.min()) / (tex.max() - tex.min())
-
-    background, square = 0.1 + 0.8 * texture(SIZE), texture(SQUARE)
-    frames = []
-    for t in range(T):
-        img = background.copy()
-        x0, y0 = np.round((START + VEL * t) * ss).astype(int)
-        img[y0 : y0 + SQUARE * ss, x0 : x0 + SQUARE * ss] = square
-        gray = cv2.resize(img, (SIZE, SIZE), interpolation=cv2.INTER_AREA) * 255
-        frames.append(np.repeat(gray[..., None], 3, axis=-1).astype(np.uint8))
-    return np.stack(frames)
+    return synthetic_video(START, VEL, T, seed)
 
 
 def on_square(xy: np.ndarray, t: int, inset_px: float = 0.0) -> np.ndarray:

@@ -75,9 +75,14 @@ def cmd_bench_collect(args: argparse.Namespace) -> int:
         image_size=args.image_size,
         workers=args.workers,
     )
-    text = write_collect_report(result, args.out, command=" ".join(["anytraj", *sys.argv[1:]]))
+    text = write_collect_report(result, args.out, command=_command_line())
     print(text)
     return 0
+
+
+def _command_line() -> str:
+    """The command as typed, for the reports that record how they were made."""
+    return " ".join(["anytraj", *sys.argv[1:]])
 
 
 def _parse_params(items: list[str] | None) -> dict:
@@ -132,7 +137,7 @@ def cmd_viz_tracks(args: argparse.Namespace) -> int:
     from anytraj.viz.tracks import filtering_figure, overlay_tracks, write_video
 
     with Dataset(args.dataset) as ds:
-        demo = _demo_name(ds, args.episode)
+        demo = ds.resolve_name(args.episode)
         episode = ds.episode(demo, keys=[f"{args.view}_rgb"])
         with TrackSidecar(args.tracks or sidecar_path(args.dataset)) as sidecar:
             tracks, vis = sidecar.tracks(demo, args.view)
@@ -149,18 +154,11 @@ def cmd_viz_tracks(args: argparse.Namespace) -> int:
     return 0
 
 
-def _demo_name(ds, episode: str) -> str:
-    name = episode if str(episode).startswith("demo_") else f"demo_{episode}"
-    if name not in ds:
-        raise ValueError(f"{ds.path}: no episode {name!r}; it has {ds.demo_names[0]} .. {ds.demo_names[-1]}")
-    return name
-
-
 def cmd_bench_tracking(args: argparse.Namespace) -> int:
     from anytraj.tracking.bench import bench_tracking, write_tracking_report
 
     result = bench_tracking(args.dataset, episodes=args.episodes, grid=args.grid)
-    print(write_tracking_report(result, args.out, command=" ".join(["anytraj", *sys.argv[1:]])))
+    print(write_tracking_report(result, args.out, command=_command_line()))
     return 0
 
 
@@ -255,7 +253,7 @@ def write_track_report(args: argparse.Namespace, meta: dict, demos: list[str], v
     lines = [
         "# Track transformer: predicted vs true tracks on held-out episodes",
         "",
-        f"Command: `anytraj {' '.join(sys.argv[1:])}`  ",
+        f"Command: `{_command_line()}`  ",
         f"Date: {date.today().isoformat()}  ",
         f"Checkpoint: `{args.checkpoint}` (preset `{meta.get('preset')}`, {training.get('step', '?')} steps, "
         f"trained on {meta['dataset']['train_episodes']} episodes of `{meta['dataset']['path']}`)  ",
@@ -291,7 +289,7 @@ def cmd_bench_tracks(args: argparse.Namespace) -> int:
     from anytraj.models.bench import bench_track_transformer, write_track_transformer_report
 
     result = bench_track_transformer(repeats=args.repeats)
-    print(write_track_transformer_report(result, args.out, command=" ".join(["anytraj", *sys.argv[1:]])))
+    print(write_track_transformer_report(result, args.out, command=_command_line()))
     return 0
 
 
@@ -339,7 +337,7 @@ def cmd_bench_policy(args: argparse.Namespace) -> int:
     from anytraj.evaluation.bench_policy import bench_policy, write_policy_report
 
     result = bench_policy(repeats=args.repeats)
-    print(write_policy_report(result, args.out, command=" ".join(["anytraj", *sys.argv[1:]])))
+    print(write_policy_report(result, args.out, command=_command_line()))
     return 0
 
 

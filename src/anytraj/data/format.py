@@ -528,6 +528,13 @@ class Dataset:
     def __contains__(self, name: object) -> bool:
         return name in self._names
 
+    def resolve_name(self, episode: str | int) -> str:
+        """An episode given as an index ("3", 3) or a demo name ("demo_3") -> its demo name."""
+        name = str(episode) if str(episode).startswith("demo_") else f"demo_{episode}"
+        if name not in self:
+            raise ValueError(f"{self.path}: no episode {name!r}; it has {self.demo_names[0]} .. {self.demo_names[-1]}")
+        return name
+
     def attrs(self, name: str) -> dict:
         """The episode's attrs as Python values, defaults filled in for external files."""
         grp = self._group(name)

@@ -43,6 +43,17 @@ def window(tracks: np.ndarray, vis: np.ndarray, t: int, horizon: int) -> tuple[n
     return np.clip(tracks[steps], *TRACK_RANGE), vis[steps]
 
 
+def visible_candidates(vis_at_query: np.ndarray) -> np.ndarray:
+    """Indices of the points visible at the query frame (N,) bool; all points if none is."""
+    return np.flatnonzero(vis_at_query) if vis_at_query.any() else np.arange(len(vis_at_query))
+
+
+def choose_points(vis_at_query: np.ndarray, num: int, rng: np.random.Generator) -> np.ndarray:
+    """`num` point indices among the visible ones, with replacement only when there are too few."""
+    candidates = visible_candidates(vis_at_query)
+    return rng.choice(candidates, size=num, replace=len(candidates) < num)
+
+
 class TrackWindowDataset(torch.utils.data.Dataset):
     """Map-style dataset of track-transformer samples (see module docstring).
 
@@ -99,9 +110,7 @@ class TrackWindowDataset(torch.utils.data.Dataset):
         image = self._image(demo, view, t).astype(np.float32) / 255.0
         all_tracks, all_vis = self.tracks[(demo, view)]
         tracks, vis = window(all_tracks, all_vis, t, self.cfg.horizon)  # (H, N, 2), (H, N)
-        # K points among those visible at the query frame (all points if none is visible).
-        candidates = np.flatnonzero(vis[0]) if vis[0].any() else np.arange(vis.shape[1])
-        chosen = rng.choice(candidates, size=self.cfg.num_points, replace=len(candidates) < self.cfg.num_points)
+        chosen = choose_points(vis[0], self.cfg.num_points, rng)  # K points visible at the query frame
         tracks, vis = tracks[:, chosen].transpose(1, 0, 2), vis[:, chosen].T  # (K, H, 2), (K, H)
         if self.cfg.augment:
             image, dx, dy = random_shift(image, self.cfg.shift_pad, rng)

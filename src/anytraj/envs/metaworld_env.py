@@ -168,6 +168,14 @@ class MetaWorldEnv(SimulatorStateEnv):
         }
         return arrays, attrs
 
+    def load_episode(self, episode: Any) -> None:
+        """Put this env (of the episode's task) into a stored episode's scene: its seeded reset,
+        then its stored randomized model fields."""
+        self.reset(int(episode.seed))
+        self.restore_scene(
+            {key.removeprefix("scene/"): v for key, v in episode.sim.items() if key.startswith("scene/")}
+        )
+
     def restore_scene(self, arrays: dict[str, np.ndarray]) -> None:
         """Put back the randomized model fields of a stored episode (see `scene`)."""
         for key in ("body_pos", "body_quat", "site_pos"):
@@ -200,8 +208,7 @@ class MetaWorldEnv(SimulatorStateEnv):
             views=cameras,
             variation=int(attrs.get("task_variation", 0)),
         )
-        env.reset(int(episode.seed))
-        env.restore_scene({key.removeprefix("scene/"): v for key, v in episode.sim.items() if key.startswith("scene/")})
+        env.load_episode(episode)
         return env
 
     def close(self) -> None:

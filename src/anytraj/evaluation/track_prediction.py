@@ -18,7 +18,7 @@ import torch
 from tqdm.auto import tqdm
 
 from anytraj.data.format import Dataset
-from anytraj.data.track_windows import window
+from anytraj.data.track_windows import choose_points, window
 from anytraj.tracking.annotate import TrackSidecar, sidecar_path
 
 MOVING_PX = 1.0  # a point whose true 16-step track leaves this radius counts as moving
@@ -79,8 +79,7 @@ def evaluate_track_model(
                     images, queries, trues, viss = [], [], [], []
                     for t in chunk:
                         tr, vi = window(all_tracks, all_vis, t, horizon)  # (H, N, 2), (H, N)
-                        candidates = np.flatnonzero(vi[0]) if vi[0].any() else np.arange(vi.shape[1])
-                        idx = rng.choice(candidates, size=num_points, replace=len(candidates) < num_points)
+                        idx = choose_points(vi[0], num_points, rng)
                         trues.append(tr[:, idx].transpose(1, 0, 2))
                         viss.append(vi[:, idx].T)
                         queries.append(tr[0, idx])

@@ -150,6 +150,7 @@ class SimTracker(Tracker):
         self.params_ = SimTrackerParams(depth_abs_tol, depth_rel_tol)
         self._envs: dict[tuple, Any] = {}  # rebuilt scenes, reused across episodes of a task
         self._frames: dict[tuple[str, str], SceneFrames] = {}  # last episode's renders, per view
+        self._loaded: dict[tuple, Any] = {}  # the episode each rebuilt scene currently holds
 
     def params(self) -> dict[str, Any]:
         return asdict(self.params_)
@@ -166,10 +167,9 @@ class SimTracker(Tracker):
         key = (episode.task, episode.obs[f"{context.view}_rgb"].shape[1:3], episode.sim_attrs.get("cameras"))
         if key not in self._envs:
             self._envs[key] = MetaWorldEnv.from_episode(episode)
-        else:
-            env = self._envs[key]
-            env.reset(int(episode.seed))
-            env.restore_scene({k.removeprefix("scene/"): v for k, v in episode.sim.items() if k.startswith("scene/")})
+        elif self._loaded.get(key) is not episode:  # the paper's two tracking passes share one reset
+            self._envs[key].load_episode(episode)
+        self._loaded[key] = episode
         return self._envs[key]
 
     def track(

@@ -79,8 +79,9 @@ def train_policy(
         env_args = ds.env_args
         tasks = sorted({str(ds.attrs(d)["task"]) for d in demos})
         instructions = sorted({str(ds.attrs(d)["instruction"]) for d in demos})
-        actions = np.concatenate([ds.episode(d, keys=[]).actions for d in demos])
-        proprio = np.concatenate([proprio_of(ds.episode(d, keys=list(PROPRIO_KEYS)).obs) for d in demos])
+        episodes = [ds.episode(d, keys=list(PROPRIO_KEYS)) for d in demos]  # actions + proprio, no images
+        actions = np.concatenate([ep.actions for ep in episodes])
+        proprio = np.concatenate([proprio_of(ep.obs) for ep in episodes])
         image_size = ds.episode(demos[0], keys=[f"{views[0]}_rgb"]).obs[f"{views[0]}_rgb"].shape[1]
     out.mkdir(parents=True, exist_ok=True)
     embeddings = embed_instructions(instructions, text_cfg, cache_path=out / "text_cache.json")

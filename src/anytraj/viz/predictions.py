@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from anytraj.data.format import Dataset
-from anytraj.data.track_windows import window
+from anytraj.data.track_windows import visible_candidates, window
 from anytraj.tracking.annotate import TrackSidecar, sidecar_path
 from anytraj.viz.tracks import point_colors, write_video
 
@@ -51,9 +51,7 @@ def prediction_video(
 
     model, meta = load_track_transformer(checkpoint)
     with Dataset(dataset) as ds, TrackSidecar(sidecar_path(dataset), ds) as sidecar:
-        demo = episode if str(episode).startswith("demo_") else f"demo_{episode}"
-        if demo not in ds:
-            raise ValueError(f"{dataset}: no episode {demo}")
+        demo = ds.resolve_name(episode)
         frames = ds.episode(demo, keys=[f"{view}_rgb"]).obs[f"{view}_rgb"]
         instruction = str(ds.attrs(demo)["instruction"])
         tracks, vis = sidecar.tracks(demo, view)
@@ -62,7 +60,7 @@ def prediction_video(
     out_frames = []
     for t in range(len(frames)):
         tr, vi = window(tracks, vis, t, model.config.horizon)  # (H, N, 2), (H, N)
-        candidates = np.flatnonzero(vi[0]) if vi[0].any() else np.arange(vi.shape[1])
+        candidates = visible_candidates(vi[0])
         idx = rng.choice(candidates, size=min(num_points, len(candidates)), replace=False)
         image = torch.from_numpy(frames[t]).permute(2, 0, 1)[None].float() / 255.0
         pred = model.predict(image, torch.from_numpy(text)[None], torch.from_numpy(tr[0, idx])[None])[0].float().numpy()
