@@ -7,7 +7,7 @@ export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: demo test lint format install bench-collect bench-tracking clean
+.PHONY: demo test lint format install bench-collect bench-tracking benchmark-mw10 clean
 
 install: $(STAMP)
 
@@ -21,11 +21,10 @@ $(STAMP): pyproject.toml scripts/install_system_deps.sh
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/anytraj collect --suite mw3 --episodes-per-task 4 --labeled-per-task 2 \
-		--out data/demo/mw3.h5 --workers 2 --overwrite
-	$(BIN)/anytraj info data/demo/mw3.h5
-	$(BIN)/anytraj annotate data/demo/mw3.h5 --tracker sim --workers 2 --overwrite
-	$(BIN)/anytraj viz tracks data/demo/mw3.h5 --episode 0 --view agentview --out data/demo/tracks_agentview.mp4
+	# The whole pipeline on mw3 at the demo scale (~15 min on 2 cores): collect, annotate, train the
+	# track transformer, train + evaluate ATM and BC, report. Cached: a second run only re-prints.
+	$(BIN)/anytraj benchmark --preset demo --out runs/demo
+	$(BIN)/anytraj viz tracks runs/demo/data/mw3.h5 --episode 0 --view agentview --out runs/demo/tracks_agentview.mp4
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests
@@ -45,5 +44,9 @@ bench-collect: $(STAMP)
 bench-tracking: $(STAMP)
 	$(BIN)/anytraj bench tracking --dataset data/mw10.h5
 
+# The committed mw10 comparison (docs/results/mw10): hours on 2 cores; resumable, stages cached in runs/mw10.
+benchmark-mw10: $(STAMP)
+	$(BIN)/anytraj benchmark --suite mw10 --seeds 2 --out runs/mw10
+
 clean:
-	rm -rf $(VENV) data/demo .pytest_cache .ruff_cache
+	rm -rf $(VENV) data/demo runs/demo .pytest_cache .ruff_cache

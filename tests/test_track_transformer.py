@@ -109,6 +109,7 @@ def test_masked_patches_are_replaced_by_the_mask_token():
     [
         dict(mask_ratio=0.0),  # the classic check: everything deterministic, both losses must fall
         dict(mask_ratio=0.5, image_loss_weight=0.0),  # with fresh random image masks every step
+        dict(mask_ratio=0.0, track_loss="l1"),
     ],
 )
 def test_tiny_model_overfits_tiny_batch(overrides):
@@ -149,6 +150,17 @@ def test_loss_weights_visibility():
     all_vis = dict(far, vis=torch.ones_like(b["vis"]))
     delta_vis = model(all_vis)[1]["track_loss"] - model(dict(b, vis=torch.ones_like(b["vis"])))[1]["track_loss"]
     assert delta == pytest.approx(c.invisible_weight * delta_vis, rel=1e-3)
+
+
+def test_l1_track_loss_is_the_weighted_mean_absolute_displacement():
+    model = tiny(mask_ratio=0.0, track_loss="l1").eval()
+    b = make_batch(model.config)
+    _, m = model(b)
+    abs_err = (b["tracks"] - b["tracks"][:, :, :1]).abs().mean(-1)  # the zero-init head predicts "stay"
+    w = torch.where(b["vis"], 1.0, model.config.invisible_weight)
+    assert m["track_loss"] == pytest.approx((w * abs_err).mean().item(), rel=1e-5)
+    with pytest.raises(ValueError, match="track_loss"):
+        TrackTransformerConfig(track_loss="huber")
 
 
 def test_patchify_roundtrip_matches_patch_embedding_order():

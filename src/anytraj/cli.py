@@ -341,6 +341,25 @@ def cmd_bench_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
+    from anytraj.benchmark.report import format_table
+
+    overrides = _parse_params(args.set)
+    flags = {"suite": args.suite, "tasks": args.tasks, "seeds": args.seeds, "workers": args.workers}
+    flags["dataset"] = str(args.dataset) if args.dataset else None
+    flags["ablations"] = args.ablations.split(",") if args.ablations else None
+    overrides.update({k: v for k, v in flags.items() if v is not None})
+    if args.suite and not args.tasks:
+        overrides["tasks"] = None  # a suite on the command line replaces the preset's task list
+    cfg = benchmark_config(args.preset, **overrides)
+    results = run_benchmark(cfg, args.out, command=_command_line(), progress=not args.quiet)
+    if results and results["methods"]:
+        print(format_table(results))
+    print(f"report: {(Path(args.out) / 'report.html').resolve()}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="anytraj",
@@ -449,6 +468,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_train_args(p, lr=5e-4, batch_size=64, epochs=20)
     p.set_defaults(func=cmd_train_policy)
+
+    p = sub.add_parser(
+        "benchmark", help="the paper's experiment end to end: collect, annotate, train, evaluate ATM vs BC, report"
+    )
+    p.add_argument("--out", type=Path, required=True, help="run folder (stages are cached and resumed there)")
+    p.add_argument(
+        "--preset", default="cpu", help="scale: cpu (default, fits 2 cores), demo (mw3, ~15 min), tiny, paper"
+    )
+    p.add_argument("--suite", default=None, help="mw3, mw10 or mt50 (default: the preset's)")
+    p.add_argument("--tasks", default=None, help="comma-separated tasks instead of a suite")
+    p.add_argument("--seeds", type=int, default=None, help="policy training + evaluation seeds")
+    p.add_argument("--dataset", type=Path, default=None, help="use this (annotated) dataset instead of collecting")
+    p.add_argument("--ablations", default=None, help="comma-separated: labeled, track_length, masking, fusion")
+    p.add_argument("--workers", type=int, default=None, help="processes for collection, annotation and evaluation")
+    p.add_argument(
+        "--set", action="append", metavar="FIELD=VALUE", help="override a BenchmarkConfig field (e.g. eval_episodes=10)"
+    )
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_benchmark)
 
     p = sub.add_parser("eval", help="closed-loop success rate of a policy in Meta-World")
     p.add_argument("checkpoint", type=Path, help="a policy checkpoint folder, e.g. runs/atm/last")

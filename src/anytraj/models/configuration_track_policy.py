@@ -161,10 +161,14 @@ class TrackPolicyConfig:
 
 
 # Field overrides on top of the defaults. "paper" = the official ATM policy's widths (the defaults);
-# "small" = the CPU default for this machine (no conv stem, one narrow width for both transformers).
+# "small" = the CPU default for this machine (no conv stem, one narrow width for both transformers,
+# 5 frames of history: a training step costs linearly in frames, and at 10 frames the small policy
+# trained at 15 samples/s vs 38 at 5 (batch 32, one thread, measured 2026-12-12), too slow for
+# several policies per benchmark on 2 cores).
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "small": {
+        "frame_history": 5,
         "stem_channels": 0,
         "spatial_dim": 64,
         "spatial_depth": 2,

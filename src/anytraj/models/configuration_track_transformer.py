@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from anytraj.config_io import dataclass_from_dict
+
+TRACK_LOSSES = ("mse", "l1")
 
 
 @dataclass
@@ -60,7 +62,11 @@ class TrackTransformerConfig:
     text_dim: int = 384
 
     # -- loss --
-    # Weight of the track MSE in the total loss.
+    # Per-coordinate track error: "mse" (the paper's) or "l1". L1 is the median's loss: a point that
+    # stays still in most windows is pulled to exactly zero offset, and the large wrist-camera
+    # displacements no longer outweigh the small third-person ones quadratically.
+    track_loss: Literal["mse", "l1"] = "mse"
+    # Weight of the track loss in the total loss.
     track_loss_weight: float = 10.0
     # Weight of the masked-patch reconstruction MSE in the total loss.
     image_loss_weight: float = 1.0
@@ -88,6 +94,8 @@ class TrackTransformerConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not 0.0 <= self.attn_dropout < 1.0:
             raise ValueError(f"attn_dropout must be in [0, 1), got {self.attn_dropout}")
+        if self.track_loss not in TRACK_LOSSES:
+            raise ValueError(f"track_loss must be one of {TRACK_LOSSES}, got {self.track_loss!r}")
         for name in ("track_loss_weight", "image_loss_weight", "invisible_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrackTransformerConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -125,7 +133,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # coordinates the track MSE (~3e-3) is ~100x below the image loss, and in a short CPU run with
     # weight 10 the train track error stayed flat at ~6 px for 450 steps while the image loss fell
     # 3x (runs/tt_mw10_w10_aborted); 300 puts both terms on the same scale at the start.
-    "small": {"dim": 128, "depth": 4, "heads": 4, "dropout": 0.1, "track_loss_weight": 300.0},
+    # It uses the L1 track loss: with MSE (2 epochs on mw10) the third-person view gained nothing on
+    # moving points and static points drifted 1.6 px (docs/results/mw10/README.md); the L1 weight 50
+    # again puts the track term (~0.02 per coordinate at the start) on the image loss's scale.
+    "small": {"dim": 128, "depth": 4, "heads": 4, "dropout": 0.1, "track_loss": "l1", "track_loss_weight": 50.0},
 }
 
 

@@ -281,7 +281,7 @@ class TrackTransformer(nn.Module):
         normalized (tracks[:, :, 0] are the query points), "vis" (B, K, H) bool (optional: all visible).
 
         Returns (loss, metrics). loss = track_loss_weight * track + image_loss_weight * image, where
-        track is the MSE over all H steps weighted 1 at visible steps and invisible_weight elsewhere
+        track is the MSE (or L1, `track_loss`) over all H steps weighted 1 at visible steps and invisible_weight elsewhere
         (normalized by the number of steps, so an invisible step really counts less), and image is the
         MSE of the reconstructed normalized pixels on the masked patches (all patches when none are masked).
         """
@@ -296,11 +296,12 @@ class TrackTransformer(nn.Module):
         image_n = self.normalize_image(image)  # (B, C, S, S)
         pred, patches = self._predict(image_n, text_emb, target[:, :, 0], mask)  # (B, K, H, 2), (B, P, p*p*C)
 
-        # track loss: visibility-weighted MSE over every step
+        # track loss: visibility-weighted MSE (or L1) over every step
         target = target.float()
-        sq_err = (pred - target).pow(2).mean(-1)  # (B, K, H)
+        diff = pred - target  # (B, K, H, 2)
+        err = (diff.abs() if c.track_loss == "l1" else diff.pow(2)).mean(-1)  # (B, K, H)
         weight = torch.where(vis, 1.0, c.invisible_weight)  # (B, K, H)
-        track_loss = (weight * sq_err).mean()
+        track_loss = (weight * err).mean()
 
         # image loss: MSE on the masked patches (on all of them when nothing is masked)
         patch_err = (patches - patchify(image_n.float(), c.patch_size)).pow(2).mean(-1)  # (B, P)

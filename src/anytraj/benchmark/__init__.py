@@ -1,0 +1,1 @@
+"""The paper's experiment as one command: stages, results and the report."""

@@ -1,0 +1,104 @@
+"""`anytraj benchmark` end to end at the tiny scale, and the stage cache it stands on."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from anytraj.benchmark.pipeline import ABLATIONS, BenchmarkConfig, benchmark_config, methods_for, run_benchmark
+from anytraj.benchmark.stages import StageRunner
+from anytraj.cli import main
+
+
+def quiet(_: str) -> None:
+    pass
+
+
+def test_stage_is_cached_rerun_on_change_and_resumed(tmp_path):
+    runner = StageRunner(tmp_path, log=quiet)
+    output = tmp_path / "out.txt"
+    calls = []
+
+    def write(resume: bool) -> None:
+        calls.append(resume)
+        output.write_text("done")
+
+    fp1 = runner.run("a", {"x": 1}, [output], write)
+    assert runner.run("a", {"x": 1}, [output], write) == fp1 and calls == [False]
+    assert runner.records[-1].skipped
+
+    # a downstream stage changes fingerprint with its upstream
+    assert runner.run("b", {}, [], lambda r: None, upstream=[fp1]) != runner.run("c", {}, [], lambda r: None)
+
+    stale = []
+
+    def interrupted(resume: bool) -> None:
+        stale.append(output.exists())  # a changed config deletes the old output first
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        runner.run("a", {"x": 2}, [output], interrupted)
+    assert stale == [False]
+    assert not (tmp_path / "stages" / "a.json").exists()  # no record: it did not finish
+
+    output.write_text("partial")
+    runner.run("a", {"x": 2}, [output], write)  # same config again: resumed, partial output kept for it
+    assert calls == [False, True]
+    with pytest.raises(KeyboardInterrupt):
+        runner.run("a", {"x": 3}, [output], interrupted)
+    runner.run("a", {"x": 4}, [output], write)  # an interrupted run of another config is not resumed
+    assert calls == [False, True, False]
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="unknown benchmark preset"):
+        benchmark_config("huge")
+    with pytest.raises(ValueError, match="unknown ablation"):
+        benchmark_config("tiny", ablations=["dropout"])
+    with pytest.raises(ValueError, match="unknown BenchmarkConfig field"):
+        benchmark_config("tiny", epochs=3)
+    with pytest.raises(ValueError, match="labeled_per_task"):
+        BenchmarkConfig(episodes_per_task=5, labeled_per_task=6)
+    names = [m.name for m in methods_for(BenchmarkConfig(ablations=list(ABLATIONS)))]
+    assert names[:2] == ["atm", "bc"] and len(names) == len(set(names)) == 9
+
+
+def test_tiny_benchmark_end_to_end(tmp_path, capsys):
+    out = tmp_path / "bench"
+    rc = main(["benchmark", "--preset", "tiny", "--out", str(out), "--ablations", "track_length,fusion", "--quiet"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "report:" in printed and "| mean" in printed.replace("**", "")
+
+    results = json.loads((out / "results.json").read_text())
+    assert list(results["methods"]) == ["atm", "bc", "atm_track4", "atm_early", "atm_late"]
+    for method in results["methods"].values():
+        assert set(method["seeds"]) == {"0", "1"}
+        for seed in method["seeds"].values():
+            assert set(seed["tasks"]) == {"reach", "button-press-topdown"}
+            assert all(t["episodes"] == 1 and 0 <= t["successes"] <= 1 for t in seed["tasks"].values())
+    assert results["methods"]["atm"]["seeds"]["0"]["videos"], "seed 0 keeps a rollout video per task"
+    assert results["track_prediction"]["all"]["windows"] > 0
+    assert results["config"]["ablations"] == ["track_length", "fusion"]
+    html = (out / "report.html").read_text()
+    assert "data:image/png;base64," in html and "data:video/mp4;base64," in html
+    assert (out / "report.md").read_text().count("|") > 10
+    policy = json.loads((out / "policies" / "seed1" / "atm_track4" / "last" / "config.json").read_text())
+    assert policy["model_config"]["track_length"] == 4
+    assert not json.loads((out / "policies" / "seed0" / "atm_early" / "last" / "config.json").read_text())[
+        "model_config"
+    ]["late_fusion"]
+
+    # Same command again: every stage is cached and the results are the same.
+    cfg = benchmark_config("tiny", ablations=["track_length", "fusion"])
+    again = run_benchmark(cfg, out, progress=False)
+    assert all(stage["skipped"] for stage in again["stages"])
+    assert again["methods"] == results["methods"]
+
+    # A changed policy setting re-runs policies and evaluations only.
+    changed = run_benchmark(benchmark_config("tiny", policy_lr=1e-3), out, progress=False)
+    skipped = {s["name"]: s["skipped"] for s in changed["stages"]}
+    assert skipped["collect"] and skipped["annotate"] and skipped["track_transformer"] and skipped["track_eval"]
+    assert not skipped["seed0/atm/train"] and not skipped["seed1/bc/eval"]
+    assert list(changed["methods"]) == ["atm", "bc"]
