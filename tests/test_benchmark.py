@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -102,3 +103,27 @@ def test_tiny_benchmark_end_to_end(tmp_path, capsys):
     assert skipped["collect"] and skipped["annotate"] and skipped["track_transformer"] and skipped["track_eval"]
     assert not skipped["seed0/atm/train"] and not skipped["seed1/bc/eval"]
     assert list(changed["methods"]) == ["atm", "bc"]
+
+
+def test_a_given_dataset_is_used_as_it_is_or_annotated(tmp_path, tiny_dataset, tiny_tracks):
+    import shutil
+
+    from anytraj.benchmark.pipeline import _data_stages
+
+    cfg = benchmark_config("tiny", dataset=tiny_dataset, tasks="reach,button-press-topdown")
+    runner = StageRunner(tmp_path / "run", log=quiet)
+    dataset, fp = _data_stages(cfg, tmp_path / "run", runner, cfg.task_list(), progress=False)
+    assert str(dataset) == str(Path(tiny_dataset).resolve())
+    assert [r.name for r in runner.records] == ["dataset", "tracks"]  # its sidecar is taken as it is
+    assert _data_stages(cfg, tmp_path / "run", runner, cfg.task_list(), progress=False)[1] == fp
+    assert runner.records[-1].skipped
+
+    bare = tmp_path / "bare.h5"
+    shutil.copy(tiny_dataset, bare)  # no sidecar: the benchmark annotates it
+    cfg = benchmark_config("tiny", dataset=str(bare))
+    runner = StageRunner(tmp_path / "run2", log=quiet)
+    _data_stages(cfg, tmp_path / "run2", runner, cfg.task_list(), progress=False)
+    assert [r.name for r in runner.records] == ["dataset", "annotate"]
+    assert (tmp_path / "bare.tracks.h5").exists()
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        _data_stages(benchmark_config("tiny", dataset=str(tmp_path / "nope.h5")), tmp_path, runner, [], False)
