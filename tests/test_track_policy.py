@@ -226,3 +226,19 @@ def test_presets_build_and_run(name):
     b = make_batch(c, B=1, T=2)
     assert model.predict_actions(b).shape == (1, 2, c.action_dim)
     assert model.num_parameters() > 0
+
+
+def test_relative_track_encoding_separates_position_and_motion():
+    model = TrackPolicy(tiny_config(track_encoding="relative", track_motion_scale=10.0))
+    start = torch.rand(3, 4, 1, 2)  # (B, K, 1, 2)
+    still = start.expand(3, 4, 8, 2)
+    encoded = model.encode_tracks(still)
+    assert torch.allclose(encoded[..., 0, :], start[..., 0, :] - 0.5)
+    assert torch.count_nonzero(encoded[..., 1:, :]) == 0  # a point that stays still has no motion input
+    moved = still.clone()
+    moved[..., 3, 0] += 0.02
+    assert torch.allclose(model.encode_tracks(moved)[..., 3, 0], torch.full((3, 4), 0.2), atol=1e-5)
+    absolute = TrackPolicy(tiny_config(track_encoding="absolute"))
+    assert torch.equal(absolute.encode_tracks(moved), moved)
+    with pytest.raises(ValueError, match="track_encoding"):
+        tiny_config(track_encoding="polar")

@@ -63,8 +63,10 @@ class BenchmarkConfig:
 
     # -- policies (ATM, BC and the ablation variants; one run per seed) --
     policy_preset: str = "small"
-    policy_max_steps: int = 500
-    policy_batch_size: int = 64
+    # 600 x 32 = ~2 passes over mw10's 100 labeled episodes: ~6 min per policy here (49 samples/s);
+    # with two policies per seed and 15 min per 200-episode evaluation, a seed costs ~45 min.
+    policy_max_steps: int = 600
+    policy_batch_size: int = 32
     policy_lr: float = 5e-4
 
     # -- closed-loop evaluation --
@@ -117,7 +119,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         "tracks_batch_size": 32,
         "tracks_warmup_epochs": 0.0,
         "policy_max_steps": 200,
-        "policy_batch_size": 32,
         "seeds": 1,
         "eval_episodes": 10,
         "videos": 1,
@@ -173,7 +174,11 @@ class Method:
     track_model: str = "track_transformer"  # folder of the track transformer it uses
 
     def stage_config(self, cfg: BenchmarkConfig) -> dict[str, Any]:
-        return {"method": self.name, "bc": self.bc, "policy_overrides": dict(self.policy_overrides),
+        from anytraj.models.configuration_track_policy import policy_config_from_preset
+
+        # the resolved model config: a changed preset default re-runs the stage like a changed flag
+        model = policy_config_from_preset(cfg.policy_preset, bc_mode=self.bc, **dict(self.policy_overrides))
+        return {"method": self.name, "model": model.to_dict(), "bc": self.bc, "policy_overrides": dict(self.policy_overrides),
                 "labeled_per_task": self.labeled_per_task or cfg.labeled_per_task,
                 "track_model": None if self.bc else self.track_model, "preset": cfg.policy_preset,
                 "max_steps": cfg.policy_max_steps, "batch_size": cfg.policy_batch_size, "lr": cfg.policy_lr}  # fmt: skip
@@ -286,6 +291,7 @@ def _track_stage(
     progress: bool,
     **model_overrides: Any,
 ) -> str:
+    from anytraj.models.configuration_track_transformer import config_from_preset
     from anytraj.training.config import TrainConfig
     from anytraj.training.track_transformer import train_track_transformer
 
@@ -293,7 +299,8 @@ def _track_stage(
     train_cfg = TrainConfig(out_dir=str(run_dir), epochs=cfg.tracks_epochs, max_steps=cfg.tracks_max_steps,
                             batch_size=cfg.tracks_batch_size, lr=cfg.tracks_lr,
                             warmup_epochs=cfg.tracks_warmup_epochs, seed=0, progress=progress)  # fmt: skip
-    config = {"preset": cfg.tracks_preset, "overrides": model_overrides, "train": train_cfg.to_dict()}
+    model = config_from_preset(cfg.tracks_preset, **model_overrides).to_dict()  # preset defaults included
+    config = {"preset": cfg.tracks_preset, "overrides": model_overrides, "model": model, "train": train_cfg.to_dict()}
 
     def run(resume: bool) -> None:
         resume = resume and (run_dir / "resume" / "training_state.pt").exists()

@@ -124,13 +124,15 @@ class PolicyWindowDataset(torch.utils.data.Dataset):
         action_norm: Normalizer,
         proprio_norm: Normalizer,
         cfg: PolicyWindowConfig,
+        allow_action_free: bool = False,
     ) -> None:
+        """`allow_action_free`: also take episodes whose stored actions are for analysis only (offline scoring)."""
         self.path, self.views, self.cfg, self.epoch = Path(dataset), views, cfg, 0
         self.tracks = track_cache
         with Dataset(self.path) as ds:
             self.data = {}
             for demo in demos:
-                if not ds.attrs(demo)["has_actions"]:
+                if not allow_action_free and not ds.attrs(demo)["has_actions"]:
                     raise ValueError(f"{self.path} {demo}: action-free episode given to policy training")
                 ep = ds.episode(demo, keys=list(PROPRIO_KEYS))
                 self.data[demo] = (

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from anytraj.config_io import dataclass_from_dict
 
@@ -52,6 +52,15 @@ class TrackPolicyConfig:
     track_horizon: int = 16
     # L, the first L of the track_horizon steps that the policy uses (paper ablation: 4, 8, 16).
     track_length: int = 16
+    # How the tracks enter the network. "absolute": the normalized positions as predicted. "relative":
+    # step 0 carries the point's current position centred on the image (p_0 - 0.5), steps 1.. its
+    # motion (p_l - p_0) * track_motion_scale. The grid is fixed, so in absolute form the motion is a
+    # ~0.02 ripple on ~0.5 constants: measured on mw3 (demo scale), an ATM policy fed absolute tracks
+    # fitted worse than BC (held-out action MSE 0.48 vs 0.34) and barely reacted to the motion
+    # (0.50 with every point held still).
+    track_encoding: Literal["absolute", "relative"] = "relative"
+    # Motion multiplier of the relative encoding: 10 maps a typical 1-13 px move at 128 px to ~0.1-1.
+    track_motion_scale: float = 10.0
 
     # -- spatial encoder (one transformer over the tokens of one timestep, shared over time) --
     # Token width of the spatial encoder.
@@ -128,6 +137,8 @@ class TrackPolicyConfig:
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.track_encoding not in ("absolute", "relative"):
+            raise ValueError(f"track_encoding must be 'absolute' or 'relative', got {self.track_encoding!r}")
 
     @property
     def num_patches(self) -> int:

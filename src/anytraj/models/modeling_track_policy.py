@@ -259,6 +259,15 @@ class TrackPolicy(nn.Module):
 
     # -- the network ----------------------------------------------------------------------------------
 
+    def encode_tracks(self, tracks: torch.Tensor) -> torch.Tensor:
+        """(..., L, 2) normalized positions -> the network's track input (see `track_encoding`)."""
+        c = self.config
+        if c.track_encoding == "absolute":
+            return tracks
+        start = tracks[..., :1, :]  # (..., 1, 2)
+        motion = (tracks[..., 1:, :] - start) * c.track_motion_scale  # (..., L-1, 2)
+        return torch.cat([start - 0.5, motion], dim=-2)  # (..., L, 2)
+
     def _actions(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """A checked batch -> predicted actions (B, T, A) float32."""
         c = self.config
@@ -270,7 +279,7 @@ class TrackPolicy(nn.Module):
         if c.bc_mode or not (c.early_fusion or c.late_fusion):
             tracks = images.new_zeros(B, T, V, K, L, 2)  # (B, T, V, K, L, 2)
         else:
-            tracks = batch["tracks"][:, :, :, :, :L].to(images.dtype)  # (B, T, V, K, L, 2)
+            tracks = self.encode_tracks(batch["tracks"][:, :, :, :, :L].to(images.dtype))  # (B, T, V, K, L, 2)
 
         # --- spatial encoder: B*T independent sequences ---
         x = images.reshape(B * T, V, 3, *images.shape[-2:])  # (B*T, V, 3, S, S)
