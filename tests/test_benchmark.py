@@ -81,6 +81,11 @@ def test_tiny_benchmark_end_to_end(tmp_path, capsys):
             assert all(t["episodes"] == 1 and 0 <= t["successes"] <= 1 for t in seed["tasks"].values())
     assert results["methods"]["atm"]["seeds"]["0"]["videos"], "seed 0 keeps a rollout video per task"
     assert results["track_prediction"]["all"]["windows"] > 0
+    offline = results["offline_action_mse"]
+    assert set(offline) == set(results["methods"]) and set(offline["atm"]) == {"0", "1"}
+    assert "mse_static_tracks" in offline["atm"]["0"]["errors"]["all"]  # ATM: also with the tracks held still
+    assert "mse_static_tracks" not in offline["bc"]["1"]["errors"]["all"]
+    assert offline["bc"]["0"]["errors"]["all"]["frames"] > 0
     assert results["config"]["ablations"] == ["track_length", "fusion"]
     html = (out / "report.html").read_text()
     assert "data:image/png;base64," in html and "data:video/mp4;base64," in html

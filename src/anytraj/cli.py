@@ -333,6 +333,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval_offline(args: argparse.Namespace) -> int:
+    from anytraj.evaluation.policy_offline import format_offline_errors, offline_action_errors
+
+    results = offline_action_errors(args.checkpoint, args.dataset, split=args.split, progress=not args.quiet)
+    print(f"{args.checkpoint} on the '{args.split}' episodes of {args.dataset} (normalized action units)")
+    print(format_offline_errors(results))
+    if args.json:
+        _write_json(args.json, {"checkpoint": str(args.checkpoint), "split": args.split, "errors": results})
+    return 0
+
+
 def cmd_bench_policy(args: argparse.Namespace) -> int:
     from anytraj.evaluation.bench_policy import bench_policy, write_policy_report
 
@@ -468,6 +479,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_train_args(p, lr=5e-4, batch_size=64, epochs=20)
     p.set_defaults(func=cmd_train_policy)
+
+    p = sub.add_parser(
+        "eval-offline", help="a policy's action error vs the expert on held-out episodes (ATM: also with still tracks)"
+    )
+    p.add_argument("checkpoint", type=Path, help="a policy checkpoint folder, e.g. runs/atm/last")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--split", default="valid", help="valid (default: held-out action-free episodes), all, ...")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval_offline)
 
     p = sub.add_parser(
         "benchmark", help="the paper's experiment end to end: collect, annotate, train, evaluate ATM vs BC, report"

@@ -13,6 +13,7 @@ Run folder:
     track_eval.json             held-out track prediction error vs "points stay still"
     policies/seed<S>/<method>/  policy run folders (last/ is evaluated)
     evals/seed<S>/<method>.json closed-loop results (+ <method>_videos/ for seed 0)
+    evals/seed<S>/<method>.offline.json   held-out action error vs the expert (eval-offline)
     results.json, report.md, report.html, success.png
 """
 
@@ -234,6 +235,7 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | Path, command: str = "", prog
         upstream = [data_fp] + ([] if method.bc else [track_fps[method.track_model]])
         train_fp = _policy_stage(cfg, out, runner, dataset, method, seed, upstream, progress)
         _eval_stage(cfg, out, runner, method, seed, tasks, train_fp, progress)
+        _offline_stage(out, runner, dataset, method, seed, train_fp)
         results = write_results(cfg, out, runner, methods, command)  # a partial run still has a report
     return results
 
@@ -395,6 +397,22 @@ def _eval_stage(
     runner.run(f"seed{seed}/{method.name}/eval", dataclasses.asdict(eval_cfg), [path, videos], run, upstream=[train_fp])
 
 
+def _offline_stage(out: Path, runner: StageRunner, dataset: Path, method: Method, seed: int, train_fp: str) -> None:
+    """Held-out action error against the expert (and, for ATM, with the tracks held still)."""
+    from anytraj.data.format import Dataset
+    from anytraj.evaluation.policy_offline import offline_action_errors
+
+    path = out / "evals" / f"seed{seed}" / f"{method.name}.offline.json"
+    with Dataset(dataset) as ds:
+        split = "valid" if "valid" in ds.splits() and ds.mask("valid") else "all"  # tiny runs hold nothing out
+
+    def run(resume: bool) -> None:
+        checkpoint = out / "policies" / f"seed{seed}" / method.name / "last"
+        write_json_atomic(path, {"split": split, "errors": offline_action_errors(checkpoint, dataset, split)})
+
+    runner.run(f"seed{seed}/{method.name}/offline", {"split": split}, [path], run, upstream=[train_fp])
+
+
 def write_results(
     cfg: BenchmarkConfig, out: Path, runner: StageRunner, methods: list[Method], command: str = ""
 ) -> dict:
@@ -409,6 +427,7 @@ def write_results(
         "versions": software_versions(),
         "methods": {},
         "track_prediction": None,
+        "offline_action_mse": {},  # method -> seed -> {"split", "errors": {task | "all": {"mse", ...}}}
         "stages": runner.stage_times(),
     }
     finished = {r.name for r in runner.records}
@@ -426,6 +445,14 @@ def write_results(
             seeds[str(seed)] = {"tasks": tasks, "videos": videos}
         if seeds:
             results["methods"][method.name] = {"description": method.description, "seeds": seeds}
+        offline = {}
+        for seed in range(cfg.seeds):
+            if f"seed{seed}/{method.name}/offline" in finished:
+                offline[str(seed)] = json.loads(
+                    (out / "evals" / f"seed{seed}" / f"{method.name}.offline.json").read_text()
+                )
+        if offline:
+            results["offline_action_mse"][method.name] = offline
     track_eval = out / "track_eval.json"
     if track_eval.exists():
         results["track_prediction"] = json.loads(track_eval.read_text())["results"]

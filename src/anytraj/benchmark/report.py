@@ -185,6 +185,29 @@ def _stage_table(stages: list[dict]) -> Table:
     return ["stage", "wall time", ""], rows
 
 
+def _mean_std(values: list[float]) -> str:
+    return f"{np.mean(values):.3f} ± {np.std(values):.3f}" if len(values) > 1 else f"{values[0]:.3f}"
+
+
+def _offline_table(offline: dict[str, dict]) -> Table:
+    """Held-out action MSE per method (mean ± std over seeds), and for ATM variants with the tracks held still."""
+    header = ["method", "seeds", "held-out action MSE", "with tracks held still"]
+    rows = []
+    for method, seeds in offline.items():
+        overall = [s["errors"]["all"] for s in seeds.values()]
+        still = [e["mse_static_tracks"] for e in overall if "mse_static_tracks" in e]
+        rows.append(
+            [method, str(len(overall)), _mean_std([e["mse"] for e in overall]), _mean_std(still) if still else "-"]
+        )
+    return header, rows
+
+
+OFFLINE_TEXT = ("MSE of the policy's action at the newest frame of each window against the expert's, in normalized action "
+                "units, on held-out action-free episodes (their actions are kept for analysis only). 'Held still': the "
+                "same ATM policy given tracks in which every point stays where it is; the gap is how much it relies "
+                "on the predicted motion.")  # fmt: skip
+
+
 def _versions_table(versions: dict[str, str]) -> Table:
     return ["package", "version"], [[name, str(v)] for name, v in versions.items()]
 
@@ -274,6 +297,9 @@ def _markdown(results: dict, summary: dict[str, dict]) -> str:
     if results.get("track_prediction"):
         parts += ["## Track prediction", "", "Pixel errors of predicted tracks against the stay-still baseline.", ""]
         parts += [_md_table(_track_table(results["track_prediction"])), ""]
+    if results.get("offline_action_mse"):
+        parts += ["## Held-out action error", "", OFFLINE_TEXT, ""]
+        parts += [_md_table(_offline_table(results["offline_action_mse"])), ""]
     if videos := _md_videos(results):
         parts += ["## Videos", ""] + videos + [""]
     if results.get("notes"):
@@ -416,6 +442,9 @@ def _html(results: dict, summary: dict[str, dict], chart: bytes, run_dir: Path, 
             "<p>Pixel errors of predicted tracks against the stay-still baseline.</p>",
         ]
         parts.append(_html_table(_track_table(results["track_prediction"])))
+    if results.get("offline_action_mse"):
+        parts += ["<h2>Held-out action error</h2>", f"<p>{_esc(OFFLINE_TEXT)}</p>"]
+        parts.append(_html_table(_offline_table(results["offline_action_mse"])))
     parts += _html_videos(results, run_dir, max_videos)
     if results.get("notes"):
         parts += ["<h2>Notes</h2>", "<ul>"] + [f"<li>{_esc(n)}</li>" for n in results["notes"]] + ["</ul>"]
