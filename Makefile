@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml scripts/install_system_deps.sh
 	touch $(STAMP)
 
 demo: $(STAMP)
-	# The whole pipeline on mw3 at the demo scale (~15 min on 2 cores): collect, annotate, train the
+	# The whole pipeline on mw3 at the demo scale (11 min measured on 2 cores): collect, annotate, train the
 	# track transformer, train + evaluate ATM and BC, report. Cached: a second run only re-prints.
 	$(BIN)/anytraj benchmark --preset demo --out runs/demo
 	$(BIN)/anytraj viz tracks runs/demo/data/mw3.h5 --episode 0 --view agentview --out runs/demo/tracks_agentview.mp4
