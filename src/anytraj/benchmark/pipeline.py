@@ -317,21 +317,28 @@ def track_checkpoint(run_dir: Path) -> Path:
     return run_dir / "best" if (run_dir / "best" / "model.safetensors").exists() else run_dir / "last"
 
 
+def held_out_split(dataset: Path) -> str:
+    """ "valid" when the dataset holds episodes out, else "all" (a dataset too small for it: tiny runs)."""
+    from anytraj.data.format import Dataset
+
+    with Dataset(dataset) as ds:
+        return "valid" if "valid" in ds.splits() and ds.mask("valid") else "all"
+
+
 def _track_eval_stage(cfg: BenchmarkConfig, out: Path, runner: StageRunner, dataset: Path, track_fp: str) -> None:
     from anytraj.data.format import Dataset
     from anytraj.evaluation.track_prediction import evaluate_track_model
     from anytraj.text.encoder import TextEncoderConfig, embed_instructions
-    from anytraj.training.track_transformer import load_track_transformer
+    from anytraj.training.track_transformer import load_track_transformer, split_demos
 
     path = out / "track_eval.json"
 
     def run(resume: bool) -> None:
         checkpoint = track_checkpoint(out / "track_transformer")
         model, meta = load_track_transformer(checkpoint)
+        split = held_out_split(dataset)
         with Dataset(dataset) as ds:
-            demos = ds.mask("valid") if "valid" in ds.splits() else []
-            split = "valid" if demos else "all"  # a dataset too small to hold episodes out (tiny runs)
-            demos = demos or list(ds.demo_names)
+            demos = split_demos(ds, split)
             instructions = sorted({str(ds.attrs(d)["instruction"]) for d in demos})
         embeddings = embed_instructions(instructions, TextEncoderConfig(**meta["text_encoder"]))
         views = meta["dataset"]["views"]
@@ -399,12 +406,10 @@ def _eval_stage(
 
 def _offline_stage(out: Path, runner: StageRunner, dataset: Path, method: Method, seed: int, train_fp: str) -> None:
     """Held-out action error against the expert (and, for ATM, with the tracks held still)."""
-    from anytraj.data.format import Dataset
     from anytraj.evaluation.policy_offline import offline_action_errors
 
     path = out / "evals" / f"seed{seed}" / f"{method.name}.offline.json"
-    with Dataset(dataset) as ds:
-        split = "valid" if "valid" in ds.splits() and ds.mask("valid") else "all"  # tiny runs hold nothing out
+    split = held_out_split(dataset)
 
     def run(resume: bool) -> None:
         checkpoint = out / "policies" / f"seed{seed}" / method.name / "last"
