@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 from anytraj.data.format import Dataset
+from anytraj.data.tracks_sidecar import TrackSidecar
 from anytraj.data.video_import import import_videos
-from anytraj.tracking.annotate import AnnotateConfig, TrackSidecar, annotate
+from anytraj.tracking.annotate import AnnotateConfig, annotate
 from anytraj.tracking.sampling import SamplingConfig
 from anytraj.viz.tracks import write_video
 

@@ -10,6 +10,7 @@ import pytest
 from anytraj.benchmark.pipeline import ABLATIONS, BenchmarkConfig, benchmark_config, methods_for, run_benchmark
 from anytraj.benchmark.stages import StageRunner
 from anytraj.cli import main
+from anytraj.data.format import Dataset
 
 
 def quiet(_: str) -> None:
@@ -105,7 +106,10 @@ def test_tiny_benchmark_end_to_end(tmp_path, capsys):
     # A changed policy setting re-runs policies and evaluations only.
     changed = run_benchmark(benchmark_config("tiny", policy_lr=1e-3), out, progress=False)
     skipped = {s["name"]: s["skipped"] for s in changed["stages"]}
-    assert skipped["collect"] and skipped["annotate"] and skipped["track_transformer"] and skipped["track_eval"]
+    # cached stages are not even visited upstream of cached ones: collect is cached or untouched
+    assert (
+        skipped.get("collect", True) and skipped["annotate"] and skipped["track_transformer"] and skipped["track_eval"]
+    )
     assert not skipped["seed0/atm/train"] and not skipped["seed1/bc/eval"]
     assert list(changed["methods"]) == ["atm", "bc"]
 
@@ -113,22 +117,88 @@ def test_tiny_benchmark_end_to_end(tmp_path, capsys):
 def test_a_given_dataset_is_used_as_it_is_or_annotated(tmp_path, tiny_dataset, tiny_tracks):
     import shutil
 
-    from anytraj.benchmark.pipeline import _data_stages
+    from anytraj.benchmark.pipeline import Graph, _data_steps
 
     cfg = benchmark_config("tiny", dataset=tiny_dataset, tasks="reach,button-press-topdown")
     runner = StageRunner(tmp_path / "run", log=quiet)
-    dataset, fp = _data_stages(cfg, tmp_path / "run", runner, cfg.task_list(), progress=False)
-    assert str(dataset) == str(Path(tiny_dataset).resolve())
-    assert [r.name for r in runner.records] == ["dataset", "tracks"]  # its sidecar is taken as it is
-    assert _data_stages(cfg, tmp_path / "run", runner, cfg.task_list(), progress=False)[1] == fp
-    assert runner.records[-1].skipped
+    dataset, step, split = _data_steps(cfg, tmp_path / "run", cfg.task_list(), progress=False)
+    assert str(dataset) == str(Path(tiny_dataset).resolve()) and split in ("valid", "all")
+    Graph(runner).ensure(step)
+    # collected and annotated by anytraj: the same stages (and fingerprints) as the benchmark's own
+    assert [r.name for r in runner.records] == ["collect", "annotate"]
+    with Dataset(tiny_dataset) as ds:
+        assert step.upstream[0].config == json.loads(json.dumps(ds.env_args["collect"]))
+    assert _data_steps(cfg, tmp_path / "run", cfg.task_list(), progress=False)[1].fp == step.fp
 
     bare = tmp_path / "bare.h5"
     shutil.copy(tiny_dataset, bare)  # no sidecar: the benchmark annotates it
     cfg = benchmark_config("tiny", dataset=str(bare))
     runner = StageRunner(tmp_path / "run2", log=quiet)
-    _data_stages(cfg, tmp_path / "run2", runner, cfg.task_list(), progress=False)
-    assert [r.name for r in runner.records] == ["dataset", "annotate"]
+    _, again, _ = _data_steps(cfg, tmp_path / "run2", cfg.task_list(), progress=False)
+    Graph(runner).ensure(again)
+    assert [r.name for r in runner.records] == ["collect", "annotate"] and again.fp == step.fp
     assert (tmp_path / "bare.tracks.h5").exists()
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        _data_stages(benchmark_config("tiny", dataset=str(tmp_path / "nope.h5")), tmp_path, runner, [], False)
+        _data_steps(benchmark_config("tiny", dataset=str(tmp_path / "nope.h5")), tmp_path, [], False)
+
+
+def test_results_accumulate_across_machines(tmp_path):
+    """A results folder extended run by run, each from a fresh run folder (a new machine): finished
+    (method, seed) entries are reused, the track transformer is restored instead of retrained, and the
+    report holds every entry made under the same protocol."""
+    store = tmp_path / "results"
+
+    def bench(name: str, **overrides):
+        cfg = benchmark_config("tiny", results=str(store), **overrides)
+        out = run_benchmark(cfg, tmp_path / name, progress=False)
+        return out, {s["name"]: s for s in out["stages"]}
+
+    first, _ = bench("a", methods=["bc"], seeds=1)
+    assert list(first["methods"]) == ["bc"] and (store / "entries" / "bc" / "seed0" / "policy").is_dir()
+
+    second, stages = bench("b", methods=["atm"], seeds=1)
+    assert list(second["methods"]) == ["atm", "bc"]  # bc joins from the results folder: same protocol
+    assert second["methods"]["bc"] == first["methods"]["bc"]
+    assert not stages["track_transformer"]["skipped"] and (store / "upstream" / "track_transformer").is_dir()
+
+    third, stages = bench("c", methods=["atm", "bc"], seeds=2)
+    assert stages["seed0/atm/eval"]["source"] == "results" and stages["seed0/bc/offline"]["source"] == "results"
+    assert "seed0/atm/train" not in stages  # nothing it would only have needed for a stored entry ran
+    assert stages["track_transformer"]["source"] == "results"  # restored, not retrained, for seed 1
+    assert not stages["seed1/atm/train"]["skipped"] and not stages["seed1/bc/eval"]["skipped"]
+    assert {m: set(e["seeds"]) for m, e in third["methods"].items()} == {"atm": {"0", "1"}, "bc": {"0", "1"}}
+    assert third["methods"]["atm"]["seeds"]["0"] == second["methods"]["atm"]["seeds"]["0"]
+    report = json.loads((store / "results.json").read_text())
+    assert report["methods"] == third["methods"] and (store / "report.html").exists()
+    assert (tmp_path / "c" / "report.html").exists()
+
+    # another protocol (a different training budget): its entries replace these, the others are left out
+    changed, _ = bench("d", methods=["bc"], seeds=1, policy_lr=1e-3)
+    assert list(changed["methods"]) == ["bc"] and "atm seed 0" in changed["notes"][0]
+
+
+def test_the_committed_mw10_results_are_current_and_extendable(tmp_path):
+    """docs/results/mw10 holds, for every (method, seed) of its recorded configuration, the entry with the
+    fingerprint today's code computes, and the track transformer to restore: a new machine extends the
+    comparison from the committed folder alone (it regenerates only the deterministic dataset)."""
+    from anytraj.benchmark.pipeline import plan_benchmark
+    from anytraj.benchmark.report import write_report
+    from anytraj.benchmark.store import ResultsStore
+    from anytraj.config_io import dataclass_from_dict
+
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / "mw10"
+    recorded = json.loads((root / "results.json").read_text())
+    cfg = dataclass_from_dict(BenchmarkConfig, {**recorded["config"], "results": str(root)}, check_types=False)
+    store = ResultsStore(root)
+    plan = plan_benchmark(cfg, tmp_path / "run", store, progress=False)
+    assert [(m.name, s) for m, s, *_ in plan.runs] == [("atm", 0), ("bc", 0), ("atm", 1), ("bc", 1)]
+    for method, seed, _, evaluation, offline in plan.runs:
+        entry = store.matching(method.name, seed, evaluation.fp)
+        assert entry is not None and entry["offline_fingerprint"] == offline.fp, (method.name, seed)
+    assert store.upstream("track_transformer", plan.upstream["track_transformer"].fp) is not None
+    assert store.upstream("track_eval", plan.track_eval.fp) is not None
+    # ... and a new method's entries would join this report: they share its protocol
+    assert all(e["protocol_fingerprint"] == plan.protocol for e in store.entries())
+    # the results written before entries existed still render with today's report code
+    write_report(json.loads((root / "results_legacy.json").read_text()), tmp_path / "legacy")
+    assert "| door-open | 100 ± 0 % | 0 ± 0 % |" in (tmp_path / "legacy" / "report.md").read_text()

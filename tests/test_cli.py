@@ -2,23 +2,60 @@
 
 from __future__ import annotations
 
+import argparse
+import json
+import subprocess
+import sys
+
 import pytest
 
 from anytraj.cli import build_parser, main
 
 COMMANDS = [
-    ["collect"], ["info"], ["tasks"], ["annotate"], ["import-videos"], ["train-tracks"], ["eval-tracks"],
-    ["train-policy"], ["eval"], ["viz", "tracks"], ["viz", "predict"],
-    ["bench", "collect"], ["bench", "tracking"], ["bench", "tracks"], ["bench", "policy"],
+    ["tasks"], ["collect"], ["info"], ["annotate"], ["import-videos"], ["train-tracks"], ["train-policy"],
+    ["eval"], ["eval-offline"], ["eval-tracks"], ["benchmark"], ["viz"], ["viz", "tracks"], ["viz", "predict"],
+    ["bench"], ["bench", "collect"], ["bench", "tracking"], ["bench", "tracks"], ["bench", "policy"],
 ]  # fmt: skip
 
 
-@pytest.mark.parametrize("command", COMMANDS, ids=" ".join)
+def _subcommands(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()) -> list[list[str]]:
+    found = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, child in action.choices.items():
+                found += [[*prefix, name], *_subcommands(child, (*prefix, name))]
+    return found
+
+
+def test_the_help_tests_cover_every_command():
+    assert sorted(_subcommands(build_parser())) == sorted(COMMANDS)
+
+
+@pytest.mark.parametrize("command", [[], *COMMANDS], ids=lambda c: " ".join(c) or "anytraj")
 def test_every_command_has_help(command, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        build_parser().parse_args([*command, "--help"])
+        main([*command, "--help"])
     assert exit_info.value.code == 0
     assert "usage: anytraj" in capsys.readouterr().out
+
+
+def test_help_shows_the_effective_training_defaults_and_the_registered_policies(capsys):
+    from anytraj.policies import POLICY_TRAIN_DEFAULTS, available_policies
+    from anytraj.training.track_transformer import TRACK_TRAIN_DEFAULTS
+
+    with pytest.raises(SystemExit):
+        main(["train-tracks", "--help"])
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert f"learning rate (default: {TRACK_TRAIN_DEFAULTS['lr']})" in text
+    assert f"(default: {TRACK_TRAIN_DEFAULTS['epochs']})" in text and "{track_train" not in text
+    with pytest.raises(SystemExit):
+        main(["train-policy", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"learning rate (default: {POLICY_TRAIN_DEFAULTS['lr']})" in text
+    assert f"one of {', '.join(available_policies())}" in text
+    with pytest.raises(SystemExit):
+        main(["benchmark", "--help"])
+    assert ", ".join(available_policies()) in " ".join(capsys.readouterr().out.split())
 
 
 def test_bad_input_exits_2_with_a_clear_message(tmp_path, capsys):
@@ -27,3 +64,48 @@ def test_bad_input_exits_2_with_a_clear_message(tmp_path, capsys):
     assert main(["collect", "--tasks", "fly", "--out", str(tmp_path / "x.h5")]) == 2
     assert "unknown Meta-World task" in capsys.readouterr().err
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_train_policy_refuses_bc_with_another_policy(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train-policy", str(tmp_path / "d.h5"), "--bc", "--policy", "atm", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("anytraj train-policy: error:") and "--bc" in err and "--policy atm" in err
+    assert not out.exists()
+
+
+def test_train_policy_refuses_two_track_transformers(tmp_path, capsys):
+    args = ["train-policy", str(tmp_path / "d.h5"), "--out", str(tmp_path / "run"), "--tracks-ckpt", "a",
+            "--upstream", "track_transformer=b"]  # fmt: skip
+    assert main(args) == 2
+    assert "--tracks-ckpt a and --upstream track_transformer=b disagree" in capsys.readouterr().err
+    assert main(["train-policy", "d.h5", "--out", str(tmp_path / "run"), "--upstream", "runs/tt"]) == 2
+    assert "expected KIND=PATH" in capsys.readouterr().err
+
+
+def test_benchmark_refuses_an_unknown_method_naming_the_registered_ones(tmp_path, capsys):
+    from anytraj.policies import available_policies
+
+    assert main(["benchmark", "--methods", "nope", "--out", str(tmp_path / "X"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("anytraj benchmark: error:") and "'nope'" in err
+    assert all(name in err for name in available_policies())
+
+
+def test_eval_defaults_to_the_tasks_the_policy_was_trained_on(tmp_path, capsys):
+    checkpoint = tmp_path / "policy"
+    checkpoint.mkdir()
+    config = {"model_type": "no_such_policy", "model_config": {}, "env": {"env_name": "metaworld"},
+              "dataset": {"tasks": ["reach", "drawer-open"]}}  # fmt: skip
+    (checkpoint / "config.json").write_text(json.dumps(config))
+    (checkpoint / "model.safetensors").write_bytes(b"")
+    assert main(["eval", str(checkpoint), "--episodes", "1"]) == 2  # the fake checkpoint then fails to load
+    captured = capsys.readouterr()
+    assert "tasks: the 2 the policy was trained on (reach, drawer-open)" in captured.out
+    assert "anytraj eval: error:" in captured.err and "no_such_policy" in captured.err
+
+
+def test_python_dash_m_runs_the_cli():
+    proc = subprocess.run([sys.executable, "-m", "anytraj.cli", "--help"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "usage: anytraj" in proc.stdout and "train-policy" in proc.stdout

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from anytraj.data.format import Dataset
+from anytraj.envs import env_name_of, make
 from anytraj.envs.collect import CollectConfig, collect, episode_seed, splits_for
-from anytraj.envs.metaworld_env import MetaWorldEnv
 
 
 def _assert_same_h5(path_a: str | Path, path_b: str | Path) -> None:
@@ -38,6 +38,15 @@ def _attrs_equal(x, y) -> bool:
 def test_tiny_collect_validates_and_experts_succeeded(tiny_dataset, tiny_config):
     with Dataset(tiny_dataset) as ds:
         assert len(ds) == 4
+        # The env's own env_args (what rebuilds it), then what collect adds.
+        assert list(ds.env_args) == ["env_name", "type", "env_kwargs", "tasks", "collect"]
+        assert ds.env_args["env_name"] == ds.env_args["type"] == "metaworld"
+        assert ds.env_args["env_kwargs"] == {
+            "image_size": 64,
+            "views": {"agentview": "corner2", "eye_in_hand": "gripperPOV"},
+            "max_steps": 500,
+        }
+        assert ds.env_args["collect"]["env_name"] == "metaworld"
         assert ds.views() == ["agentview", "eye_in_hand"]
         for name in ds.demo_names:
             attrs = ds.attrs(name)
@@ -57,12 +66,13 @@ def test_tiny_collect_validates_and_experts_succeeded(tiny_dataset, tiny_config)
 def test_stored_actions_replay_to_the_stored_frames_and_succeed(tiny_dataset):
     with Dataset(tiny_dataset) as ds:
         ep = ds.episode(ds.demo_names[0])
-    env = MetaWorldEnv(ep.task, image_size=64)
-    obs = env.reset(ep.seed)
+        env_args = ds.env_args
+    env = make(env_name_of(env_args), ep.task, **env_args["env_kwargs"])
+    obs, _ = env.reset(seed=ep.seed)
     success = False
     for t in range(ep.length):
         np.testing.assert_array_equal(obs["agentview_rgb"], ep.obs["agentview_rgb"][t], err_msg=f"frame {t}")
-        obs, _, _, info = env.step(ep.actions[t])
+        obs, _, _, _, info = env.step(ep.actions[t])
         success |= info["success"]
     assert success
 
@@ -94,6 +104,8 @@ def test_bad_collect_options_are_rejected():
         CollectConfig(tasks=["reach"], episodes_per_task=2, labeled_per_task=3)
     with pytest.raises(ValueError, match="episodes_per_task"):
         CollectConfig(tasks=["reach"], episodes_per_task=0)
+    with pytest.raises(ValueError, match=r"unknown env 'gazebo'.*metaworld"):
+        CollectConfig(tasks=["reach"], env_name="gazebo")
 
 
 def test_existing_output_is_not_overwritten_without_consent(tiny_dataset, tiny_config):

@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 import torch
 
-from anytraj.tracking.base import TRACKERS
 from anytraj.tracking.cotracker import (
     CHECKPOINT_ENV,
     CoTrackerTracker,
     _from_model_outputs,
     _to_model_inputs,
 )
+from anytraj.tracking.registry import TRACKERS
 
 T, H, W = 5, 12, 16
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from anytraj.tracking.base import TRACKERS
 from anytraj.tracking.lk import LucasKanadeTracker
+from anytraj.tracking.registry import TRACKERS
 from synthetic_video import moving_square_video as synthetic_video
 
 SIZE, T = 128, 24

@@ -1,4 +1,4 @@
-"""Meta-World env: determinism, upright cameras, state restore, geometry."""
+"""Meta-World env (built through the factory): determinism, upright cameras, state restore, geometry."""
 
 from __future__ import annotations
 
@@ -6,19 +6,22 @@ import numpy as np
 import pytest
 
 from anytraj.data.format import Dataset
+from anytraj.envs import env_from_episode, env_spec, make, resolve_tasks
 from anytraj.envs.camera import project, unproject
-from anytraj.envs.metaworld_env import MetaWorldEnv
-from anytraj.envs.tasks import INSTRUCTIONS, MT50, SUITES, resolve_tasks
+
+
+def _env(task: str, **kwargs):
+    return make("metaworld", task, **kwargs)
 
 
 def _rollout(task: str, seed: int, steps: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    env = MetaWorldEnv(task, image_size=64)
-    obs = env.reset(seed)
+    env = _env(task, image_size=64)
+    obs, _ = env.reset(seed=seed)
     frames, actions = [], []
     for _ in range(steps):
         frames.append(obs["agentview_rgb"])
         actions.append(env.expert_action())
-        obs, _, _, _ = env.step(actions[-1])
+        obs, _, _, _, _ = env.step(actions[-1])
     env.close()
     return frames, actions
 
@@ -32,26 +35,34 @@ def test_same_seed_same_frames_and_expert_actions():
 
 
 def test_different_seeds_move_objects():
-    env = MetaWorldEnv("push", image_size=64)
-    first = env.reset(1)["mw_state"][4:7].copy()  # object position
-    second = env.reset(2)["mw_state"][4:7]
+    env = _env("push", image_size=64)
+    first = env.reset(seed=1)[0]["mw_state"][4:7].copy()  # object position
+    second = env.reset(seed=2)[0]["mw_state"][4:7]
     assert np.linalg.norm(first - second) > 1e-3
 
 
 def test_observation_keys_shapes_and_dtypes():
-    env = MetaWorldEnv("reach", image_size=(48, 64))
-    obs = env.reset(0)
+    env = _env("reach", image_size=(48, 64))
+    obs, _ = env.reset(seed=0)
     assert obs["agentview_rgb"].shape == (48, 64, 3) and obs["agentview_rgb"].dtype == np.uint8
     assert obs["eye_in_hand_rgb"].shape == (48, 64, 3)
     assert obs["ee_pos"].shape == (3,) and obs["ee_pos"].dtype == np.float32
     assert obs["gripper_states"].shape == (1,)
-    obs, reward, done, info = env.step(np.zeros(4, dtype=np.float32))
-    assert isinstance(info["success"], bool) and isinstance(reward, float) and not done
+    obs, reward, terminated, truncated, info = env.step(np.zeros(4, dtype=np.float32))
+    assert isinstance(info["success"], bool) and isinstance(reward, float) and not terminated and not truncated
+    assert env.observation_space.contains(obs)
+
+
+def test_episode_is_truncated_exactly_at_max_steps_and_never_terminates():
+    env = _env("reach", image_size=32, max_steps=5)
+    env.reset(seed=0)
+    ends = [env.step(np.zeros(4, dtype=np.float32))[2:4] for _ in range(5)]
+    assert ends == [(False, False)] * 4 + [(False, True)]
 
 
 def test_bad_action_is_rejected_with_its_shape():
-    env = MetaWorldEnv("reach", image_size=32)
-    env.reset(0)
+    env = _env("reach", image_size=32)
+    env.reset(seed=0)
     with pytest.raises(ValueError, match=r"shape \(4,\)"):
         env.step(np.zeros(3))
     with pytest.raises(ValueError, match="NaN"):
@@ -59,8 +70,8 @@ def test_bad_action_is_rejected_with_its_shape():
 
 
 def test_agentview_is_upright_and_projection_matches_rendered_geometry():
-    env = MetaWorldEnv("reach", image_size=128)
-    env.reset(0)
+    env = _env("reach", image_size=128)
+    env.reset(seed=0)
     K, pose = env.camera_intrinsics("agentview"), env.camera_extrinsics("agentview")
     (_, v_table), (_, v_above) = project(np.array([[0, 0.6, 0.0], [0, 0.6, 0.5]]), K, pose)[0]
     assert v_above < v_table, "a point above the table must appear higher in an upright image"
@@ -76,8 +87,8 @@ def test_agentview_is_upright_and_projection_matches_rendered_geometry():
 
 
 def test_tcp_projects_onto_gripper_pixels():
-    env = MetaWorldEnv("reach", image_size=128)
-    obs = env.reset(3)
+    env = _env("reach", image_size=128)
+    obs, _ = env.reset(seed=3)
     uv, _ = project(
         obs["ee_pos"][None].astype(np.float64), env.camera_intrinsics("agentview"), env.camera_extrinsics("agentview")
     )
@@ -89,9 +100,13 @@ def test_tcp_projects_onto_gripper_pixels():
 
 
 def test_every_mt50_task_has_an_instruction_and_suites_resolve():
-    assert len(MT50) == 50 and all(INSTRUCTIONS[t] for t in MT50)
-    assert len(SUITES["mw10"]) == 10 and set(SUITES["mw3"]) <= set(MT50)
+    spec = env_spec("metaworld")
+    mt50 = spec.suites["mt50"]
+    assert len(mt50) == 50 and all(spec.instructions[t] for t in mt50)
+    assert [spec.task_index(t) for t in mt50] == list(range(50))
+    assert len(spec.suites["mw10"]) == 10 and set(spec.suites["mw3"]) <= set(mt50)
     assert resolve_tasks("mw3", "push,reach-v3") == ["push", "reach"]
+    assert resolve_tasks("mw3") == ["reach", "drawer-close", "button-press-topdown"]
     with pytest.raises(ValueError, match="unknown Meta-World task"):
         resolve_tasks(None, "push,fly")
     with pytest.raises(ValueError, match="unknown suite"):
@@ -102,7 +117,7 @@ def test_restored_state_rerenders_stored_frames_pixel_for_pixel(tiny_dataset):
     with Dataset(tiny_dataset) as ds:
         for name in ds.demo_names[:2]:
             episode = ds.episode(name)
-            env = MetaWorldEnv.from_episode(episode)
+            env = env_from_episode(episode)
             for t in range(0, episode.length, 7):
                 env.set_state(episode.states[t])
                 for view in env.views:

@@ -14,9 +14,9 @@ import torch
 from anytraj import load_policy
 from anytraj.data.format import Dataset
 from anytraj.data.policy_windows import Normalizer, PolicyWindowConfig, PolicyWindowDataset
-from anytraj.envs.metaworld_env import MetaWorldEnv
+from anytraj.envs import make
+from anytraj.policies import labeled_demos, train_policy
 from anytraj.training.config import TrainConfig
-from anytraj.training.policy import labeled_demos, train_policy
 from anytraj.training.track_transformer import train_track_transformer
 
 TINY_TT = {"dim": 32, "depth": 1, "heads": 2}
@@ -33,31 +33,28 @@ def _cfg(out, steps: int) -> TrainConfig:
 def policies(tiny_dataset, tiny_tracks, tmp_path_factory):
     root = tmp_path_factory.mktemp("policy")
     tt = train_track_transformer(tiny_dataset, _cfg(root / "tt", 4), model_overrides=TINY_TT)
-    atm = train_policy(
-        tiny_dataset, _cfg(root / "atm", 4), tracks_ckpt=tt.last_path, labeled_per_task=1, model_overrides=TINY_POLICY
-    )
-    bc = train_policy(
-        tiny_dataset, _cfg(root / "bc", 4), tracks_ckpt=None, bc=True, labeled_per_task=1, model_overrides=TINY_POLICY
-    )
+    atm = train_policy("atm", tiny_dataset, _cfg(root / "atm", 4), upstream={"track_transformer": tt.last_path},
+                       labeled_per_task=1, overrides=TINY_POLICY)  # fmt: skip
+    bc = train_policy("bc", tiny_dataset, _cfg(root / "bc", 4), labeled_per_task=1, overrides=TINY_POLICY)
     return {"atm": atm.last_path, "bc": bc.last_path, "tt": tt.last_path}
 
 
 def test_run_folder_is_self_contained(policies):
     meta = json.loads((policies["atm"] / "config.json").read_text())
-    assert meta["method"] == "atm" and meta["track_transformer"] == "../track_transformer"
+    assert meta["policy"] == meta["method"] == "atm" and meta["track_transformer"] == "../track_transformer"
     assert (policies["atm"].parent / "track_transformer" / "model.safetensors").exists()
     assert json.loads((policies["bc"] / "config.json").read_text())["track_transformer"] is None
     assert set(meta["normalization"]) >= {"actions", "proprio"}
 
 
 def test_select_action_is_deterministic_and_in_range(policies):
-    env = MetaWorldEnv("reach", image_size=64)
+    env = make("metaworld", "reach", image_size=64)
     for kind in ("atm", "bc"):
         runs = []
         for _ in range(2):
             policy = load_policy(policies[kind])
             policy.reset(env.instruction)
-            obs = env.reset(11)
+            obs, _ = env.reset(seed=11)
             actions = []
             for _ in range(4):
                 actions.append(policy.select_action(obs))
@@ -65,7 +62,12 @@ def test_select_action_is_deterministic_and_in_range(policies):
             runs.append(np.stack(actions))
         np.testing.assert_array_equal(runs[0], runs[1])
         assert runs[0].shape == (4, 4) and np.all(np.abs(runs[0]) <= 1)
-    assert policy.last_tracks.shape == (2, 32, 16, 2)
+        assert policy.policy_type == kind
+    assert policy.extras() == {}  # BC shows no tracks
+    atm = load_policy(policies["atm"])
+    atm.reset(env.instruction)
+    atm.select_action(env.reset(seed=11)[0])
+    assert atm.extras()["tracks"].shape == (2, 32, 16, 2) and atm.last_tracks is atm.extras()["tracks"]
 
 
 def test_checkpoint_loads_in_a_fresh_process_and_evaluates(policies, tmp_path):
@@ -94,7 +96,7 @@ def test_views_that_do_not_match_give_a_clear_error(policies):
 
 def test_atm_needs_a_track_transformer(tiny_dataset, tmp_path):
     with pytest.raises(ValueError, match="--tracks-ckpt"):
-        train_policy(tiny_dataset, _cfg(tmp_path, 1), tracks_ckpt=None, labeled_per_task=1)
+        train_policy("atm", tiny_dataset, _cfg(tmp_path, 1), labeled_per_task=1)
 
 
 def test_random_shift_moves_images_and_cached_tracks_together(tiny_dataset):

@@ -8,7 +8,8 @@ import pytest
 
 from anytraj.data.format import Dataset
 from anytraj.envs.mujoco_views import MujocoViews
-from anytraj.tracking.base import TrackContext, make_tracker
+from anytraj.tracking.base import TrackContext
+from anytraj.tracking.registry import make_tracker
 from anytraj.tracking.sim import track_in_scene
 
 # A box slides along x under a fixed top-down camera; a floating roof hides it mid-way.
@@ -166,3 +167,12 @@ def test_bad_input_gives_clear_errors(tiny_dataset):
     episode.states = None
     with pytest.raises(ValueError, match="no states"):
         tracker.track(video, np.array([[0, 0.5, 0.5]]), context)
+
+
+def test_episode_of_an_unregistered_simulator_names_the_registered_ones(tiny_dataset):
+    with Dataset(tiny_dataset) as ds:
+        episode = ds.episode(ds.demo_names[0])
+    episode.sim_attrs = {**episode.sim_attrs, "simulator": "gazebo"}
+    context = TrackContext(view="agentview", episode=episode, source="tiny demo_0")
+    with pytest.raises(ValueError, match=r"unknown env 'gazebo'; registered envs: .*metaworld"):
+        make_tracker("sim").track(episode.obs["agentview_rgb"], np.array([[0, 0.5, 0.5]]), context)

@@ -116,6 +116,9 @@ def test_tiny_model_overfits_tiny_batch(overrides):
     model = tiny(dropout=0.0, **overrides)
     b = make_batch(model.config, B=4)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=0.0)
+    # Decayed to zero: at a constant lr the L1 loss oscillates at the end, and where it stops then
+    # depended on the torch thread count (float summation order), not on whether the model fits.
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=300)
     gen = torch.Generator().manual_seed(0)
     model.train()
     first = None
@@ -125,6 +128,7 @@ def test_tiny_model_overfits_tiny_batch(overrides):
         opt.zero_grad()
         loss.backward()
         opt.step()
+        schedule.step()
     print(f"overfit {overrides}: {first} -> {metrics}")
     assert metrics["loss"] < first["loss"] / 10
     assert metrics["track_loss"] < first["track_loss"] / 10

@@ -67,7 +67,7 @@ def test_samples_hold_visible_points_and_are_reproducible(tiny_dataset, tiny_tra
 
 
 def test_unaugmented_tracks_start_at_the_annotated_positions(tiny_dataset, tiny_tracks):
-    from anytraj.tracking.annotate import TrackSidecar
+    from anytraj.data.tracks_sidecar import TrackSidecar
 
     with Dataset(tiny_dataset) as ds:
         demo = ds.demo_names[0]

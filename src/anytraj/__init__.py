@@ -9,7 +9,7 @@ __version__ = "0.1.0"
 
 
 def load_policy(path):
-    """Rebuild a trained policy (see `anytraj.evaluation.policy_runtime.load_policy`)."""
-    from anytraj.evaluation.policy_runtime import load_policy as _load_policy
+    """Rebuild a trained policy from its checkpoint folder (see `anytraj.policies.load_policy`)."""
+    from anytraj.policies import load_policy as _load_policy
 
     return _load_policy(path)

@@ -1,10 +1,17 @@
 """The paper's experiment as one command (`anytraj benchmark`).
 
 collect (expert episodes: `labeled_per_task` with actions, the rest action-free) -> annotate
-(sim tracks) -> train the track transformer on every episode's video -> its held-out track
-error -> per seed: train ATM and BC on the labeled episodes, evaluate each in closed loop ->
-results.json + report.md + report.html. Ablations add policy variants (and, for image masking,
-a second track transformer) that reuse every cached stage they share with the main methods.
+(sim tracks) -> the upstream stages the methods need (the track transformer, trained on every
+episode's video, and its held-out track error) -> per method and seed: train the policy on the
+labeled episodes, evaluate it in closed loop, and its held-out action error -> results.json +
+report.md + report.html. Methods are data (benchmark/methods.py): any registered policy is one.
+Ablations add variants (and, for image masking, a second track transformer) that reuse every
+cached stage they share with the main methods.
+
+The stages form a graph whose fingerprints are computed before anything runs; a stage runs only
+when something downstream needs it. Finished (method, seed) entries go to a results folder
+(`results`, default: the run folder itself; see store.py): pointed at a committed one, the
+benchmark skips what is there with the same fingerprint and only regenerates what new entries need.
 
 Run folder:
     stages/                     one record per finished stage (see stages.py)
@@ -14,6 +21,7 @@ Run folder:
     policies/seed<S>/<method>/  policy run folders (last/ is evaluated)
     evals/seed<S>/<method>.json closed-loop results (+ <method>_videos/ for seed 0)
     evals/seed<S>/<method>.offline.json   held-out action error vs the expert (eval-offline)
+    entries/, upstream/         the results folder when `results` is not set (see store.py)
     results.json, report.md, report.html, success.png
 """
 
@@ -21,24 +29,35 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import platform
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import date
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from anytraj.benchmark.stages import StageRunner
+from anytraj.benchmark.methods import ABLATIONS, Method, method_by_name, methods_for
+from anytraj.benchmark.stages import StageRunner, fingerprint
+from anytraj.benchmark.store import MAX_STORED_CHECKPOINT_BYTES, ResultsStore
 from anytraj.config_io import dataclass_from_dict, write_json_atomic
-
-ABLATIONS = ("labeled", "track_length", "masking", "fusion")
+from anytraj.envs.factory import DEFAULT_ENV
 
 
 @dataclass
 class BenchmarkConfig:
     """Every knob of the benchmark; `to_dict()` goes into results.json."""
 
+    # -- methods (registered policy names; see benchmark/methods.py) --
+    methods: list[str] = field(default_factory=lambda: ["atm", "bc"])
+    # A results folder meant to be committed (e.g. docs/results/mw10): finished entries are stored
+    # and reused there. None: the run folder.
+    results: str | None = None
+
     # -- tasks and data --
+    # The simulator (a registered env name, see `anytraj.envs.available_envs()`).
+    env: str = DEFAULT_ENV
     suite: str = "mw10"
     # Comma-separated Meta-World tasks; replaces the suite when set.
     tasks: str | None = None
@@ -88,6 +107,10 @@ class BenchmarkConfig:
     workers: int = 2
 
     def __post_init__(self) -> None:
+        if not self.methods:
+            raise ValueError("BenchmarkConfig.methods is empty: name at least one method (e.g. atm,bc)")
+        for name in self.methods:
+            method_by_name(name)  # an unknown name fails here, before anything is written
         unknown = sorted(set(self.ablations) - set(ABLATIONS))
         if unknown:
             raise ValueError(f"unknown ablation(s) {unknown}; expected some of {list(ABLATIONS)}")
@@ -100,9 +123,9 @@ class BenchmarkConfig:
             )
 
     def task_list(self) -> list[str]:
-        from anytraj.envs.tasks import resolve_tasks
+        from anytraj.envs import resolve_tasks
 
-        return resolve_tasks(self.suite, self.tasks)
+        return resolve_tasks(self.suite, self.tasks, env_name=self.env)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -163,153 +186,274 @@ def benchmark_config(preset: str = "cpu", **overrides: Any) -> BenchmarkConfig:
     return dataclass_from_dict(BenchmarkConfig, {**PRESETS[preset], **overrides})
 
 
-@dataclass(frozen=True)
-class Method:
-    """One policy variant: its name in results.json and how it differs from ATM."""
+# ---------------------------------------------------------------------------------------------
+# The stage graph
+
+
+@dataclass
+class Step:
+    """One stage of the graph: what `StageRunner.run` needs, the steps it builds on, and how to
+    restore its outputs from a results folder instead of computing them."""
 
     name: str
-    description: str
-    bc: bool = False
-    policy_overrides: tuple[tuple[str, Any], ...] = ()
-    labeled_per_task: int | None = None  # None: the benchmark's labeled_per_task
-    track_model: str = "track_transformer"  # folder of the track transformer it uses
+    config: dict[str, Any]
+    upstream: list[Step]
+    outputs: list[Path]
+    fn: Callable[[bool], None]
+    restore: Callable[[], bool] | None = None  # copies stored outputs in; True when it did
+    fp: str = ""
 
-    def stage_config(self, cfg: BenchmarkConfig) -> dict[str, Any]:
-        from anytraj.models.configuration_track_policy import policy_config_from_preset
-
-        # the resolved model config: a changed preset default re-runs the stage like a changed flag
-        model = policy_config_from_preset(cfg.policy_preset, bc_mode=self.bc, **dict(self.policy_overrides))
-        return {"method": self.name, "model": model.to_dict(), "bc": self.bc, "policy_overrides": dict(self.policy_overrides),
-                "labeled_per_task": self.labeled_per_task or cfg.labeled_per_task,
-                "track_model": None if self.bc else self.track_model, "preset": cfg.policy_preset,
-                "max_steps": cfg.policy_max_steps, "batch_size": cfg.policy_batch_size, "lr": cfg.policy_lr}  # fmt: skip
+    def __post_init__(self) -> None:
+        self.fp = fingerprint(self.name, self.config, [u.fp for u in self.upstream])
 
 
-def methods_for(cfg: BenchmarkConfig) -> list[Method]:
-    """ATM and BC, then the variants of the requested ablations."""
-    methods = [
-        Method("atm", "ATM: track-guided policy (early + late fusion, track length 16)"),
-        Method("bc", "BC: the same network, tracks zeroed, the instruction as input", bc=True),
-    ]
-    if "labeled" in cfg.ablations:
-        for n in cfg.ablation_labeled:
-            methods.append(Method(f"atm_labeled{n}", f"ATM with {n} labeled demos per task", labeled_per_task=n))
-            methods.append(Method(f"bc_labeled{n}", f"BC with {n} labeled demos per task", bc=True, labeled_per_task=n))
-    if "track_length" in cfg.ablations:
-        for n in cfg.ablation_track_lengths:
-            methods.append(Method(f"atm_track{n}", f"ATM given the first {n} of 16 track steps",
-                                  policy_overrides=(("track_length", n),)))  # fmt: skip
-    if "masking" in cfg.ablations:
-        methods.append(Method("atm_nomask", "ATM whose track transformer was trained without image masking",
-                              track_model="track_transformer_nomask"))  # fmt: skip
-    if "fusion" in cfg.ablations:
-        methods.append(Method("atm_early", "ATM, tracks only as spatial tokens (early fusion)",
-                              policy_overrides=(("late_fusion", False),)))  # fmt: skip
-        methods.append(Method("atm_late", "ATM, tracks only at the action head (late fusion)",
-                              policy_overrides=(("early_fusion", False),)))  # fmt: skip
-    return methods
+class Graph:
+    """Runs steps on demand: a step whose record is current is skipped without touching its
+    upstream; one that a results folder holds is restored; anything else runs after its upstream."""
+
+    def __init__(self, runner: StageRunner) -> None:
+        self.runner = runner
+        self.ran: set[str] = set()  # steps computed (not cached, not restored) in this run
+        self._seen: set[str] = set()
+
+    def ensure(self, step: Step) -> None:
+        if step.name in self._seen:
+            return
+        if not self.runner.is_done(step.name, step.fp) and step.restore is not None and step.restore():
+            self.runner.record_restored(step.name, step.config, step.fp)
+        else:
+            if not self.runner.is_done(step.name, step.fp):
+                for upstream in step.upstream:
+                    self.ensure(upstream)
+                self.ran.add(step.name)
+            self.runner.run(step.name, step.config, step.outputs, step.fn, [u.fp for u in step.upstream])
+        self._seen.add(step.name)
+
+
+def _noop(resume: bool) -> None:
+    pass
+
+
+@dataclass
+class Plan:
+    """Every step of a benchmark, with its fingerprint, before anything runs."""
+
+    dataset: Path
+    data: Step
+    split: str
+    upstream: dict[str, Step]  # stage name -> step
+    track_eval: Step | None
+    runs: list[tuple[Method, int, Step, Step, Step]]  # (method, seed, train, eval, offline) in run order
+    protocol: str
+
+
+def plan_benchmark(
+    cfg: BenchmarkConfig, out: str | Path, store: ResultsStore | None = None, progress: bool = True, log=print
+) -> Plan:
+    """The stage graph of `cfg` under run folder `out` (nothing runs, nothing is written)."""
+    out = Path(out)
+    store = store or ResultsStore(cfg.results or out)
+    tasks = cfg.task_list()
+    methods = methods_for(cfg)
+    dataset, data, split = _data_steps(cfg, out, tasks, progress)
+    upstream: dict[str, Step] = {}
+    for method in methods:
+        for stage in method.upstream_stages(cfg.policy_preset).values():
+            if stage not in upstream:
+                upstream[stage] = _upstream_step(cfg, out, store, dataset, data, stage, progress)
+    track_eval = None
+    if "track_transformer" in upstream:
+        track_eval = _track_eval_step(cfg, out, store, dataset, upstream["track_transformer"], split)
+    # The main methods over every seed first (a cut-short run still answers the main question), then the ablations
+    main = len(cfg.methods)
+    order = [(m, s) for m in methods for s in range(cfg.seeds)]
+    order.sort(key=lambda ms: (methods.index(ms[0]) >= main, ms[1], methods.index(ms[0])))
+    runs = []
+    for method, seed in order:
+        train = _policy_step(cfg, out, dataset, data, upstream, method, seed, progress)
+        evaluation = _eval_step(cfg, out, store, method, seed, tasks, train, progress, log)
+        offline = _offline_step(out, store, dataset, method, seed, train, split)
+        runs.append((method, seed, train, evaluation, offline))
+    return Plan(dataset, data, split, upstream, track_eval, runs, protocol_fingerprint(cfg, data))
 
 
 def run_benchmark(cfg: BenchmarkConfig, out: str | Path, command: str = "", progress: bool = True) -> dict:
-    """Run (or resume) every stage; returns the results dict also written to `out`/results.json."""
+    """Run (or resume) what the methods need; returns the results dict also written to results.json."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "benchmark.json", cfg.to_dict())
+    store = ResultsStore(cfg.results or out)
     runner = StageRunner(out)
-    tasks = cfg.task_list()
-    dataset, data_fp = _data_stages(cfg, out, runner, tasks, progress)
-
-    methods = methods_for(cfg)
-    track_fps = {"track_transformer": _track_stage(cfg, out, runner, dataset, data_fp, "track_transformer", progress)}
-    if any(m.track_model == "track_transformer_nomask" for m in methods):
-        track_fps["track_transformer_nomask"] = _track_stage(
-            cfg, out, runner, dataset, data_fp, "track_transformer_nomask", progress, mask_ratio=0.0
-        )
-    _track_eval_stage(cfg, out, runner, dataset, track_fps["track_transformer"])
-
-    # ATM vs BC over every seed first (a cut-short run still answers the main question), then the ablations
-    runs = [(m, s) for m in methods for s in range(cfg.seeds)]
-    runs.sort(key=lambda ms: (methods.index(ms[0]) >= 2, ms[1], methods.index(ms[0])))
-    results = None
-    for method, seed in runs:
-        upstream = [data_fp] + ([] if method.bc else [track_fps[method.track_model]])
-        train_fp = _policy_stage(cfg, out, runner, dataset, method, seed, upstream, progress)
-        _eval_stage(cfg, out, runner, method, seed, tasks, train_fp, progress)
-        _offline_stage(out, runner, dataset, method, seed, train_fp)
-        results = write_results(cfg, out, runner, methods, command)  # a partial run still has a report
-    return results
+    graph = Graph(runner)
+    plan = plan_benchmark(cfg, out, store, progress, runner.log)
+    if plan.track_eval is not None:
+        graph.ensure(plan.track_eval)
+    for method, seed, train, evaluation, offline in plan.runs:
+        graph.ensure(evaluation)
+        graph.ensure(offline)
+        _store_entry(cfg, out, store, method, seed, train, evaluation, offline, plan.data, command)
+    planned = {(m.name, seed): evaluation.fp for m, seed, _, evaluation, _ in plan.runs}
+    return write_results(cfg, out, runner, methods_for(cfg), command, store, planned, plan.protocol)
 
 
-def _data_stages(
-    cfg: BenchmarkConfig, out: Path, runner: StageRunner, tasks: list[str], progress: bool
-) -> tuple[Path, str]:
-    from anytraj.tracking.annotate import AnnotateConfig, annotate, sidecar_path
+def protocol_fingerprint(cfg: BenchmarkConfig, data: Step) -> str:
+    """What every method of one comparison shares: the data, the evaluation and the training budget.
+    Entries of other methods join a report only when theirs is the same."""
+    shared = {"data": data.fp, "tasks": cfg.task_list(), "eval_episodes": cfg.eval_episodes, "horizon": cfg.horizon,
+              "labeled_per_task": cfg.labeled_per_task, "policy_preset": cfg.policy_preset,
+              "policy_max_steps": cfg.policy_max_steps, "policy_batch_size": cfg.policy_batch_size,
+              "policy_lr": cfg.policy_lr}  # fmt: skip
+    return fingerprint("protocol", shared, [])
 
+
+def _data_steps(cfg: BenchmarkConfig, out: Path, tasks: list[str], progress: bool) -> tuple[Path, Step, str]:
+    """(dataset path, the step that makes its tracks, the held-out split) - nothing runs here."""
+    from anytraj.data.tracks_sidecar import sidecar_path
+    from anytraj.envs.collect import CollectConfig, collect, splits_for
+    from anytraj.tracking.annotate import AnnotateConfig, annotate
+
+    annotate_cfg = AnnotateConfig(tracker=cfg.tracker)
+    annotate_config = json.loads(json.dumps(dataclasses.asdict(annotate_cfg)))
     if cfg.dataset:
         dataset = Path(cfg.dataset).resolve()
         if not dataset.is_file():
             raise FileNotFoundError(f"--dataset {dataset} does not exist")
-        stat = dataset.stat()
-        given = {"dataset": str(dataset), "bytes": stat.st_size, "mtime": stat.st_mtime}
-        data_fp = runner.run("dataset", given, [], lambda resume: None)
-    else:
-        from anytraj.envs.collect import CollectConfig, collect
+        recorded = _recorded_collect_config(dataset)
+        if recorded is not None:  # collected by anytraj: the same fingerprint as the benchmark's own collection
+            data = Step("collect", recorded, [], [], _noop)
+        else:
+            stat = dataset.stat()
+            data = Step("dataset", {"dataset": str(dataset), "bytes": stat.st_size, "mtime": stat.st_mtime}, [], [],
+                        _noop)  # fmt: skip
+        from anytraj.data.splits import held_out_split
 
+        split = held_out_split(dataset)
+    else:
         dataset = out / "data" / f"{'tasks' if cfg.tasks else cfg.suite}.h5"
         collect_cfg = CollectConfig(tasks=tasks, episodes_per_task=cfg.episodes_per_task,
                                     labeled_per_task=cfg.labeled_per_task, image_size=cfg.image_size,
-                                    seed=cfg.collect_seed)  # fmt: skip
+                                    seed=cfg.collect_seed, env_name=cfg.env)  # fmt: skip
 
         def run_collect(resume: bool) -> None:
             if not dataset.exists():  # else it was merged just before the interruption
                 collect(dataset, collect_cfg, workers=cfg.workers, progress=progress)
 
         parts = dataset.with_name(dataset.name + ".parts")
-        data_fp = runner.run("collect", dataclasses.asdict(collect_cfg), [dataset, parts], run_collect)
+        data = Step("collect", dataclasses.asdict(collect_cfg), [], [dataset, parts], run_collect)
+        split = "valid" if splits_for(collect_cfg)["valid"] else "all"
 
     sidecar = sidecar_path(dataset)
-    if cfg.dataset and sidecar.exists() and not runner.record_path("annotate").exists():
-        stat = sidecar.stat()  # an annotated dataset brought along: its tracks are taken as they are
+    if cfg.dataset and sidecar.exists():
+        recorded = _recorded_annotate_config(sidecar)
+        if recorded == annotate_config:  # the tracks the benchmark would make: the same fingerprint
+            return dataset, Step("annotate", annotate_config, [data], [], _noop), split
+        stat = sidecar.stat()  # other tracks brought along: taken as they are
         given = {"tracks": str(sidecar), "bytes": stat.st_size, "mtime": stat.st_mtime}
-        return dataset, runner.run("tracks", given, [], lambda resume: None, upstream=[data_fp])
-    annotate_cfg = AnnotateConfig(tracker=cfg.tracker)
+        return dataset, Step("tracks", given, [data], [], _noop), split
 
     def run_annotate(resume: bool) -> None:
         if not sidecar.exists():
             annotate(dataset, annotate_cfg, workers=cfg.workers, progress=progress)
 
     parts = sidecar.with_name(sidecar.name + ".parts")
-    config = json.loads(json.dumps(dataclasses.asdict(annotate_cfg)))
-    return dataset, runner.run("annotate", config, [sidecar, parts], run_annotate, upstream=[data_fp])
+    return dataset, Step("annotate", annotate_config, [data], [sidecar, parts], run_annotate), split
 
 
-def _track_stage(
+def _recorded_collect_config(dataset: Path) -> dict[str, Any] | None:
+    """The collection config an anytraj-collected dataset records in its env_args, else None."""
+    from anytraj.data.format import Dataset
+    from anytraj.envs.collect import CollectConfig
+
+    with Dataset(dataset) as ds:
+        recorded = ds.env_args.get("collect")
+    if not isinstance(recorded, dict):
+        return None
+    try:  # through the dataclass: fields added since (with their defaults) fingerprint alike
+        return dataclasses.asdict(dataclass_from_dict(CollectConfig, recorded, check_types=False))
+    except (TypeError, ValueError):
+        return None
+
+
+def _recorded_annotate_config(sidecar: Path) -> dict[str, Any] | None:
+    """The annotation config a sidecar written by `anytraj annotate` records, else None."""
+    import h5py
+
+    from anytraj.tracking.annotate import AnnotateConfig
+    from anytraj.tracking.registry import make_tracker
+    from anytraj.tracking.sampling import SamplingConfig
+
+    try:
+        with h5py.File(sidecar, "r") as f:
+            attrs = dict(f.attrs)
+        tracker = str(attrs["tracker"])
+        params = json.loads(attrs["tracker_params"])
+        if params != make_tracker(tracker).params():
+            return None  # non-default tracker parameters: not what the benchmark would make
+        cfg = AnnotateConfig(tracker=tracker, views=json.loads(attrs["views"]), seed=int(attrs["seed"]),
+                             sampling=dataclass_from_dict(SamplingConfig, json.loads(attrs["sampling"])))  # fmt: skip
+    except (OSError, KeyError, ValueError, TypeError):
+        return None
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+# Upstream stages by name: (the kind of thing they make, model overrides). A policy's needs name kinds;
+# a method may take a kind from another stage of that kind (the masking ablation).
+UPSTREAM_STAGES: dict[str, tuple[str, dict[str, Any]]] = {
+    "track_transformer": ("track_transformer", {}),
+    "track_transformer_nomask": ("track_transformer", {"mask_ratio": 0.0}),
+}
+
+
+def _upstream_step(
+    cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, data: Step, name: str, progress: bool
+) -> Step:
+    if name not in UPSTREAM_STAGES:
+        raise ValueError(f"no benchmark stage makes {name!r}; known upstream stages: {sorted(UPSTREAM_STAGES)}")
+    kind, overrides = UPSTREAM_STAGES[name]
+    assert kind == "track_transformer"  # the only kind so far
+    return _track_step(cfg, out, store, dataset, data, name, progress, **overrides)
+
+
+def _track_step(
     cfg: BenchmarkConfig,
     out: Path,
-    runner: StageRunner,
+    store: ResultsStore,
     dataset: Path,
-    data_fp: str,
+    data: Step,
     name: str,
     progress: bool,
     **model_overrides: Any,
-) -> str:
+) -> Step:
     from anytraj.models.configuration_track_transformer import config_from_preset
-    from anytraj.training.config import TrainConfig
-    from anytraj.training.track_transformer import train_track_transformer
+    from anytraj.training.track_transformer import track_train_config, train_track_transformer
 
     run_dir = out / name
-    train_cfg = TrainConfig(out_dir=str(run_dir), epochs=cfg.tracks_epochs, max_steps=cfg.tracks_max_steps,
-                            batch_size=cfg.tracks_batch_size, lr=cfg.tracks_lr,
-                            warmup_epochs=cfg.tracks_warmup_epochs, seed=0, progress=progress)  # fmt: skip
+    train_cfg = track_train_config(run_dir, epochs=cfg.tracks_epochs, max_steps=cfg.tracks_max_steps,
+                                   batch_size=cfg.tracks_batch_size, lr=cfg.tracks_lr,
+                                   warmup_epochs=cfg.tracks_warmup_epochs, seed=0, progress=progress)  # fmt: skip
     model = config_from_preset(cfg.tracks_preset, **model_overrides).to_dict()  # preset defaults included
-    config = {"preset": cfg.tracks_preset, "overrides": model_overrides, "model": model, "train": train_cfg.to_dict()}
+    config = {"preset": cfg.tracks_preset, "overrides": model_overrides, "model": model,
+              "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    files = {"checkpoint": run_dir / "best", "metrics.jsonl": run_dir / "metrics.jsonl"}
 
     def run(resume: bool) -> None:
         resume = resume and (run_dir / "resume" / "training_state.pt").exists()
         train_track_transformer(dataset, train_cfg, preset=cfg.tracks_preset, model_overrides=model_overrides,
                                 resume=resume)  # fmt: skip
+        stored = {"checkpoint": track_checkpoint(run_dir), "metrics.jsonl": run_dir / "metrics.jsonl"}
+        if (stored["checkpoint"] / "model.safetensors").stat().st_size > MAX_STORED_CHECKPOINT_BYTES:
+            stored.pop("checkpoint")  # too big to commit: only its fingerprint is kept
+        store.save_upstream(name, step.fp, stored, {"config": config, "date": date.today().isoformat()})
 
-    return runner.run(name, config, [run_dir], run, upstream=[data_fp])
+    def restore() -> bool:
+        folder = store.upstream(name, step.fp)
+        if folder is None or not (folder / "checkpoint" / "model.safetensors").exists():
+            return False
+        store.restore_upstream(name, files)
+        return True
+
+    step = Step(name, config, [data], [run_dir], run, restore)
+    return step
 
 
 def track_checkpoint(run_dir: Path) -> Path:
@@ -317,78 +461,74 @@ def track_checkpoint(run_dir: Path) -> Path:
     return run_dir / "best" if (run_dir / "best" / "model.safetensors").exists() else run_dir / "last"
 
 
-def held_out_split(dataset: Path) -> str:
-    """ "valid" when the dataset holds episodes out, else "all" (a dataset too small for it: tiny runs)."""
-    from anytraj.data.format import Dataset
-
-    with Dataset(dataset) as ds:
-        return "valid" if "valid" in ds.splits() and ds.mask("valid") else "all"
-
-
-def _track_eval_stage(cfg: BenchmarkConfig, out: Path, runner: StageRunner, dataset: Path, track_fp: str) -> None:
-    from anytraj.data.format import Dataset
-    from anytraj.evaluation.track_prediction import evaluate_track_model
-    from anytraj.text.encoder import TextEncoderConfig, embed_instructions
-    from anytraj.training.track_transformer import load_track_transformer, split_demos
-
+def _track_eval_step(
+    cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, track: Step, split: str
+) -> Step:
     path = out / "track_eval.json"
 
     def run(resume: bool) -> None:
+        from anytraj.evaluation.track_prediction import evaluate_checkpoint
+
         checkpoint = track_checkpoint(out / "track_transformer")
-        model, meta = load_track_transformer(checkpoint)
-        split = held_out_split(dataset)
-        with Dataset(dataset) as ds:
-            demos = split_demos(ds, split)
-            instructions = sorted({str(ds.attrs(d)["instruction"]) for d in demos})
-        embeddings = embed_instructions(instructions, TextEncoderConfig(**meta["text_encoder"]))
-        views = meta["dataset"]["views"]
-        results = evaluate_track_model(model, dataset, demos, embeddings, views, stride=cfg.track_eval_stride)
-        write_json_atomic(path, {"checkpoint": str(checkpoint), "split": split, "episodes": len(demos),
-                                 "views": views, "results": results})  # fmt: skip
+        write_json_atomic(path, evaluate_checkpoint(checkpoint, dataset, split, stride=cfg.track_eval_stride))
+        store.save_upstream("track_eval", step.fp, {"track_eval.json": path}, {"date": date.today().isoformat()})
 
-    runner.run("track_eval", {"stride": cfg.track_eval_stride}, [path], run, upstream=[track_fp])
+    def restore() -> bool:
+        if store.upstream("track_eval", step.fp) is None:
+            return False
+        store.restore_upstream("track_eval", {"track_eval.json": path})
+        return True
+
+    step = Step("track_eval", {"stride": cfg.track_eval_stride, "split": split}, [track], [path], run, restore)
+    return step
 
 
-def _policy_stage(
+def _policy_step(
     cfg: BenchmarkConfig,
     out: Path,
-    runner: StageRunner,
     dataset: Path,
+    data: Step,
+    upstream: dict[str, Step],
     method: Method,
     seed: int,
-    upstream: list[str],
     progress: bool,
-) -> str:
-    from anytraj.training.config import TrainConfig
-    from anytraj.training.policy import train_policy
+) -> Step:
+    from anytraj.policies import policy_config, policy_train_config, train_policy
 
     run_dir = out / "policies" / f"seed{seed}" / method.name
-    train_cfg = TrainConfig(out_dir=str(run_dir), max_steps=cfg.policy_max_steps, batch_size=cfg.policy_batch_size,
-                            lr=cfg.policy_lr, warmup_epochs=0.0, grad_clip=100.0, weight_decay=1e-4, seed=seed,
-                            progress=progress)  # fmt: skip
+    train_cfg = policy_train_config(run_dir, max_steps=cfg.policy_max_steps, batch_size=cfg.policy_batch_size,
+                                    lr=cfg.policy_lr, seed=seed, progress=progress)  # fmt: skip
+    sources = method.upstream_stages(cfg.policy_preset)  # kind -> stage
+    labeled = method.labeled_per_task or cfg.labeled_per_task
 
     def run(resume: bool) -> None:
         resume = resume and (run_dir / "resume" / "training_state.pt").exists()
-        train_policy(dataset, train_cfg, tracks_ckpt=None if method.bc else track_checkpoint(out / method.track_model),
-                     preset=cfg.policy_preset, bc=method.bc,
-                     labeled_per_task=method.labeled_per_task or cfg.labeled_per_task,
-                     model_overrides=dict(method.policy_overrides), resume=resume)  # fmt: skip
+        checkpoints = {kind: track_checkpoint(out / stage) for kind, stage in sources.items()}
+        train_policy(method.policy, dataset, train_cfg, upstream=checkpoints, preset=cfg.policy_preset,
+                     labeled_per_task=labeled, overrides=dict(method.overrides), resume=resume)  # fmt: skip
 
-    config = {**method.stage_config(cfg), "seed": seed}
-    return runner.run(f"seed{seed}/{method.name}/train", config, [run_dir], run, upstream=upstream)
+    # the resolved model config: a changed preset default re-runs the stage like a changed flag
+    model = policy_config(method.policy, cfg.policy_preset, **dict(method.overrides))
+    config = {"method": method.name, "policy": method.policy, "model": model.to_dict(),
+              "overrides": dict(method.overrides), "labeled_per_task": labeled, "upstream": sources,
+              "preset": cfg.policy_preset, "max_steps": cfg.policy_max_steps, "batch_size": cfg.policy_batch_size,
+              "lr": cfg.policy_lr, "seed": seed}  # fmt: skip
+    steps = [data] + [upstream[stage] for stage in sources.values()]
+    return Step(f"seed{seed}/{method.name}/train", config, steps, [run_dir], run)
 
 
-def _eval_stage(
+def _eval_step(
     cfg: BenchmarkConfig,
     out: Path,
-    runner: StageRunner,
+    store: ResultsStore,
     method: Method,
     seed: int,
     tasks: list[str],
-    train_fp: str,
+    train: Step,
     progress: bool,
-) -> None:
-    from anytraj.evaluation.rollout import EvalConfig, evaluate, format_results, write_results
+    log: Callable[[str], None] = print,
+) -> Step:
+    from anytraj.evaluation.rollout import EvalConfig
 
     path = out / "evals" / f"seed{seed}" / f"{method.name}.json"
     videos = path.with_name(f"{method.name}_videos")
@@ -396,34 +536,113 @@ def _eval_stage(
                           videos=cfg.videos if seed == 0 else 0)  # fmt: skip
 
     def run(resume: bool) -> None:
+        from anytraj.evaluation.rollout import evaluate, format_results, write_results
+
         checkpoint = out / "policies" / f"seed{seed}" / method.name / "last"
         result = evaluate(checkpoint, eval_cfg, workers=cfg.workers, video_dir=videos, progress=progress)
-        runner.log(f"{method.name}, seed {seed}:\n{format_results(result)}")
+        log(f"{method.name}, seed {seed}:\n{format_results(result)}")
         write_results(result, path)
 
-    runner.run(f"seed{seed}/{method.name}/eval", dataclasses.asdict(eval_cfg), [path, videos], run, upstream=[train_fp])
+    def restore() -> bool:
+        if store.matching(method.name, seed, step.fp) is None:
+            return False
+        store.restore_eval(method.name, seed, path, videos)
+        return True
+
+    step = Step(f"seed{seed}/{method.name}/eval", dataclasses.asdict(eval_cfg), [train], [path, videos], run, restore)
+    return step
 
 
-def _offline_stage(out: Path, runner: StageRunner, dataset: Path, method: Method, seed: int, train_fp: str) -> None:
+def _offline_step(
+    out: Path, store: ResultsStore, dataset: Path, method: Method, seed: int, train: Step, split: str
+) -> Step:
     """Held-out action error against the expert (and, for ATM, with the tracks held still)."""
-    from anytraj.evaluation.policy_offline import offline_action_errors
-
     path = out / "evals" / f"seed{seed}" / f"{method.name}.offline.json"
-    split = held_out_split(dataset)
 
     def run(resume: bool) -> None:
+        from anytraj.evaluation.policy_offline import offline_action_errors
+
         checkpoint = out / "policies" / f"seed{seed}" / method.name / "last"
         write_json_atomic(path, {"split": split, "errors": offline_action_errors(checkpoint, dataset, split)})
 
-    runner.run(f"seed{seed}/{method.name}/offline", {"split": split}, [path], run, upstream=[train_fp])
+    def restore() -> bool:
+        entry = store.entry(method.name, seed)
+        if entry is None or entry.get("offline_fingerprint") != step.fp:
+            return False
+        store.restore_offline(method.name, seed, path)
+        return True
+
+    step = Step(f"seed{seed}/{method.name}/offline", {"split": split}, [train], [path], run, restore)
+    return step
+
+
+def _store_entry(
+    cfg: BenchmarkConfig,
+    out: Path,
+    store: ResultsStore,
+    method: Method,
+    seed: int,
+    train: Step,
+    evaluation: Step,
+    offline: Step,
+    data: Step,
+    command: str,
+) -> None:
+    """Write (method, seed) to the results folder unless it already holds exactly this entry."""
+    entry = store.matching(method.name, seed, evaluation.fp)
+    if entry is not None and entry.get("offline_fingerprint") == offline.fp:
+        return
+    info = _store_info(cfg, method, train, evaluation, offline, data, command)
+    evals = out / "evals" / f"seed{seed}"
+    policy_dir = out / "policies" / f"seed{seed}" / method.name / "last"
+    store.save_entry(method.name, seed, info, evals / f"{method.name}.json", evals / f"{method.name}.offline.json",
+                     evals / f"{method.name}_videos", policy_dir if policy_dir.exists() else None)  # fmt: skip
+
+
+def _store_info(
+    cfg: BenchmarkConfig, method: Method, train: Step, evaluation: Step, offline: Step, data: Step, command: str
+) -> dict[str, Any]:
+    """entry.json of a (method, seed): its fingerprints, stage configs and provenance."""
+    return {"policy": method.policy, "description": method.description, "overrides": dict(method.overrides),
+            "eval_fingerprint": evaluation.fp, "offline_fingerprint": offline.fp, "train_fingerprint": train.fp,
+            "protocol_fingerprint": protocol_fingerprint(cfg, data), "train_config": train.config,
+            "eval_config": evaluation.config, "date": date.today().isoformat(), "command": command,
+            "versions": software_versions()}  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# Results
 
 
 def write_results(
-    cfg: BenchmarkConfig, out: Path, runner: StageRunner, methods: list[Method], command: str = ""
+    cfg: BenchmarkConfig,
+    out: Path,
+    runner: StageRunner,
+    methods: list[Method],
+    command: str,
+    store: ResultsStore,
+    planned: dict[tuple[str, int], str],
+    protocol: str,
+    notes: list[str] | None = None,
 ) -> dict:
-    """results.json from every finished evaluation under `out`, then report.md / report.html from it."""
+    """results.json + report from the results folder's entries: this run's methods where their entry
+    is the one this configuration makes, and other methods' entries made under the same protocol."""
     from anytraj.benchmark.report import write_report
 
+    names = [m.name for m in methods]
+    chosen: dict[str, dict[int, dict]] = {}
+    left_out = []
+    for entry in store.entries():
+        name, seed = entry["method"], int(entry["seed"])
+        if name in names:
+            ok = planned.get((name, seed)) == entry.get("eval_fingerprint")
+        else:
+            ok = entry.get("protocol_fingerprint") == protocol
+        if ok:
+            chosen.setdefault(name, {})[seed] = entry
+        elif name not in names:
+            left_out.append(f"{name} seed {seed}")
+    order = [n for n in names if n in chosen] + sorted(n for n in chosen if n not in names)
     results: dict[str, Any] = {
         "name": out.name,
         "command": command,
@@ -434,35 +653,39 @@ def write_results(
         "track_prediction": None,
         "offline_action_mse": {},  # method -> seed -> {"split", "errors": {task | "all": {"mse", ...}}}
         "stages": runner.stage_times(),
+        "protocol_fingerprint": protocol,
     }
-    finished = {r.name for r in runner.records}
-    for method in methods:
-        seeds = {}
-        for seed in range(cfg.seeds):
-            path = out / "evals" / f"seed{seed}" / f"{method.name}.json"
-            if f"seed{seed}/{method.name}/eval" not in finished:
-                continue  # not (yet) run with this configuration
-            result = json.loads(path.read_text())
+    results["notes"] = list(notes or [])
+    if left_out:
+        results["notes"].append(
+            f"Entries of the results folder made under another protocol are not shown: {', '.join(left_out)}."
+        )
+    for name in order:
+        seeds, offline = {}, {}
+        for seed, entry in sorted(chosen[name].items()):
+            folder = entry["dir"]
+            result = json.loads((folder / "eval.json").read_text())
             tasks = {t: {"episodes": r["episodes"], "successes": r["successes"]} for t, r in result["tasks"].items()}
-            videos = [
-                str(Path(e["video"]).resolve().relative_to(out.resolve())) for e in result["episodes"] if e["video"]
-            ]
+            videos = [str((folder / e["video"]).relative_to(store.root)) for e in result["episodes"] if e.get("video")]
             seeds[str(seed)] = {"tasks": tasks, "videos": videos}
-        if seeds:
-            results["methods"][method.name] = {"description": method.description, "seeds": seeds}
-        offline = {}
-        for seed in range(cfg.seeds):
-            if f"seed{seed}/{method.name}/offline" in finished:
-                offline[str(seed)] = json.loads(
-                    (out / "evals" / f"seed{seed}" / f"{method.name}.offline.json").read_text()
-                )
-        if offline:
-            results["offline_action_mse"][method.name] = offline
+            offline[str(seed)] = json.loads((folder / "offline.json").read_text())
+        results["methods"][name] = {"description": chosen[name][min(chosen[name])].get("description", ""),
+                                    "policy": chosen[name][min(chosen[name])].get("policy", name), "seeds": seeds}  # fmt: skip
+        results["offline_action_mse"][name] = offline
     track_eval = out / "track_eval.json"
+    if not track_eval.exists() and (store.upstream_dir("track_eval") / "track_eval.json").exists():
+        track_eval = store.upstream_dir("track_eval") / "track_eval.json"
     if track_eval.exists():
         results["track_prediction"] = json.loads(track_eval.read_text())["results"]
-    write_json_atomic(out / "results.json", results)
-    write_report(results, out)
+    write_json_atomic(store.root / "results.json", results)
+    write_report(results, store.root)
+    if store.root.resolve() != out.resolve():  # the run folder gets the same, video links pointing into the store
+        here = json.loads(json.dumps(results))
+        for entry in here["methods"].values():
+            for seed_result in entry["seeds"].values():
+                seed_result["videos"] = [os.path.relpath(store.root / v, out) for v in seed_result["videos"]]
+        write_json_atomic(out / "results.json", here)
+        write_report(here, out)
     return results
 
 

@@ -178,7 +178,11 @@ def _track_table(track_prediction: dict[str, dict]) -> Table:
 
 def _stage_table(stages: list[dict]) -> Table:
     """The last row is the total of the recorded seconds; renderers show it in bold."""
-    rows = [[s["name"], _duration(s["seconds"]), "cached" if s.get("skipped") else ""] for s in stages]
+
+    def how(s: dict) -> str:
+        return "from results" if s.get("source") == "results" else "cached" if s.get("skipped") else ""
+
+    rows = [[s["name"], _duration(s["seconds"]), how(s)] for s in stages]
     cached = sum(bool(s.get("skipped")) for s in stages)
     total = sum(s["seconds"] for s in stages)
     rows.append(["total", _duration(total), f"{cached} of {len(stages)} cached" if cached else ""])
@@ -189,16 +193,26 @@ def _mean_std(values: list[float]) -> str:
     return f"{np.mean(values):.3f} ± {np.std(values):.3f}" if len(values) > 1 else f"{values[0]:.3f}"
 
 
+# Labels of the per-policy variants of the held-out action error (`Policy.offline_errors`); others show their key.
+OFFLINE_VARIANTS = {"mse": "held-out action MSE", "mse_static_tracks": "with tracks held still"}
+
+
 def _offline_table(offline: dict[str, dict]) -> Table:
-    """Held-out action MSE per method (mean ± std over seeds), and for ATM variants with the tracks held still."""
-    header = ["method", "seeds", "held-out action MSE", "with tracks held still"]
+    """Held-out action MSE per method (mean ± std over seeds), and each extra variant a policy reports
+    (e.g. ATM with the tracks held still); "-" where a method has none."""
+    variants: dict[str, None] = {"mse": None}
+    for seeds in offline.values():
+        for s in seeds.values():
+            variants.update(dict.fromkeys(k for k in s["errors"]["all"] if k != "frames"))
+    header = ["method", "seeds"] + [OFFLINE_VARIANTS.get(v, v) for v in variants]
     rows = []
     for method, seeds in offline.items():
         overall = [s["errors"]["all"] for s in seeds.values()]
-        still = [e["mse_static_tracks"] for e in overall if "mse_static_tracks" in e]
-        rows.append(
-            [method, str(len(overall)), _mean_std([e["mse"] for e in overall]), _mean_std(still) if still else "-"]
-        )
+        row = [method, str(len(overall))]
+        for variant in variants:
+            values = [e[variant] for e in overall if variant in e]
+            row.append(_mean_std(values) if values else "-")
+        rows.append(row)
     return header, rows
 
 
@@ -213,15 +227,17 @@ def _versions_table(versions: dict[str, str]) -> Table:
 
 
 def _comparison(summary: dict[str, dict]) -> str | None:
-    if "atm" not in summary or "bc" not in summary:
+    """One sentence with every method's mean success, in the results' order."""
+    if len(summary) < 2:
         return None
-    atm, bc = summary["atm"], summary["bc"]
-    n = str(atm["seeds"]) if atm["seeds"] == bc["seeds"] else f"{atm['seeds']} (ATM) and {bc['seeds']} (BC)"
-    plural = "s" if (atm["seeds"], bc["seeds"]) != (1, 1) else ""
-    return (
-        f"ATM mean success {_pct(atm['mean'], atm['std'], atm['seeds'])} vs "
-        f"BC {_pct(bc['mean'], bc['std'], bc['seeds'])} over {n} seed{plural}."
-    )
+    seeds = {s["seeds"] for s in summary.values()}
+    parts = [f"{method} {_pct(s['mean'], s['std'], s['seeds'])}" for method, s in summary.items()]
+    if len(seeds) == 1:
+        n = seeds.pop()
+        where = f" over {n} seed{'s' if n != 1 else ''}"
+    else:
+        where = " (seeds: " + ", ".join(f"{m} {s['seeds']}" for m, s in summary.items()) + ")"
+    return "Mean success: " + ", ".join(parts) + where + "."
 
 
 # ---------------------------------------------------------------------------------------------

@@ -36,7 +36,8 @@ class StageRecord:
     name: str
     fingerprint: str
     seconds: float  # wall time of the run that produced the outputs
-    skipped: bool  # True when this run found the outputs cached
+    skipped: bool  # True when this run found the outputs cached (or restored them from a results folder)
+    source: str = ""  # "results" when restored from a results folder
 
 
 class StageRunner:
@@ -65,7 +66,11 @@ class StageRunner:
         done, pending = self.record_path(name), self.record_path(name, pending=True)
         previous = _read(done)
         if previous and previous.get("fingerprint") == fp:
-            self.records.append(StageRecord(name, fp, float(previous.get("seconds", 0.0)), skipped=True))
+            self.records.append(
+                StageRecord(
+                    name, fp, float(previous.get("seconds", 0.0)), skipped=True, source=previous.get("source", "")
+                )
+            )
             self.log(f"[{name}] cached ({previous.get('finished', '?')})")
             return fp
         resume = (_read(pending) or {}).get("fingerprint") == fp
@@ -88,8 +93,22 @@ class StageRunner:
         self.records.append(StageRecord(name, fp, seconds, skipped=False))
         return fp
 
+    def is_done(self, name: str, fp: str) -> bool:
+        """Whether the stage's finished record carries this fingerprint."""
+        return (_read(self.record_path(name)) or {}).get("fingerprint") == fp
+
+    def record_restored(self, name: str, config: dict[str, Any], fp: str, seconds: float = 0.0) -> str:
+        """Mark a stage finished whose outputs were copied from a results folder instead of computed."""
+        finished = datetime.now(UTC).isoformat(timespec="seconds")
+        write_json_atomic(self.record_path(name), {"name": name, "fingerprint": fp, "config": config,
+                                                   "seconds": seconds, "finished": finished, "source": "results"})  # fmt: skip
+        self.record_path(name, pending=True).unlink(missing_ok=True)
+        self.records.append(StageRecord(name, fp, seconds, skipped=True, source="results"))
+        self.log(f"[{name}] restored from the results folder")
+        return fp
+
     def stage_times(self) -> list[dict[str, Any]]:
-        return [{"name": r.name, "seconds": r.seconds, "skipped": r.skipped} for r in self.records]
+        return [{"name": r.name, "seconds": r.seconds, "skipped": r.skipped, "source": r.source} for r in self.records]
 
 
 def _read(path: Path) -> dict[str, Any] | None:

@@ -1,12 +1,10 @@
-"""Training windows for the track-guided policy, and the cache of predicted tracks it needs.
-
-The frozen track transformer's predictions for the fixed 32-point grid are computed once for
-every frame and view of the training episodes (`predict_grid_tracks`), then read from memory;
-RandomShift moves a sample's images and its cached tracks by the same pixels.
+"""Training windows for visuomotor policies: frame histories of every view, proprio, actions.
 
 One sample = one labeled episode and an end frame t: the `frame_history` frames t-F+1..t (the
-start of an episode is padded by repeating frame 0, those steps masked out of the loss), both
-views, proprio, actions and the cached tracks of each frame.
+start of an episode is padded by repeating frame 0, those steps masked out of the loss), every
+view, proprio, actions and, for a policy that reads tracks, the tracks of each frame from a cache
+that the policy computed beforehand (ATM: its frozen track transformer's predictions); RandomShift
+moves a sample's images and its tracks by the same pixels.
 """
 
 from __future__ import annotations
@@ -17,55 +15,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from anytraj.data.augment import color_jitter, random_shift
 from anytraj.data.format import Dataset
-from anytraj.tracking.sampling import fixed_policy_grid
 
 PROPRIO_KEYS = ("joint_states", "gripper_states")  # the official ATM policy's proprio: joints + gripper
-
-
-@torch.no_grad()
-def predict_grid_tracks(
-    model: torch.nn.Module, frames: np.ndarray, text_emb: np.ndarray, num_points: int = 32, batch_size: int = 64
-) -> np.ndarray:
-    """(T, H, W, 3) uint8 frames of one view -> (T, K, horizon, 2) predicted tracks of the fixed grid."""
-    grid = torch.from_numpy(fixed_policy_grid(num_points).astype(np.float32))  # (K, 2)
-    text = torch.from_numpy(np.asarray(text_emb, dtype=np.float32))
-    out = []
-    for start in range(0, len(frames), batch_size):
-        chunk = torch.from_numpy(frames[start : start + batch_size]).permute(0, 3, 1, 2).float() / 255.0
-        B = len(chunk)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            pred = model.predict(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
-        out.append(pred.float().numpy())
-    return np.concatenate(out).astype(np.float32)
-
-
-def build_track_cache(
-    model: torch.nn.Module | None,
-    dataset: str | Path,
-    demos: list[str],
-    views: list[str],
-    text_embeddings: dict[str, np.ndarray],
-    num_points: int = 32,
-    horizon: int = 16,
-    progress: bool = True,
-) -> dict[str, np.ndarray]:
-    """demo -> (T, V, K, horizon, 2) predicted grid tracks; zeros when `model` is None (BC)."""
-    cache = {}
-    with Dataset(dataset) as ds:
-        for demo in tqdm(demos, desc="predict tracks", unit="ep", disable=not progress or model is None):
-            T = ds.length(demo)
-            if model is None:
-                cache[demo] = np.zeros((T, len(views), num_points, horizon, 2), dtype=np.float32)
-                continue
-            ep = ds.episode(demo, keys=[f"{v}_rgb" for v in views])
-            text = text_embeddings[str(ds.attrs(demo)["instruction"])]
-            per_view = [predict_grid_tracks(model, ep.obs[f"{v}_rgb"], text, num_points) for v in views]
-            cache[demo] = np.stack(per_view, axis=1)  # (T, V, K, H, 2)
-    return cache
 
 
 @dataclass
@@ -93,12 +47,12 @@ class Normalizer:
         return cls(np.asarray(d["mean"], dtype=np.float32), np.asarray(d["std"], dtype=np.float32))
 
 
-def proprio_of(obs: dict[str, np.ndarray]) -> np.ndarray:
+def proprio_of(obs: dict[str, np.ndarray], keys: tuple[str, ...] = PROPRIO_KEYS) -> np.ndarray:
     """(..., P) the policy's proprio vector from an observation dict (per frame or stacked)."""
-    missing = [k for k in PROPRIO_KEYS if k not in obs]
+    missing = [k for k in keys if k not in obs]
     if missing:
-        raise ValueError(f"observation lacks proprio key(s) {missing}; the policy reads {list(PROPRIO_KEYS)}")
-    return np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in PROPRIO_KEYS], axis=-1)
+        raise ValueError(f"observation lacks proprio key(s) {missing}; the policy reads {list(keys)}")
+    return np.concatenate([np.asarray(obs[k], dtype=np.float32) for k in keys], axis=-1)
 
 
 @dataclass
@@ -112,21 +66,24 @@ class PolicyWindowConfig:
 
 class PolicyWindowDataset(torch.utils.data.Dataset):
     """Items: "images" (F, V, 3, H, W), "proprio" (F, P), "actions" (F, A), "action_mask" (F,),
-    "tracks" (F, V, K, horizon, 2), "text_emb" (D,)."""
+    "text_emb" (D,), and "tracks" (F, V, K, horizon, 2) when a track cache is given."""
 
     def __init__(
         self,
         dataset: str | Path,
         demos: list[str],
         views: list[str],
-        track_cache: dict[str, np.ndarray],
+        track_cache: dict[str, np.ndarray] | None,
         text_embeddings: dict[str, np.ndarray],
         action_norm: Normalizer,
         proprio_norm: Normalizer,
         cfg: PolicyWindowConfig,
         allow_action_free: bool = False,
+        proprio_keys: tuple[str, ...] = PROPRIO_KEYS,
     ) -> None:
-        """`allow_action_free`: also take episodes whose stored actions are for analysis only (offline scoring)."""
+        """`track_cache`: demo -> (T, V, K, horizon, 2) tracks of every frame, or None for a policy that
+        reads none. `allow_action_free`: also take episodes whose stored actions are for analysis only
+        (offline scoring)."""
         self.path, self.views, self.cfg, self.epoch = Path(dataset), views, cfg, 0
         self.tracks = track_cache
         with Dataset(self.path) as ds:
@@ -134,10 +91,10 @@ class PolicyWindowDataset(torch.utils.data.Dataset):
             for demo in demos:
                 if not allow_action_free and not ds.attrs(demo)["has_actions"]:
                     raise ValueError(f"{self.path} {demo}: action-free episode given to policy training")
-                ep = ds.episode(demo, keys=list(PROPRIO_KEYS))
+                ep = ds.episode(demo, keys=list(proprio_keys))
                 self.data[demo] = (
                     action_norm.normalize(ep.actions),  # (T, A)
-                    proprio_norm.normalize(proprio_of(ep.obs)),  # (T, P)
+                    proprio_norm.normalize(proprio_of(ep.obs, proprio_keys)),  # (T, P)
                     np.asarray(text_embeddings[ep.instruction], dtype=np.float32),
                 )
         self.samples = [(d, t) for d in demos for t in range(len(self.data[d][0]))]
@@ -159,7 +116,7 @@ class PolicyWindowDataset(torch.utils.data.Dataset):
         mask = steps >= 0
         steps = np.maximum(steps, 0)  # pad the episode start with frame 0
         actions, proprio, text = self.data[demo]
-        tracks = self.tracks[demo][steps].copy()  # (F, V, K, H, 2)
+        tracks = None if self.tracks is None else self.tracks[demo][steps].copy()  # (F, V, K, H, 2)
         images = []
         for v, view in enumerate(self.views):
             frames = self._file[f"data/{demo}/obs/{view}_rgb"][steps[0] : steps[-1] + 1][
@@ -171,18 +128,21 @@ class PolicyWindowDataset(torch.utils.data.Dataset):
                 stacked = frames.transpose(1, 2, 0, 3).reshape(frames.shape[1], frames.shape[2], -1)
                 stacked, dx, dy = random_shift(stacked, self.cfg.shift_pad, rng)
                 frames = stacked.reshape(frames.shape[1], frames.shape[2], F, 3).transpose(2, 0, 1, 3)
-                tracks[:, v] += np.array([dx / frames.shape[2], dy / frames.shape[1]], dtype=np.float32)
+                if tracks is not None:
+                    tracks[:, v] += np.array([dx / frames.shape[2], dy / frames.shape[1]], dtype=np.float32)
                 if self.cfg.color_jitter:
                     frames = color_jitter(frames, rng)
             images.append(frames.transpose(0, 3, 1, 2))  # (F, 3, H, W)
-        return {
+        item = {
             "images": torch.from_numpy(np.ascontiguousarray(np.stack(images, axis=1))),  # (F, V, 3, H, W)
             "proprio": torch.from_numpy(proprio[steps]),
             "actions": torch.from_numpy(actions[steps]),
             "action_mask": torch.from_numpy(mask),
-            "tracks": torch.from_numpy(tracks),
             "text_emb": torch.from_numpy(text),
         }
+        if tracks is not None:
+            item["tracks"] = torch.from_numpy(tracks)
+        return item
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()

@@ -19,7 +19,7 @@ import torch
 
 from anytraj.data.augment import color_jitter, random_shift
 from anytraj.data.format import Dataset
-from anytraj.tracking.annotate import TrackSidecar, sidecar_path
+from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
 
 
 @dataclass

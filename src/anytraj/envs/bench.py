@@ -11,16 +11,14 @@ from pathlib import Path
 
 from anytraj.config_io import write_text_atomic
 from anytraj.envs.collect import CollectConfig, collect, episode_seed
+from anytraj.envs.factory import DEFAULT_ENV, env_spec, make, resolve_tasks
 
-DEFAULT_TASKS = ["reach", "drawer-close", "button-press-topdown"]
 
-
-def _raw_rates(task: str, image_size: int, steps: int = 200) -> dict[str, float]:
+def _raw_rates(task: str, image_size: int, steps: int = 200, env_name: str = DEFAULT_ENV) -> dict[str, float]:
     """Render-only and step+render rates of one scene with both cameras, nothing stored."""
-    from anytraj.envs.metaworld_env import MetaWorldEnv
-
-    env = MetaWorldEnv(task, image_size=image_size)
-    env.reset(episode_seed(0, task, 0))
+    env = make(env_name, task, image_size=image_size)
+    seed = episode_seed(0, task, 0, env_name=env_name)
+    env.reset(seed=seed)
     start = time.perf_counter()
     for _ in range(steps):
         for view in env.views:
@@ -28,14 +26,14 @@ def _raw_rates(task: str, image_size: int, steps: int = 200) -> dict[str, float]
     render_only = steps / (time.perf_counter() - start)
 
     # Physics + both cameras, as collection does it, but no expert, state or storage.
-    env.reset(episode_seed(0, task, 0))
+    env.reset(seed=seed)
     action = env.expert_action()
     start = time.perf_counter()
     done_steps = 0
     for _ in range(steps):
-        _, _, done, _ = env.step(action)
+        _, _, terminated, truncated, _ = env.step(action)
         done_steps += 1
-        if done:
+        if terminated or truncated:
             break
     step_render = done_steps / (time.perf_counter() - start)
     env.close()
@@ -47,9 +45,11 @@ def bench_collect(
     episodes_per_task: int = 3,
     image_size: int = 128,
     workers: int = 2,
+    env_name: str = DEFAULT_ENV,
 ) -> dict:
-    tasks = tasks or DEFAULT_TASKS
-    raw = {task: _raw_rates(task, image_size) for task in tasks}
+    """`tasks` default to the env's default suite (Meta-World: mw3)."""
+    tasks = tasks or resolve_tasks(env_spec(env_name).default_suite, env_name=env_name)
+    raw = {task: _raw_rates(task, image_size, env_name=env_name) for task in tasks}
     rates = {}
     for n_workers in sorted({1, workers}):
         with tempfile.TemporaryDirectory() as tmp:
@@ -58,6 +58,7 @@ def bench_collect(
                 episodes_per_task=episodes_per_task,
                 labeled_per_task=1,
                 image_size=image_size,
+                env_name=env_name,
             )
             report = collect(Path(tmp) / "bench.h5", cfg, workers=n_workers, progress=False)
             rates[n_workers] = {
@@ -68,6 +69,7 @@ def bench_collect(
                 "rollout_steps_per_s": report.env_steps / report.rollout_seconds,
             }
     return {
+        "env_name": env_name,
         "tasks": tasks,
         "episodes_per_task": episodes_per_task,
         "image_size": image_size,

@@ -1,4 +1,4 @@
-"""Expert data collection: roll out Meta-World's scripted experts into a native dataset.
+"""Expert data collection: roll out a simulator's scripted experts into a native dataset.
 
 Work is cut into one unit per (task, episode index). Each unit's seed depends only on the
 global seed, the task and the index (never on the worker that runs it), so the dataset is the
@@ -23,7 +23,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from anytraj.data.format import Dataset, DatasetWriter, Episode
-from anytraj.envs.tasks import task_index
+from anytraj.envs.base import SimulatorStateEnv
+from anytraj.envs.factory import DEFAULT_ENV, env_spec, make
 
 COLLECT_STREAM = 0  # seed streams: collection and evaluation never share an episode seed
 EVAL_STREAM = 1
@@ -39,11 +40,13 @@ class CollectConfig:
     valid_fraction: float = 0.1  # of each task's action-free episodes, held out as `valid`
     image_size: int = 128
     seed: int = 0
-    max_steps: int = 500  # Meta-World's horizon
+    max_steps: int = 500  # episode horizon (Meta-World's: 500)
     steps_after_success: int = 5  # keep a few frames of the solved scene
     max_attempts: int = 20  # fresh seeds tried per episode before giving up
+    env_name: str = DEFAULT_ENV  # the registered simulator (see `anytraj.envs.available_envs`)
 
     def __post_init__(self) -> None:
+        env_spec(self.env_name)  # an unknown simulator fails here, naming the known ones
         if self.episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if not 0 <= self.labeled_per_task <= self.episodes_per_task:
@@ -71,16 +74,24 @@ class CollectReport:
         return self.env_steps / self.seconds if self.seconds > 0 else float("nan")
 
 
-def episode_seed(seed: int, task: str, episode: int, attempt: int = 0, stream: int = COLLECT_STREAM) -> int:
-    """A well-mixed 31-bit seed for one episode attempt."""
-    entropy = [seed, stream, task_index(task), episode, attempt]
+def episode_seed(
+    seed: int,
+    task: str,
+    episode: int,
+    attempt: int = 0,
+    stream: int = COLLECT_STREAM,
+    env_name: str = DEFAULT_ENV,
+) -> int:
+    """A well-mixed 31-bit seed for one episode attempt. It depends on the task only through the
+    env's stable task index, so a task gets the same episodes whichever suite it is in."""
+    entropy = [seed, stream, env_spec(env_name).task_index(task), episode, attempt]
     return int(np.random.SeedSequence(entropy).generate_state(1)[0] % (2**31 - 1))
 
 
-def rollout_expert(env, seed: int, max_steps: int, steps_after_success: int) -> tuple[Episode, bool]:
-    """One expert episode from `env.reset(seed)`. Frame t holds the observation the action at t
-    was chosen from, and the simulator state and camera poses of that frame."""
-    obs = env.reset(seed)
+def rollout_expert(env: SimulatorStateEnv, seed: int, max_steps: int, steps_after_success: int) -> tuple[Episode, bool]:
+    """One expert episode from `env.reset(seed=seed)`. Frame t holds the observation the action
+    at t was chosen from, and the simulator state and camera poses of that frame."""
+    obs, _ = env.reset(seed=seed)
     frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
     actions, states = [], []
     extrinsics: dict[str, list[np.ndarray]] = {v: [] for v in env.views}
@@ -93,12 +104,12 @@ def rollout_expert(env, seed: int, max_steps: int, steps_after_success: int) -> 
             extrinsics[view].append(env.camera_extrinsics(view))
         action = env.expert_action()
         actions.append(action)
-        obs, _, done, info = env.step(action)
+        obs, _, terminated, truncated, info = env.step(action)
         if info["success"] and success_at is None:
             success_at = t
         if success_at is not None and t >= success_at + steps_after_success:
             break
-        if done:
+        if terminated or truncated:
             break
     scene_arrays, scene_attrs = env.scene()
     sim = {f"scene/{k}": v for k, v in scene_arrays.items()}
@@ -127,23 +138,23 @@ _ENVS: dict = {}
 
 
 def _collect_unit(cfg_dict: dict, task: str, episode: int, part_path: str) -> dict:
-    """Roll out one (task, episode) unit until the expert succeeds; write its part file."""
-    from anytraj.envs.metaworld_env import MetaWorldEnv
-
+    """Roll out one (task, episode) unit until the expert succeeds; write its part file
+    (its env_args are the env's own, for the merge)."""
     cfg = CollectConfig(**cfg_dict)
-    if task not in _ENVS:
-        _ENVS[task] = MetaWorldEnv(task, image_size=cfg.image_size, max_steps=cfg.max_steps)
-    env = _ENVS[task]
+    key = (cfg.env_name, task, cfg.image_size, cfg.max_steps)
+    if key not in _ENVS:
+        _ENVS[key] = make(cfg.env_name, task, image_size=cfg.image_size, max_steps=cfg.max_steps)
+    env = _ENVS[key]
     steps, rollout_seconds = 0, 0.0
     for attempt in range(cfg.max_attempts):
-        seed = episode_seed(cfg.seed, task, episode, attempt)
+        seed = episode_seed(cfg.seed, task, episode, attempt, env_name=cfg.env_name)
         start = time.perf_counter()
         ep, success = rollout_expert(env, seed, cfg.max_steps, cfg.steps_after_success)
         rollout_seconds += time.perf_counter() - start
         steps += ep.length
         if success:
             ep.sim_attrs["attempt"] = attempt
-            with DatasetWriter(part_path, env_args={"part_of": task}) as writer:
+            with DatasetWriter(part_path, env_args={**env.env_args(), "part_of": task}) as writer:
                 writer.add(ep, name="demo_0")
             return {
                 "task": task,
@@ -154,7 +165,8 @@ def _collect_unit(cfg_dict: dict, task: str, episode: int, part_path: str) -> di
             }
     raise RuntimeError(
         f"{task} episode {episode}: the expert failed {cfg.max_attempts} times in a row "
-        f"(seeds from episode_seed({cfg.seed}, {task!r}, {episode}, 0..{cfg.max_attempts - 1}))"
+        f"(seeds from episode_seed({cfg.seed}, {task!r}, {episode}, 0..{cfg.max_attempts - 1}, "
+        f"env_name={cfg.env_name!r}))"
     )
 
 
@@ -278,15 +290,20 @@ def _merge_parts(out: Path, parts: Path, units: list[tuple[str, int]], cfg: Coll
     try:
         with h5py.File(tmp, "w") as dst:
             data = dst.create_group("data")
-            total = 0
+            total, env_args = 0, None
             for unit in tqdm(units, desc="merge", unit="ep", leave=False):
                 with h5py.File(parts / _part_name(*unit), "r") as src:
                     src.copy(src["data/demo_0"], data, name=names[unit])
+                    part_args = json.loads(src["data"].attrs["env_args"])
+                part_args.pop("part_of", None)
+                if env_args is not None and part_args != env_args:
+                    raise ValueError(f"{parts}: part {_part_name(*unit)} was made by env {part_args}, not {env_args}")
+                env_args = part_args
                 demo = data[names[unit]]
                 demo.attrs["has_actions"] = unit in labeled
                 demo.attrs["episode_index"] = unit[1]
                 total += int(demo.attrs["num_samples"])
-            data.attrs.update(_env_args_attrs(cfg, total))
+            data.attrs.update(_env_args_attrs(env_args or {}, cfg, total))
             for split, members in splits_for(cfg).items():
                 dst.create_dataset(f"mask/{split}", data=np.array([names[u].encode() for u in members], dtype="S"))
         with Dataset(tmp):  # validates the merged file before it replaces anything
@@ -297,22 +314,13 @@ def _merge_parts(out: Path, parts: Path, units: list[tuple[str, int]], cfg: Coll
             tmp.unlink()
 
 
-def _env_args_attrs(cfg: CollectConfig, total: int) -> dict:
+def _env_args_attrs(env_args: dict, cfg: CollectConfig, total: int) -> dict:
+    """The merged file's data attrs: the env's own env_args ({"env_name", "type", "env_kwargs"}),
+    plus the collected tasks and the whole collection config."""
     import anytraj
     from anytraj.data.format import FORMAT_VERSION
-    from anytraj.envs.metaworld_env import DEFAULT_VIEWS
 
-    env_args = {
-        "env_name": "metaworld",
-        "type": "metaworld",
-        "env_kwargs": {
-            "image_size": cfg.image_size,
-            "views": DEFAULT_VIEWS,
-            "max_steps": cfg.max_steps,
-        },
-        "tasks": cfg.tasks,
-        "collect": asdict(cfg),
-    }
+    env_args = {**env_args, "tasks": cfg.tasks, "collect": asdict(cfg)}
     return {
         "env_args": json.dumps(env_args),
         "total": total,

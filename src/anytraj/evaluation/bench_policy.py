@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from anytraj.config_io import write_text_atomic
+from anytraj.training.rng import preserved_global_state
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -20,23 +21,24 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 @torch.inference_mode()
+@preserved_global_state()  # seeds torch for the random weights; the caller's RNG is restored
 def bench_policy(presets: tuple[str, ...] = ("small", "paper"), repeats: int = 10, task: str = "reach") -> dict:
-    from anytraj.envs.metaworld_env import MetaWorldEnv
-    from anytraj.models.configuration_track_policy import policy_config_from_preset
+    from anytraj.envs import DEFAULT_ENV, make
     from anytraj.models.configuration_track_transformer import config_from_preset
-    from anytraj.models.modeling_track_policy import TrackPolicy
     from anytraj.models.modeling_track_transformer import TrackTransformer
+    from anytraj.policies.atm.configuration_atm import policy_config_from_preset
+    from anytraj.policies.atm.modeling_atm import TrackPolicy
 
     torch.manual_seed(0)
-    env = MetaWorldEnv(task, image_size=128)
-    obs = env.reset(0)
-    action = np.zeros(4, dtype=np.float32)
+    env = make(DEFAULT_ENV, task, image_size=128)
+    obs, _ = env.reset(seed=0)
+    action = np.zeros(env.action_dim, dtype=np.float32)
 
     def env_step():
         nonlocal obs
-        obs, _, done, _ = env.step(action)
-        if done:
-            obs = env.reset(0)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            obs, _ = env.reset(seed=0)
 
     env_ms = _median_ms(env_step, repeats * 3)
     rows = []

@@ -1,9 +1,10 @@
-"""Closed-loop evaluation in Meta-World (`anytraj eval`).
+"""Closed-loop evaluation of any policy in the env it was trained for (`anytraj eval`).
 
-Every (task, episode) gets fresh seeded object and goal positions from the evaluation seed
-stream, which never produces a collection seed, so no evaluation scene was seen in training.
-An episode succeeds when Meta-World's `info["success"]` is true at any step within the
-horizon (default 200 steps: over twice the mean expert length of the slowest MT10 task,
+The env comes from the factory (`anytraj.envs.make`) by the `env_args` the policy's checkpoint
+recorded from its dataset. Every (task, episode) gets fresh seeded object and goal positions
+from the evaluation seed stream, which never produces a collection seed, so no evaluation scene
+was seen in training. An episode succeeds when the env's `info["success"]` is true at any step
+within the horizon (default 200 steps: over twice the mean expert length of the slowest MT10 task,
 peg-insert-side at 122, and far cheaper on a CPU than Meta-World's 500).
 """
 
@@ -39,38 +40,49 @@ _ENVS: dict = {}
 
 
 def _policy(path: str):
-    from anytraj.evaluation.policy_runtime import load_policy
+    from anytraj.policies import load_policy
 
     if path not in _POLICIES:
-        import torch
-
-        torch.set_num_threads(1)  # one process per core: threads would only fight each other
         _POLICIES[path] = load_policy(path)
     return _POLICIES[path]
 
 
-def rollout(policy, env, seed: int, horizon: int, record: bool = False) -> tuple[bool, int, list[np.ndarray]]:
-    """One closed-loop episode: (success, steps, frames with predicted tracks if `record`)."""
-    from anytraj.viz.tracks import overlay_tracks
+def _init_worker() -> None:
+    """Evaluation worker processes: one torch thread each (one process per core; threads would only fight)."""
+    import torch
 
+    torch.set_num_threads(1)
+
+
+def rollout(policy, env, seed: int, horizon: int, record: bool = False) -> tuple[bool, int, list[np.ndarray]]:
+    """One closed-loop episode: (success, steps, frames if `record`, with the policy's predicted tracks
+    drawn on when it shows any)."""
     policy.reset(env.instruction)
-    obs = env.reset(seed)
+    obs, _ = env.reset(seed=seed)
     frames = []
     for step in range(horizon):
         action = policy.select_action(obs)
         if record:
-            view = policy.views[0]
-            tracks = policy.last_tracks[0].transpose(1, 0, 2)  # (horizon, K, 2): the predicted future
-            frames.append(
-                overlay_tracks(obs[f"{view}_rgb"][None], tracks[:1], np.ones((1, tracks.shape[1]), bool), tail=0)[0]
-            )
-            _draw_future(frames[-1], policy.last_tracks[0])
-        obs, _, done, info = env.step(action)
+            frames.append(_frame(obs[f"{policy.views[0]}_rgb"], policy.extras().get("tracks")))
+        obs, _, terminated, truncated, info = env.step(action)
         if info["success"]:
             return True, step + 1, frames
-        if done:
+        if terminated or truncated:
             break
     return False, horizon, frames
+
+
+def _frame(image: np.ndarray, tracks: np.ndarray | None) -> np.ndarray:
+    """A video frame of the first view; with tracks (V, K, horizon, 2), the first view's grid points
+    and their predicted future drawn on an upscaled copy."""
+    from anytraj.viz.tracks import overlay_tracks
+
+    if tracks is None:
+        return np.ascontiguousarray(image.repeat(4, axis=0).repeat(4, axis=1))  # the same 4x upscale
+    future = tracks[0].transpose(1, 0, 2)  # (horizon, K, 2)
+    canvas = overlay_tracks(image[None], future[:1], np.ones((1, future.shape[1]), bool), tail=0)[0]
+    _draw_future(canvas, tracks[0])
+    return canvas
 
 
 def _draw_future(canvas: np.ndarray, tracks: np.ndarray) -> None:
@@ -87,18 +99,21 @@ def _draw_future(canvas: np.ndarray, tracks: np.ndarray) -> None:
 
 
 def _eval_unit(policy_path: str, task: str, episode: int, cfg_dict: dict, video_dir: str | None) -> dict:
-    from anytraj.envs.metaworld_env import MetaWorldEnv
+    from anytraj.envs import env_name_of, make
     from anytraj.viz.tracks import write_video
 
     cfg = EvalConfig(**cfg_dict)
     policy = _policy(policy_path)
     key = (task, policy_path)
     if key not in _ENVS:
-        env_kwargs = policy.meta["env"].get("env_kwargs", {})
-        views = {v: env_kwargs.get("views", {}).get(v, v) for v in policy.views}
-        _ENVS[key] = MetaWorldEnv(task, image_size=policy.config.image_size, views=views, max_steps=max(cfg.horizon, 1))
+        # The env the policy's dataset was collected in (its image size, cameras), only the policy's views
+        env_args = policy.meta["env"]
+        env_kwargs = dict(env_args.get("env_kwargs", {}))
+        env_kwargs["views"] = {v: env_kwargs.get("views", {}).get(v, v) for v in policy.views}
+        env_kwargs["max_steps"] = max(cfg.horizon, 1)
+        _ENVS[key] = make(env_name_of(env_args), task, **env_kwargs)
     env = _ENVS[key]
-    seed = episode_seed(cfg.seed, task, episode, 0, stream=EVAL_STREAM)
+    seed = episode_seed(cfg.seed, task, episode, 0, stream=EVAL_STREAM, env_name=env.env_name)
     record = video_dir is not None and episode < cfg.videos
     start = time.perf_counter()
     success, steps, frames = rollout(policy, env, seed, cfg.horizon, record)
@@ -121,10 +136,16 @@ def evaluate(
     progress: bool = True,
 ) -> dict:
     """Roll out every task `cfg.episodes` times; per-task and mean success as a JSON-ready dict."""
-    from anytraj.evaluation.policy_runtime import load_policy
+    from anytraj.policies import load_policy
+    from anytraj.training.rng import torch_threads
 
     policy_path = str(Path(policy_path).resolve())
-    meta = load_policy(policy_path).meta  # fail early on a broken checkpoint, in this process
+    # Loaded afresh (a run folder may hold a newly trained policy under the same path): fails early on a
+    # broken checkpoint, in this process, and replaces what an earlier evaluation cached here.
+    _POLICIES[policy_path] = load_policy(policy_path)
+    for key in [k for k in _ENVS if k[1] == policy_path]:
+        _ENVS.pop(key).close()
+    meta = _POLICIES[policy_path].meta
     trained_views = meta["views"]
     units = [(t, e) for t in cfg.tasks for e in range(cfg.episodes)]
     cfg_dict = asdict(cfg)
@@ -135,12 +156,15 @@ def evaluate(
     bar = tqdm(total=len(units), desc="eval", unit="ep", disable=not progress)
     start = time.perf_counter()
     if workers <= 1:
-        for t, e in units:
-            results.append(_eval_unit(policy_path, t, e, cfg_dict, vdir))
-            bar.update(1)
-            bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
+        # In this process, as in a worker: one torch thread (the same numbers either way), restored after.
+        with torch_threads(1):
+            for t, e in units:
+                results.append(_eval_unit(policy_path, t, e, cfg_dict, vdir))
+                bar.update(1)
+                bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_init_worker)
+        with pool:
             futures = [pool.submit(_eval_unit, policy_path, t, e, cfg_dict, vdir) for t, e in units]
             for future in as_completed(futures):
                 results.append(future.result())
@@ -155,7 +179,7 @@ def evaluate(
         tasks[task] = {"episodes": len(mine), "successes": int(successes), "success_rate": successes / len(mine)}
     return {
         "policy": policy_path,
-        "method": meta.get("method", "atm"),
+        "method": meta.get("policy") or meta.get("method", "atm"),
         "views": trained_views,
         "config": cfg_dict,
         "tasks": tasks,

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -19,7 +20,7 @@ from tqdm.auto import tqdm
 
 from anytraj.data.format import Dataset
 from anytraj.data.track_windows import choose_points, window
-from anytraj.tracking.annotate import TrackSidecar, sidecar_path
+from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
 
 MOVING_PX = 1.0  # a point whose true 16-step track leaves this radius counts as moving
 
@@ -128,4 +129,60 @@ def format_track_errors(results: dict[str, dict[str, float]]) -> str:
         lines.append(
             f"{task:28s} {r['windows']:8d} {r['ade_px']:8.2f} {r['stay_ade_px']:9.2f} {r['fde_px']:8.2f} {r['stay_fde_px']:9.2f}"
         )
+    return "\n".join(lines)
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    dataset: str | Path,
+    split: str = "valid",
+    stride: int = 4,
+    views: list[str] | None = None,
+    max_episodes: int | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """A trained track transformer's errors on a split of `dataset`, as `eval-tracks` and the benchmark
+    report them: {"checkpoint", "split", "episodes", "views", "results": evaluate_track_model(...)}."""
+    from anytraj.data.splits import split_demos
+    from anytraj.text.encoder import TextEncoderConfig, embed_instructions
+    from anytraj.training.track_transformer import load_track_transformer
+
+    model, meta = load_track_transformer(checkpoint)
+    with Dataset(dataset) as ds:
+        demos = split_demos(ds, split)[:max_episodes]
+        instructions = sorted({str(ds.attrs(d)["instruction"]) for d in demos})
+    embeddings = embed_instructions(instructions, TextEncoderConfig(**meta["text_encoder"]))
+    views = views or meta["dataset"]["views"]
+    results = evaluate_track_model(model, dataset, demos, embeddings, views, stride=stride, seed=seed,
+                                   progress=progress)  # fmt: skip
+    return {"checkpoint": str(checkpoint), "split": split, "episodes": len(demos), "views": views,
+            "results": results, "meta": {"preset": meta.get("preset"), "training": meta.get("training", {}),
+                                         "dataset": meta["dataset"]}}  # fmt: skip
+
+
+def track_report_markdown(evaluation: dict[str, Any], command: str, stride: int) -> str:
+    """The held-out report `eval-tracks --markdown` writes, with the command and date."""
+    from datetime import date
+
+    meta, views = evaluation["meta"], evaluation["views"]
+    training = meta.get("training", {})
+    lines = [
+        "# Track transformer: predicted vs true tracks on held-out episodes",
+        "",
+        f"Command: `{command}`  ",
+        f"Date: {date.today().isoformat()}  ",
+        f"Checkpoint: `{evaluation['checkpoint']}` (preset `{meta.get('preset')}`, {training.get('step', '?')} steps, "
+        f"trained on {meta['dataset']['train_episodes']} episodes of `{meta['dataset']['path']}`)  ",
+        f"Evaluated on: {evaluation['episodes']} '{evaluation['split']}' episodes, views {', '.join(views)}, a query "
+        f"frame every {stride} steps, 32 points visible at the query frame per window.",
+        "",
+        "Errors in pixels at 128 px over visible future steps: ADE = mean over the 15 predicted steps, FDE = the "
+        "16th. 'stay' is the trivial predictor that every point stays where it is.",
+        "",
+        "```",
+        format_track_errors(evaluation["results"]),
+        "```",
+        "",
+    ]
     return "\n".join(lines)

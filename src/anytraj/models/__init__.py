@@ -1,0 +1,10 @@
+"""The track transformer (configuration + modeling); it registers with the checkpoint registry on import."""
+
+from anytraj.models.configuration_track_transformer import TrackTransformerConfig
+from anytraj.models.modeling_track_transformer import TrackTransformer
+from anytraj.training.checkpoint import register_model
+
+TRACK_TRANSFORMER_TYPE = "track_transformer"
+register_model(TRACK_TRANSFORMER_TYPE, TrackTransformerConfig, TrackTransformer)
+
+__all__ = ["TRACK_TRANSFORMER_TYPE", "TrackTransformer", "TrackTransformerConfig"]

@@ -16,6 +16,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from anytraj.config_io import write_text_atomic
+from anytraj.training.rng import preserved_global_state
 
 # Training samples per epoch of the mw10 `train` split (550 episodes x 2 views x every frame),
 # as `anytraj train-tracks data/mw10.h5` reports it (1390 steps of 64).
@@ -47,6 +48,7 @@ def median_latency(fn, repeats: int) -> float:
 
 
 @torch.inference_mode()
+@preserved_global_state()  # seeds torch for the random weights; the caller's RNG is restored
 def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repeats: int = 30) -> dict:
     from anytraj.models.configuration_track_transformer import config_from_preset
     from anytraj.models.modeling_track_transformer import TrackTransformer
@@ -92,6 +94,7 @@ def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repea
     }
 
 
+@preserved_global_state()  # seeds torch for the random weights; the caller's RNG is restored
 def train_throughput(preset: str, precision: str, batch_size: int = 64, steps: int = 4) -> dict:
     """Training samples/s (forward + backward + AdamW step, image masking on) at one batch size."""
     from anytraj.models.configuration_track_transformer import config_from_preset

@@ -1,4 +1,4 @@
-"""The tracker interface and its registry.
+"""The tracker interface, and `register_tracker` for the modules that implement it.
 
 A tracker maps a video and query points to point tracks:
 
@@ -9,6 +9,10 @@ A tracker maps a video and query points to point tracks:
 pixel centres at (i + 0.5) / W), and tracks use the same normalized coordinates. Trackers
 that need more than pixels (the simulator tracker needs the stored simulator state) receive
 it through `TrackContext`.
+
+A tracker module imports only this one and registers its class with `@register_tracker(name)`;
+look trackers up through `anytraj.tracking.registry` (`make_tracker`, `TRACKERS`), which imports
+the built-in tracker modules.
 """
 
 from __future__ import annotations
@@ -47,26 +51,17 @@ class Tracker(ABC):
         return {}
 
 
-TRACKERS: dict[str, Callable[..., Tracker]] = {}
+# name -> tracker class, filled by `register_tracker`; read it through `anytraj.tracking.registry`.
+_REGISTERED: dict[str, type[Tracker]] = {}
 
 
 def register_tracker(name: str) -> Callable[[type[Tracker]], type[Tracker]]:
     def decorate(cls: type[Tracker]) -> type[Tracker]:
         cls.name = name
-        TRACKERS[name] = cls
+        _REGISTERED[name] = cls
         return cls
 
     return decorate
-
-
-def make_tracker(name: str, **params: Any) -> Tracker:
-    """Build a registered tracker by name ("sim", "lk", "cotracker")."""
-    # Importing the modules registers the built-in trackers.
-    from anytraj.tracking import cotracker, lk, sim  # noqa: F401
-
-    if name not in TRACKERS:
-        raise ValueError(f"unknown tracker {name!r}; expected one of {sorted(TRACKERS)}")
-    return TRACKERS[name](**params)
 
 
 def check_track_inputs(video: np.ndarray, queries: np.ndarray, where: str = "") -> tuple[np.ndarray, np.ndarray]:

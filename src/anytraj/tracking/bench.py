@@ -13,8 +13,9 @@ from tqdm.auto import tqdm
 
 from anytraj.config_io import write_text_atomic
 from anytraj.data.format import Dataset
-from anytraj.tracking.base import TRACKERS, TrackContext, make_tracker
+from anytraj.tracking.base import TrackContext
 from anytraj.tracking.metrics import aggregate, tap_metrics
+from anytraj.tracking.registry import TRACKERS, make_tracker
 from anytraj.tracking.sampling import grid_queries
 
 MOVING_PX = 2.0  # a point "moves" when its ground-truth track leaves a 2 px radius

@@ -156,7 +156,7 @@ class SimTracker(Tracker):
         return asdict(self.params_)
 
     def _scene_for(self, context: TrackContext) -> Any:
-        from anytraj.envs.metaworld_env import MetaWorldEnv
+        from anytraj.envs.factory import env_from_episode
 
         episode = context.episode
         if episode is None or episode.states is None or "scene/body_pos" not in episode.sim:
@@ -164,9 +164,10 @@ class SimTracker(Tracker):
                 f"{context.source or 'video'}: the sim tracker needs the stored simulator state "
                 "(states and sim/scene, as `anytraj collect` writes); this video has none — use --tracker lk"
             )
-        key = (episode.task, episode.obs[f"{context.view}_rgb"].shape[1:3], episode.sim_attrs.get("cameras"))
+        attrs, size = episode.sim_attrs, episode.obs[f"{context.view}_rgb"].shape[1:3]
+        key = (attrs.get("simulator"), episode.task, size, attrs.get("cameras"))
         if key not in self._envs:
-            self._envs[key] = MetaWorldEnv.from_episode(episode)
+            self._envs[key] = env_from_episode(episode)
         elif self._loaded.get(key) is not episode:  # the paper's two tracking passes share one reset
             self._envs[key].load_episode(episode)
         self._loaded[key] = episode

@@ -96,8 +96,10 @@ def model_type_of(model: nn.Module) -> str:
 
 def _lookup(name: str, where: Path) -> tuple[type, type[nn.Module]]:
     if name not in _REGISTRY:
-        # The project's models register themselves on import; a fixed module, never a name from the file.
-        importlib.import_module("anytraj.models")
+        # The project's models and policies register themselves on import of their packages: fixed
+        # modules, never a name taken from the file.
+        for package in ("anytraj.models", "anytraj.policies"):
+            importlib.import_module(package)
     if name not in _REGISTRY:
         raise CheckpointError(f"{where}: model_type {name!r} is not registered (known: {registered_models()})")
     return _REGISTRY[name]

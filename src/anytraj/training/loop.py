@@ -58,7 +58,7 @@ from anytraj.training.distributed import DistEnv, ShardedBatchSampler
 from anytraj.training.loggers import MetricLoggers
 from anytraj.training.optim import make_optimizer, make_scheduler, schedule_steps
 from anytraj.training.precision import autocast, resolve_precision
-from anytraj.training.rng import capture_rng_states, restore_rng_states, seed_everything
+from anytraj.training.rng import capture_rng_states, preserved_global_state, restore_rng_states, seed_everything
 
 logger = logging.getLogger(__name__)
 
@@ -105,7 +105,21 @@ def train(
     `checkpoint_extra` goes into every checkpoint's config.json (normalization stats, dataset
     metadata, env/suite, ...); the loop adds its own record under the key "training".
     `resume=True` continues from out_dir/resume (FileNotFoundError when there is none).
+    The caller's global RNG states and torch thread count are restored on return.
     """
+    with preserved_global_state():
+        return _train(model, train_set, valid_set, cfg, checkpoint_extra, resume, on_step)
+
+
+def _train(
+    model: nn.Module,
+    train_set: Dataset,
+    valid_set: Dataset | None,
+    cfg: TrainConfig,
+    checkpoint_extra: dict[str, Any] | None,
+    resume: bool,
+    on_step: StepCallback | None,
+) -> TrainResult:
     env = distributed.detect()
     device = distributed.pick_device(cfg.device, env)
     distributed.init_process_group(env, device)

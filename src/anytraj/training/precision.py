@@ -10,9 +10,12 @@ bf16 costs precision, so a gain inside timing noise is not worth it.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
+import os
 import time
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -105,3 +108,31 @@ def resolve_precision(
             1000 * times["bf16"],
         )
     return choice
+
+
+@functools.cache
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bf16 matmuls in hardware (AMX or AVX-512 BF16). Without it (measured on an
+    AMD EPYC without AVX-512: a 3136 x 128 x 512 Linear took 52 ms in bf16 autocast vs 5 ms in fp32) bf16 is
+    emulated and ~10x slower than fp32."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return any(flag in flags.split() for flag in ("amx_bf16", "avx512_bf16"))
+
+
+def inference_precision() -> str:
+    """"bf16" or "fp32" for CPU inference (policies in closed loop, the frozen track transformer's
+    predictions): bf16 where the CPU has it natively, else fp32. `ANYTRAJ_INFERENCE_PRECISION` overrides."""
+    forced = os.environ.get("ANYTRAJ_INFERENCE_PRECISION")
+    if forced is not None:
+        if forced not in ("bf16", "fp32"):
+            raise ValueError(f"ANYTRAJ_INFERENCE_PRECISION must be bf16 or fp32, got {forced!r}")
+        return forced
+    return "bf16" if cpu_has_native_bf16() else "fp32"
+
+
+def inference_autocast() -> contextlib.AbstractContextManager:
+    """CPU autocast at `inference_precision()`."""
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=inference_precision() == "bf16")

@@ -8,6 +8,8 @@ numpy's MT19937 key array becomes an int64 tensor.
 from __future__ import annotations
 
 import random
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -49,3 +51,26 @@ def restore_rng_states(state: dict[str, Any]) -> None:
     random.setstate((version, tuple(internal), gauss))
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+@contextmanager
+def preserved_global_state() -> Iterator[None]:
+    """Run a block that seeds the global RNGs (or sets torch's thread count) and leave both as they
+    were: a library call must not change what the caller's next random draw or matmul does."""
+    states, threads = capture_rng_states(), torch.get_num_threads()
+    try:
+        yield
+    finally:
+        restore_rng_states(states)
+        torch.set_num_threads(threads)
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op thread count set to `n` for a block, then restored."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -13,25 +13,28 @@ from typing import Any
 import torch
 
 from anytraj.data.format import Dataset
+from anytraj.data.splits import split_demos
 from anytraj.data.track_windows import TrackWindowDataset, WindowConfig
-from anytraj.models.configuration_track_transformer import TrackTransformerConfig, config_from_preset
-from anytraj.models.modeling_track_transformer import TrackTransformer
+from anytraj.models import TRACK_TRANSFORMER_TYPE, TrackTransformer
+from anytraj.models.configuration_track_transformer import config_from_preset
 from anytraj.text.encoder import TextEncoderConfig, embed_instructions
-from anytraj.training.checkpoint import load_checkpoint, register_model
+from anytraj.training.checkpoint import load_checkpoint
 from anytraj.training.config import TrainConfig
 from anytraj.training.loop import TrainResult, train
+from anytraj.training.rng import preserved_global_state
 
-MODEL_TYPE = "track_transformer"
-register_model(MODEL_TYPE, TrackTransformerConfig, TrackTransformer)
+MODEL_TYPE = TRACK_TRANSFORMER_TYPE
+
+# Track transformer training defaults (paper appendix: AdamW, lr 1e-4, 5 warm-up epochs, clip 10; the
+# TrainConfig defaults) for `anytraj train-tracks`; the benchmark's scale presets set their own lengths.
+TRACK_TRAIN_DEFAULTS: dict[str, Any] = {"lr": 1e-4, "batch_size": 64, "epochs": 10}
 
 
-def split_demos(ds: Dataset, split: str) -> list[str]:
-    """Demo names of a split; `all` is every episode."""
-    if split == "all":
-        return list(ds.demo_names)
-    if split not in ds.splits():
-        raise ValueError(f"{ds.path}: no split {split!r}; it has {ds.splits()} (or use 'all')")
-    return ds.mask(split)
+def track_train_config(out_dir: str | Path, **values: Any) -> TrainConfig:
+    """TrainConfig with the track transformer defaults; `values` (None = keep the default) override them."""
+    return TrainConfig(
+        out_dir=str(out_dir), **{**TRACK_TRAIN_DEFAULTS, **{k: v for k, v in values.items() if v is not None}}
+    )
 
 
 def train_track_transformer(
@@ -71,8 +74,9 @@ def train_track_transformer(
     if valid_demos:
         valid_window = WindowConfig(**{**asdict(window_cfg), "augment": False})
         valid_set = TrackWindowDataset(dataset, valid_demos, embeddings, valid_window, views=views, tracks=tracks)
-    torch.manual_seed(train_cfg.seed)  # same seed, same initial weights
-    model = TrackTransformer(model_cfg)
+    with preserved_global_state():  # the caller's RNG is left as it was
+        torch.manual_seed(train_cfg.seed)  # same seed, same initial weights
+        model = TrackTransformer(model_cfg)
     extra = {
         "preset": preset,
         "dataset": {

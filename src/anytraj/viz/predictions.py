@@ -10,7 +10,7 @@ import torch
 
 from anytraj.data.format import Dataset
 from anytraj.data.track_windows import visible_candidates, window
-from anytraj.tracking.annotate import TrackSidecar, sidecar_path
+from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
 from anytraj.viz.tracks import point_colors, write_video
 
 SCALE = 4

@@ -1,22 +1,26 @@
-"""Meta-World behind anytraj's env interface, rendered headless and fast.
+"""Meta-World as a gymnasium env behind anytraj's interface, rendered headless and fast.
 
 Two upright views mirror LIBERO: the third-person `corner2` camera as `agentview` and the
 wrist-mounted `gripperPOV` as `eye_in_hand`. Rendering uses our own `mujoco.Renderer` with
 shadows, reflections and anti-aliasing off (about 10x faster than Meta-World's defaults here).
+The `metaworld` package is imported only when an env is built (it is slow to import).
 """
 
 from __future__ import annotations
 
 import os
 import warnings
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
+from gymnasium import spaces
 
-from anytraj.envs.base import Obs, SimulatorStateEnv
+from anytraj.envs.base import Obs, SimulatorStateEnv, observation_space_for
+from anytraj.envs.metaworld.tasks import METAWORLD_VERSION_SUFFIX, instruction
 from anytraj.envs.mujoco_views import STATE_SPEC, STATE_SPEC_NAME, MujocoViews
-from anytraj.envs.tasks import METAWORLD_VERSION_SUFFIX, instruction
+
+ENV_NAME = "metaworld"  # the registered name, also stored in datasets (env_args, sim/ attrs)
 
 DEFAULT_VIEWS: dict[str, str] = {"agentview": "corner2", "eye_in_hand": "gripperPOV"}
 
@@ -28,6 +32,8 @@ ROTATE_180 = frozenset({"corner", "corner2", "corner3", "corner4"})
 
 PROPRIO_KEYS = ("ee_pos", "gripper_states", "joint_states")
 SAWYER_ARM_JOINTS = 7
+MW_STATE_DIM = 39  # Meta-World's own observation vector, kept as obs["mw_state"]
+LOW_DIM_OBS = {"ee_pos": 3, "gripper_states": 1, "joint_states": SAWYER_ARM_JOINTS, "mw_state": MW_STATE_DIM}
 
 
 def _make_metaworld_env(sim_name: str, variation: int) -> Any:
@@ -42,9 +48,16 @@ def _make_metaworld_env(sim_name: str, variation: int) -> Any:
 
 
 class MetaWorldEnv(SimulatorStateEnv):
-    """One Meta-World task; every `reset(seed)` draws fresh, seeded object and goal positions."""
+    """One Meta-World task; every `reset(seed=...)` draws fresh, seeded object and goal positions.
 
+    Episodes never terminate (Meta-World keeps running after success, `info["success"]` says
+    when it is reached); they are truncated after `max_steps` steps.
+    """
+
+    env_name = ENV_NAME
     action_dim = 4
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 80}  # Meta-World: dt = 12.5 ms
+    render_mode = "rgb_array"
 
     def __init__(
         self,
@@ -63,32 +76,41 @@ class MetaWorldEnv(SimulatorStateEnv):
         self.views = tuple(self.camera_names)
         self.proprio_keys = PROPRIO_KEYS
         self.max_steps = max_steps
+        self.action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), dtype=np.float32)
+        self.observation_space = observation_space_for(self.views, self.height, self.width, LOW_DIM_OBS)
 
         self._env = _make_metaworld_env(self.sim_name, variation)
         self._env.max_path_length = max_steps
         self.model, self.data = self._env.model, self._env.data
         self._views = MujocoViews(self.model, self.data, self.camera_names, self.height, self.width, ROTATE_180)
         self._last_mw_obs: np.ndarray | None = None
-        self.seed: int | None = None
+        self.last_seed: int | None = None  # the seed of the current episode
+        self._closed = False
 
     # -- episode -------------------------------------------------------------------------
-    def reset(self, seed: int) -> Obs:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Obs, dict[str, Any]]:
+        """A fresh scene from `seed`; with `seed=None`, the seed is drawn from `self.np_random`
+        (itself seeded by the last given seed, gymnasium-style). `options` are not used.
+        info["seed"] is the episode's seed: `reset(seed=info["seed"])` replays the episode."""
+        super().reset(seed=seed)
+        if seed is None:
+            seed = int(self.np_random.integers(2**31 - 1))
         env = self._env
         # Meta-World ignores reset(seed=...): fresh positions need an unfrozen, seeded rand_vec.
         env._freeze_rand_vec = False
         env.seeded_rand_vec = True
         env.seed(int(seed))
-        self.seed = int(seed)
+        self.last_seed = int(seed)
         mw_obs, _ = env.reset()
         # reset_model moves goal sites after its last forward pass: recompute kinematics so the
         # first frame renders exactly as its stored state restores.
         mujoco.mj_forward(self.model, self.data)
         self._last_mw_obs = mw_obs
-        return self._observe(mw_obs)
+        return self._observe(mw_obs), {"seed": self.last_seed, "success": False}
 
-    def step(self, action: np.ndarray) -> tuple[Obs, float, bool, dict[str, Any]]:
+    def step(self, action: np.ndarray) -> tuple[Obs, float, bool, bool, dict[str, Any]]:
         if self._last_mw_obs is None:
-            raise RuntimeError(f"{self.task}: call reset(seed) before step()")
+            raise RuntimeError(f"{self.task}: call reset(seed=...) before step()")
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (self.action_dim,):
             raise ValueError(f"{self.task}: action must have shape ({self.action_dim},), got {action.shape}")
@@ -98,7 +120,7 @@ class MetaWorldEnv(SimulatorStateEnv):
         self._last_mw_obs = mw_obs
         info = dict(info)
         info["success"] = bool(info["success"])
-        return self._observe(mw_obs), float(reward), bool(truncated), info
+        return self._observe(mw_obs), float(reward), False, bool(truncated), info
 
     def expert_action(self) -> np.ndarray:
         """The scripted Meta-World expert's action (4,) for the current state."""
@@ -119,9 +141,17 @@ class MetaWorldEnv(SimulatorStateEnv):
         obs["mw_state"] = np.asarray(mw_obs, dtype=np.float32)  # (39,) Meta-World's own vector
         return obs
 
+    def env_args(self) -> dict[str, Any]:
+        image_size = self.height if self.height == self.width else [self.height, self.width]
+        return {
+            "env_name": self.env_name,
+            "type": self.env_name,
+            "env_kwargs": {"image_size": image_size, "views": dict(self.camera_names), "max_steps": self.max_steps},
+        }
+
     # -- rendering, geometry and state: delegated to MujocoViews ---------------------------
-    def render(self, view: str) -> np.ndarray:
-        return self._views.render(view)  # (H, W, 3) uint8
+    def render(self, view: str | None = None) -> np.ndarray:
+        return self._views.render(view or self.views[0])  # (H, W, 3) uint8
 
     def render_depth(self, view: str) -> np.ndarray:
         return self._views.render_depth(view)  # (H, W) float32 metres
@@ -156,7 +186,7 @@ class MetaWorldEnv(SimulatorStateEnv):
             "site_pos": self.model.site_pos.copy(),  # (nsite, 3)
         }
         attrs = {
-            "simulator": "metaworld",
+            "simulator": self.env_name,
             "env_name": self.sim_name,
             "task_variation": self.variation,
             "model_file": os.path.relpath(self._env.model_name, os.path.dirname(metaworld.__file__)),
@@ -167,14 +197,6 @@ class MetaWorldEnv(SimulatorStateEnv):
             "cameras": ",".join(f"{v}={c}" for v, c in self.camera_names.items()),
         }
         return arrays, attrs
-
-    def load_episode(self, episode: Any) -> None:
-        """Put this env (of the episode's task) into a stored episode's scene: its seeded reset,
-        then its stored randomized model fields."""
-        self.reset(int(episode.seed))
-        self.restore_scene(
-            {key.removeprefix("scene/"): v for key, v in episode.sim.items() if key.startswith("scene/")}
-        )
 
     def restore_scene(self, arrays: dict[str, np.ndarray]) -> None:
         """Put back the randomized model fields of a stored episode (see `scene`)."""
@@ -196,8 +218,8 @@ class MetaWorldEnv(SimulatorStateEnv):
                 f"episode of task {episode.task!r} has no stored simulator state (states, sim/scene); "
                 "it cannot be re-rendered: collect it with `anytraj collect`"
             )
-        if attrs.get("simulator") != "metaworld":
-            raise ValueError(f"episode was recorded in simulator {attrs.get('simulator')!r}, not metaworld")
+        if attrs.get("simulator") != cls.env_name:
+            raise ValueError(f"episode was recorded in simulator {attrs.get('simulator')!r}, not {cls.env_name}")
         if int(attrs.get("state_spec", STATE_SPEC)) != STATE_SPEC:
             raise ValueError(f"stored state spec {attrs.get('state_spec')} differs from this version's {STATE_SPEC}")
         cameras = dict(item.split("=", 1) for item in str(attrs["cameras"]).split(","))
@@ -212,8 +234,10 @@ class MetaWorldEnv(SimulatorStateEnv):
         return env
 
     def close(self) -> None:
-        self._views.close()
-        self._env.close()
+        if not self._closed:
+            self._closed = True
+            self._views.close()
+            self._env.close()
 
 
 def _version(package: str) -> str:

@@ -2,6 +2,8 @@
 
 anytraj names a Meta-World task without its version suffix ("drawer-open"); the simulator
 name is `f"{task}-v3"`. Every one of the 50 MT50 tasks has a human-written instruction.
+Registered with the env factory in `envs/metaworld/__init__.py`; resolve names through
+`anytraj.envs.resolve_tasks`.
 """
 
 from __future__ import annotations
@@ -84,28 +86,9 @@ SUITES: dict[str, tuple[str, ...]] = {
 }
 
 
-def resolve_tasks(suite: str | None = None, tasks: str | list[str] | None = None) -> list[str]:
-    """Turn `--suite NAME` or `--tasks a,b,c` into a list of validated task names.
-
-    `--tasks` wins when both are given. Names may carry the `-v3` suffix.
-    """
-    if tasks:
-        names = tasks.split(",") if isinstance(tasks, str) else list(tasks)
-        names = [n.strip().removesuffix(METAWORLD_VERSION_SUFFIX) for n in names if n.strip()]
-        unknown = [n for n in names if n not in INSTRUCTIONS]
-        if unknown:
-            raise ValueError(
-                f"unknown Meta-World task(s) {unknown}; expected MT50 names such as "
-                f"{', '.join(MT50[:4])}, ... (see `anytraj tasks`)"
-            )
-        if len(set(names)) != len(names):
-            raise ValueError(f"task list {names} names a task twice")
-        return names
-    if suite is None:
-        raise ValueError("give a suite (--suite) or a task list (--tasks)")
-    if suite not in SUITES:
-        raise ValueError(f"unknown suite {suite!r}; expected one of {sorted(SUITES)}")
-    return list(SUITES[suite])
+def canonical_task(name: str) -> str:
+    """Strip the version suffix, "reach-v3" -> "reach": users may give Meta-World's own names."""
+    return name.removesuffix(METAWORLD_VERSION_SUFFIX)
 
 
 def task_index(task: str) -> int:

@@ -1,0 +1,162 @@
+"""A results folder meant to be committed: finished benchmark entries that accumulate across machines.
+
+    <results>/
+      entries/<method>/seed<S>/entry.json     fingerprints, stage configs, date, command, versions
+      entries/<method>/seed<S>/eval.json      the closed-loop evaluation (videos/ beside it, seed 0)
+      entries/<method>/seed<S>/offline.json   the held-out action error
+      entries/<method>/seed<S>/policy/        the trained policy (when small; else only its fingerprint)
+      upstream/<stage>/entry.json + files     e.g. the track transformer's checkpoint and its held-out error
+      results.json, report.md, report.html, success.png   rebuilt from every entry
+
+A benchmark pointed at the folder (`--results DIR`) skips every (method, seed) whose entry carries
+the fingerprint it would compute, restores a stored upstream checkpoint instead of retraining it,
+and regenerates only what later stages need (collection is deterministic). Fingerprints are
+hashes of configurations, never of machine-specific paths, so they agree on every machine.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+from anytraj.config_io import write_json_atomic
+
+# A policy checkpoint up to this size is stored with its entry (the small presets: ~4 MB).
+MAX_STORED_CHECKPOINT_BYTES = 8 * 2**20
+
+
+def _read(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def _copy_dir(source: Path, target: Path) -> None:
+    """Replace `target` by a copy of `source`, through a temporary sibling."""
+    tmp = target.with_name(f".{target.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(source, tmp)
+    shutil.rmtree(target, ignore_errors=True)
+    tmp.rename(target)
+
+
+class ResultsStore:
+    """The entries under one results folder (see the module docstring)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    # -- (method, seed) entries ----------------------------------------------------------------
+    def entry_dir(self, method: str, seed: int) -> Path:
+        return self.root / "entries" / method / f"seed{seed}"
+
+    def entry(self, method: str, seed: int) -> dict[str, Any] | None:
+        """The entry of (method, seed) with both its files present, or None."""
+        folder = self.entry_dir(method, seed)
+        info = _read(folder / "entry.json")
+        if info is None or not (folder / "eval.json").exists() or not (folder / "offline.json").exists():
+            return None
+        return info
+
+    def matching(self, method: str, seed: int, eval_fingerprint: str) -> dict[str, Any] | None:
+        info = self.entry(method, seed)
+        return info if info is not None and info.get("eval_fingerprint") == eval_fingerprint else None
+
+    def save_entry(
+        self,
+        method: str,
+        seed: int,
+        info: dict[str, Any],
+        eval_json: Path,
+        offline_json: Path,
+        videos: Path | None,
+        policy_dir: Path | None,
+    ) -> Path:
+        """Write one finished (method, seed): entry.json last, so a torn save is no entry."""
+        folder = self.entry_dir(method, seed)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "entry.json").unlink(missing_ok=True)
+        result = json.loads(eval_json.read_text())
+        stored_videos = folder / "videos"
+        shutil.rmtree(stored_videos, ignore_errors=True)
+        for episode in result["episodes"]:
+            if episode.get("video") and videos is not None:
+                source = Path(episode["video"])
+                if source.is_file():
+                    stored_videos.mkdir(exist_ok=True)
+                    shutil.copy2(source, stored_videos / source.name)
+                    episode["video"] = f"videos/{source.name}"  # relative to the entry folder
+                else:
+                    episode["video"] = None
+        result["policy"] = f"{method}/seed{seed}"  # not a path of the machine that ran it
+        write_json_atomic(folder / "eval.json", result)
+        write_json_atomic(folder / "offline.json", json.loads(offline_json.read_text()))
+        weights = None if policy_dir is None else policy_dir / "model.safetensors"
+        stored = weights is not None and weights.exists() and weights.stat().st_size <= MAX_STORED_CHECKPOINT_BYTES
+        if stored:
+            _copy_dir(policy_dir, folder / "policy")
+        else:
+            shutil.rmtree(folder / "policy", ignore_errors=True)
+        write_json_atomic(folder / "entry.json", {**info, "method": method, "seed": seed, "policy_stored": stored})
+        return folder
+
+    def restore_eval(self, method: str, seed: int, eval_json: Path, videos: Path) -> None:
+        """Copy a stored evaluation into a run folder (video paths made absolute there)."""
+        folder = self.entry_dir(method, seed)
+        result = json.loads((folder / "eval.json").read_text())
+        for episode in result["episodes"]:
+            if episode.get("video"):
+                source = folder / episode["video"]
+                videos.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(source, videos / source.name)
+                episode["video"] = str(videos / source.name)
+        write_json_atomic(eval_json, result)
+
+    def restore_offline(self, method: str, seed: int, offline_json: Path) -> None:
+        write_json_atomic(offline_json, json.loads((self.entry_dir(method, seed) / "offline.json").read_text()))
+
+    def entries(self) -> list[dict[str, Any]]:
+        """Every complete entry, with its folder under "dir"."""
+        found = []
+        for info_path in sorted((self.root / "entries").glob("*/seed*/entry.json")):
+            folder = info_path.parent
+            info = self.entry(folder.parent.name, int(folder.name.removeprefix("seed")))
+            if info is not None:
+                found.append({**info, "dir": folder})
+        return found
+
+    # -- upstream stages (checkpoints and their diagnostics) ----------------------------------------
+    def upstream_dir(self, stage: str) -> Path:
+        return self.root / "upstream" / stage
+
+    def upstream(self, stage: str, fingerprint: str) -> Path | None:
+        """The stored folder of an upstream stage with this fingerprint, or None."""
+        folder = self.upstream_dir(stage)
+        info = _read(folder / "entry.json")
+        return folder if info is not None and info.get("fingerprint") == fingerprint else None
+
+    def save_upstream(self, stage: str, fingerprint: str, files: dict[str, Path], info: dict[str, Any]) -> None:
+        """Store `files` (name in the store -> file or folder in the run) under upstream/<stage>/."""
+        folder = self.upstream_dir(stage)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "entry.json").unlink(missing_ok=True)
+        for name, source in files.items():
+            if source.is_dir():
+                _copy_dir(source, folder / name)
+            elif source.is_file():
+                shutil.copy2(source, folder / name)
+        write_json_atomic(folder / "entry.json", {**info, "stage": stage, "fingerprint": fingerprint})
+
+    def restore_upstream(self, stage: str, files: dict[str, Path]) -> None:
+        """Copy stored files (name in the store -> target in the run) back into a run folder."""
+        folder = self.upstream_dir(stage)
+        for name, target in files.items():
+            source = folder / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            if source.is_dir():
+                _copy_dir(source, target)
+            elif source.is_file():
+                shutil.copy2(source, target)

@@ -1,0 +1,52 @@
+"""The `anytraj` command line. Every sub-command only wraps the Python API.
+
+One module per command group, each adding its sub-commands with `add_parsers(sub)`:
+data.py (tasks, collect, info, annotate, import-videos, viz tracks), train.py (train-tracks,
+train-policy), evaluate.py (eval, eval-offline, eval-tracks, viz predict), benchmark.py
+(benchmark), bench.py (bench ...); common.py holds the flags they share.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from anytraj.cli import bench, benchmark, data, evaluate, train
+from anytraj.cli.common import Parser
+
+
+def _version() -> str:
+    import anytraj
+
+    return anytraj.__version__
+
+
+def build_parser() -> Parser:
+    parser = Parser(
+        prog="anytraj",
+        description="Any-point Trajectory Modeling: point tracks from videos -> track-guided robot policies.",
+    )
+    parser.add_argument("--version", action="version", version=f"anytraj {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    data.add_parsers(sub)
+    train.add_parsers(sub)
+    evaluate.add_parsers(sub)
+    benchmark.add_parsers(sub)
+    viz = sub.add_parser("viz", help="videos and figures").add_subparsers(dest="viz", required=True, metavar="VIZ")
+    data.add_viz_parsers(viz)
+    evaluate.add_viz_parsers(viz)
+    bench.add_parsers(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    args.argv = argv  # for the reports that record the command (see common.command_line)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileExistsError, FileNotFoundError) as error:
+        print(f"anytraj {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\ninterrupted; run the same command again to resume", file=sys.stderr)
+        return 130

@@ -1,0 +1,77 @@
+"""Measurement commands: bench collect | tracking | tracks | policy (reports under docs/benchmarks/)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from anytraj.cli.common import command_line, split_list
+
+
+def cmd_bench_collect(args: argparse.Namespace) -> int:
+    from anytraj.envs.bench import bench_collect, write_collect_report
+
+    result = bench_collect(
+        tasks=split_list(args.tasks),
+        episodes_per_task=args.episodes_per_task,
+        image_size=args.image_size,
+        workers=args.workers,
+    )
+    print(write_collect_report(result, args.out, command=command_line(args.argv)))
+    return 0
+
+
+def cmd_bench_tracking(args: argparse.Namespace) -> int:
+    from anytraj.tracking.bench import bench_tracking, write_tracking_report
+
+    result = bench_tracking(args.dataset, episodes=args.episodes, grid=args.grid)
+    print(write_tracking_report(result, args.out, command=command_line(args.argv)))
+    return 0
+
+
+def cmd_bench_tracks(args: argparse.Namespace) -> int:
+    from anytraj.models.bench import bench_track_transformer, write_track_transformer_report
+
+    result = bench_track_transformer(repeats=args.repeats)
+    print(write_track_transformer_report(result, args.out, command=command_line(args.argv)))
+    return 0
+
+
+def cmd_bench_policy(args: argparse.Namespace) -> int:
+    from anytraj.evaluation.bench_policy import bench_policy, write_policy_report
+
+    result = bench_policy(repeats=args.repeats)
+    print(write_policy_report(result, args.out, command=command_line(args.argv)))
+    return 0
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    bench = sub.add_parser("bench", help="measure throughput and latency").add_subparsers(
+        dest="bench", required=True, metavar="BENCH"
+    )
+    p = bench.add_parser("collect", help="collection throughput vs raw render rate")
+    p.add_argument("--tasks", default="reach,drawer-close,button-press-topdown")
+    p.add_argument("--episodes-per-task", type=int, default=8)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/collect.md"))
+    p.set_defaults(func=cmd_bench_collect)
+
+    p = bench.add_parser("tracking", help="lk (and cotracker) against exact sim tracks: TAP metrics, throughput")
+    p.add_argument("--dataset", type=Path, default=Path("data/mw10.h5"))
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--grid", type=int, default=16)
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/tracking.md"))
+    p.set_defaults(func=cmd_bench_tracking)
+
+    p = bench.add_parser(
+        "tracks", help="track transformer: params, FLOPs, latency (fp32/bf16, 1/2 views) vs matmul peak"
+    )
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/track_transformer.md"))
+    p.set_defaults(func=cmd_bench_tracks)
+
+    p = bench.add_parser("policy", help="one control step split into track transformer, policy and env time")
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/policy.md"))
+    p.set_defaults(func=cmd_bench_policy)

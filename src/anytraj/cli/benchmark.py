@@ -1,0 +1,77 @@
+"""The experiment command: benchmark."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from anytraj.cli.common import command_line, parse_params, split_list
+
+
+def cmd_benchmark(args: argparse.Namespace) -> int:
+    from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
+    from anytraj.benchmark.report import format_table
+
+    overrides = parse_params(args.set, "--set")
+    flags = {
+        "methods": split_list(args.methods),
+        "results": str(args.results) if args.results else None,
+        "env": args.env,
+        "suite": args.suite,
+        "tasks": args.tasks,
+        "seeds": args.seeds,
+        "workers": args.workers,
+        "dataset": str(args.dataset) if args.dataset else None,
+        "ablations": split_list(args.ablations),
+    }
+    overrides.update({k: v for k, v in flags.items() if v is not None})
+    if args.suite and not args.tasks:
+        overrides["tasks"] = None  # a suite on the command line replaces the preset's task list
+    cfg = benchmark_config(args.preset, **overrides)
+    results = run_benchmark(cfg, args.out, command=command_line(args.argv), progress=not args.quiet)
+    if results and results["methods"]:
+        print(format_table(results))
+    print(f"report: {(Path(args.out) / 'report.html').resolve()}")
+    return 0
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    from anytraj.envs import DEFAULT_ENV, available_envs
+
+    p = sub.add_parser(
+        "benchmark", help="the paper's experiment end to end: collect, annotate, train, evaluate the methods, report"
+    )
+    p.add_argument("--out", type=Path, required=True, help="run folder (stages are cached and resumed there)")
+    p.add_argument(
+        "--preset", default="cpu", help="scale: cpu (default, fits 2 cores), demo (mw3, ~15 min), tiny, paper"
+    )
+    p.add_argument(
+        "--methods",
+        default=None,
+        metavar="A,B,...",
+        help="comma-separated registered policies to compare: some of {policies} (default: {benchmark_methods})",
+    )
+    p.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a results folder meant to be committed, e.g. docs/results/mw10: finished entries are reused and "
+        "new ones added (default: the run folder)",
+    )
+    p.add_argument(
+        "--env",
+        default=None,
+        help=f"simulator: one of {', '.join(available_envs())} (default: the preset's, {DEFAULT_ENV})",
+    )
+    p.add_argument("--suite", default=None, help="a suite of the env, e.g. mw3, mw10 or mt50 (default: the preset's)")
+    p.add_argument("--tasks", default=None, help="comma-separated tasks instead of a suite")
+    p.add_argument("--seeds", type=int, default=None, help="policy training + evaluation seeds")
+    p.add_argument("--dataset", type=Path, default=None, help="use this (annotated) dataset instead of collecting")
+    p.add_argument("--ablations", default=None, help="comma-separated: labeled, track_length, masking, fusion")
+    p.add_argument("--workers", type=int, default=None, help="processes for collection, annotation and evaluation")
+    p.add_argument(
+        "--set", action="append", metavar="FIELD=VALUE", help="override a BenchmarkConfig field (e.g. eval_episodes=10)"
+    )
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_benchmark)

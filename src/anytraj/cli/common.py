@@ -1,0 +1,166 @@
+"""What several command groups share: the task and training flags, NAME=VALUE parsing, the help
+formatter and the command line as typed."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def _default_policy() -> str:
+    from anytraj.policies import DEFAULT_POLICY
+
+    return DEFAULT_POLICY
+
+
+def _policies() -> str:
+    from anytraj.policies import available_policies
+
+    return ", ".join(available_policies())
+
+
+def _track_train_defaults() -> Any:
+    from anytraj.training.track_transformer import track_train_config
+
+    return track_train_config("")
+
+
+def _policy_train_defaults() -> Any:
+    from anytraj.policies import policy_train_config
+
+    return policy_train_config("")
+
+
+def _benchmark_methods() -> str:
+    from anytraj.benchmark.pipeline import BenchmarkConfig
+
+    return ",".join(BenchmarkConfig().methods)
+
+
+# `{name}` in a help string is filled from here when help is shown (e.g. `{policies}`, or
+# `{track_train.lr}`: a field of the TrainConfig `anytraj train-tracks` starts from), so building the
+# parser, which every command does, imports neither torch nor the policy registry.
+HELP_FIELDS: dict[str, Callable[[], Any]] = {
+    "policies": _policies,
+    "default_policy": _default_policy,
+    "track_train": _track_train_defaults,
+    "policy_train": _policy_train_defaults,
+    "benchmark_methods": _benchmark_methods,
+}
+
+
+class _HelpFields(dict):
+    def __missing__(self, key: str) -> Any:
+        value = self[key] = HELP_FIELDS[key]()
+        return value
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's formatter, with the `{name}` fields of HELP_FIELDS filled in help strings."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = super()._get_help_string(action)
+        return text.format_map(_HelpFields()) if text and "{" in text else text
+
+
+class Parser(argparse.ArgumentParser):
+    """The parser of `anytraj` and, through `add_subparsers`, of every sub-command."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def command_line(argv: list[str] | None = None) -> str:
+    """The command as typed (`argv`, default sys.argv), for the reports that record how they were made."""
+    return " ".join(["anytraj", *(sys.argv[1:] if argv is None else argv)])
+
+
+def add_task_args(p: argparse.ArgumentParser, default_suite: str | None, default_help: str = "") -> None:
+    """`--suite NAME` / `--tasks a,b,c`, resolved by `anytraj.envs.resolve_tasks`."""
+    from anytraj.envs import available_envs, env_spec
+
+    suites = "; ".join(f"{env}: {', '.join(env_spec(env).suites)}" for env in available_envs())
+    p.add_argument(
+        "--suite",
+        default=default_suite,
+        help=f"named task suite ({suites}) (default: {default_help or '%(default)s'})",
+    )
+    p.add_argument("--tasks", default=None, help="comma-separated task names (see `anytraj tasks`); overrides --suite")
+
+
+def parse_params(items: list[str] | None, flag: str = "--param") -> dict[str, Any]:
+    """`--param win_size=21 --param strategy=chain` -> {"win_size": 21, "strategy": "chain"} (values as JSON, else text)."""
+    params = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"{flag} {item!r}: expected NAME=VALUE")
+        key, value = item.split("=", 1)
+        try:
+            params[key] = json.loads(value)
+        except json.JSONDecodeError:
+            params[key] = value
+    return params
+
+
+def add_train_args(p: argparse.ArgumentParser, defaults: str) -> None:
+    """The training flags; each defaults to None, which keeps the value of the command's training
+    config (`defaults` names it in HELP_FIELDS, so --help shows the effective values)."""
+
+    def default(field: str) -> str:
+        return f"(default: {{{defaults}.{field}}})"  # e.g. "(default: {track_train.lr})", filled on --help
+
+    p.add_argument("--out", type=Path, required=True, help="run folder: best/, last/, resume/, tb/")
+    p.add_argument("--epochs", type=int, default=None, help=f"passes over the training set {default('epochs')}")
+    p.add_argument(
+        "--max-steps", type=int, default=None, help="stop after this many optimizer steps (overrides --epochs)"
+    )
+    p.add_argument(
+        "--batch-size", type=int, default=None, help=f"global batch over all processes {default('batch_size')}"
+    )
+    p.add_argument("--lr", type=float, default=None, help=f"AdamW peak learning rate {default('lr')}")
+    p.add_argument(
+        "--precision",
+        choices=["auto", "fp32", "bf16"],
+        default=None,
+        help=f"auto: bf16 where it measures faster, else fp32 {default('precision')}",
+    )
+    p.add_argument(
+        "--num-workers", type=int, default=None, help=f"DataLoader worker processes {default('num_workers')}"
+    )
+    p.add_argument("--seed", type=int, default=None, help=f"initial weights, sample order, dropout {default('seed')}")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out exactly")
+    p.add_argument("--no-tensorboard", action="store_true")
+    p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (opt-in)")
+    p.add_argument("--quiet", action="store_true")
+
+
+def train_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """The training flags as TrainConfig fields; None keeps the command's default."""
+    return {
+        "epochs": args.epochs,
+        "max_steps": args.max_steps,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "precision": args.precision,
+        "seed": args.seed,
+        "num_workers": args.num_workers,
+        "progress": not args.quiet,
+        "tensorboard": not args.no_tensorboard,
+        "wandb": args.wandb,
+    }
+
+
+def split_list(text: str | None) -> list[str] | None:
+    """`"a,b"` -> ["a", "b"]; None stays None."""
+    return text.split(",") if text else None
+
+
+def write_json(path: Path, obj: dict) -> None:
+    from anytraj.config_io import write_json_atomic
+
+    write_json_atomic(path, obj)

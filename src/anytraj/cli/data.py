@@ -1,0 +1,200 @@
+"""Data commands: tasks, collect, info, annotate, import-videos, viz tracks."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from anytraj.cli.common import add_task_args, parse_params, split_list
+
+
+def cmd_tasks(args: argparse.Namespace) -> int:
+    from anytraj.envs import available_envs, env_spec
+
+    for i, name in enumerate(available_envs()):
+        spec = env_spec(name)
+        print(("\n" if i else "") + f"env {name}: {spec.description}")
+        for suite, tasks in spec.suites.items():
+            every = set(tasks) == set(spec.instructions)
+            print(f"  suite {suite}: {f'all {len(tasks)} tasks' if every else ', '.join(tasks)}")
+        print(f"  {spec.display_name} tasks and their instructions:")
+        for task, text in spec.instructions.items():
+            print(f"    {task:28s} {text}")
+    return 0
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from anytraj.envs import resolve_tasks
+    from anytraj.envs.collect import CollectConfig, collect
+
+    cfg = CollectConfig(
+        tasks=resolve_tasks(args.suite, args.tasks, env_name=args.env),
+        episodes_per_task=args.episodes_per_task,
+        labeled_per_task=args.labeled_per_task,
+        valid_fraction=args.valid_fraction,
+        image_size=args.image_size,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        env_name=args.env,
+    )
+    report = collect(args.out, cfg, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite)
+    print(
+        f"collected {report.episodes} episodes into {report.out} "
+        f"({report.resumed_units} resumed from an earlier run); "
+        f"{report.failed_attempts} expert rollouts failed and were retried with new seeds"
+        + (f" {report.failed_by_task}" if report.failed_attempts else "")
+    )
+    print(f"{report.env_steps} env steps in {report.seconds:.1f} s ({report.steps_per_second:.1f} steps/s)")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from anytraj.data.format import format_summary, summarize
+
+    summary = summarize(args.dataset)
+    if args.json:
+        print(json.dumps(summary, indent=1, default=str))
+    else:
+        print(format_summary(summary))
+    return 0
+
+
+def cmd_annotate(args: argparse.Namespace) -> int:
+    from anytraj.tracking.annotate import AnnotateConfig, annotate
+    from anytraj.tracking.sampling import SamplingConfig
+
+    sampling = SamplingConfig(
+        grid_size=args.grid_size,
+        variance_threshold=args.variance_threshold,
+        num_points=args.num_points,
+        noise_std=args.noise_std,
+    )
+    cfg = AnnotateConfig(
+        tracker=args.tracker,
+        tracker_params=parse_params(args.param),
+        views=split_list(args.views),
+        sampling=sampling,
+        seed=args.seed,
+    )
+    out = annotate(
+        args.dataset, cfg, out=args.out, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite
+    )
+    print(f"tracks written to {out}")
+    return 0
+
+
+def cmd_import_videos(args: argparse.Namespace) -> int:
+    from anytraj.data.video_import import import_videos
+
+    n = import_videos(args.folder, args.out, image_size=args.image_size, view=args.view, max_frames=args.max_frames)
+    print(f"imported {n} videos into {args.out} (action-free; annotate with --tracker lk)")
+    return 0
+
+
+def cmd_viz_tracks(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from anytraj.data.format import Dataset
+    from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
+    from anytraj.viz.tracks import filtering_figure, overlay_tracks, write_video
+
+    with Dataset(args.dataset) as ds:
+        demo = ds.resolve_name(args.episode)
+        episode = ds.episode(demo, keys=[f"{args.view}_rgb"])
+        with TrackSidecar(args.tracks or sidecar_path(args.dataset)) as sidecar:
+            tracks, vis = sidecar.tracks(demo, args.view)
+            group = sidecar.group(demo, args.view)
+            grid, kept, queries = group["grid_queries"][()], group["kept"][()], group["queries"][()]
+            query_frame = int(group.attrs["query_frame"])
+    video = episode.obs[f"{args.view}_rgb"]
+    keep = np.random.default_rng(0).permutation(tracks.shape[1])[: args.max_points]
+    out = write_video(overlay_tracks(video, tracks[:, keep], vis[:, keep], tail=args.tail), args.out, fps=args.fps)
+    print(f"overlay video: {out}")
+    figure = Path(args.out).with_suffix(".filtering.png")
+    filtering_figure(video[query_frame], grid[:, 1:], kept, queries[:, 1:], figure)
+    print(f"point filtering figure (frame {query_frame}): {figure}")
+    return 0
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    from anytraj.envs import DEFAULT_ENV, available_envs, env_spec
+
+    p = sub.add_parser("tasks", help="list every env's suites, tasks and their language instructions")
+    p.set_defaults(func=cmd_tasks)
+
+    p = sub.add_parser("collect", help="roll out a simulator's scripted experts into a dataset")
+    p.add_argument(
+        "--env", default=DEFAULT_ENV, help=f"simulator: one of {', '.join(available_envs())} (default: %(default)s)"
+    )
+    add_task_args(p, default_suite=env_spec(DEFAULT_ENV).default_suite)
+    p.add_argument("--episodes-per-task", type=int, default=60)
+    p.add_argument(
+        "--labeled-per-task",
+        type=int,
+        default=10,
+        help="first N episodes per task keep actions for training",
+    )
+    p.add_argument(
+        "--valid-fraction",
+        type=float,
+        default=0.1,
+        help="share of action-free episodes held out as 'valid'",
+    )
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--max-steps", type=int, default=500, help="episode horizon (Meta-World: 500)")
+    p.add_argument("--out", type=Path, required=True, help="output HDF5 file, e.g. data/mw10.h5")
+    p.add_argument("--workers", type=int, default=1, help="processes rolling out episodes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("info", help="validate a dataset and print its summary")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("annotate", help="point tracks for every episode and view, into DATASET's .tracks.h5 sidecar")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--tracker", default="sim", help="sim (exact, needs stored simulator state), lk, or cotracker")
+    p.add_argument(
+        "--param", action="append", metavar="NAME=VALUE", help="tracker parameter, repeatable (e.g. win_size=21)"
+    )
+    p.add_argument("--views", default=None, help="comma-separated views (default: all)")
+    p.add_argument("--grid-size", type=int, default=20, help="n of the n x n grid sampled at a random frame")
+    p.add_argument(
+        "--variance-threshold",
+        type=float,
+        default=6e-4,
+        help="drop grid points whose position variance is below (normalized^2)",
+    )
+    p.add_argument("--num-points", type=int, default=400, help="points resampled around the moving ones and tracked")
+    p.add_argument("--noise-std", type=float, default=0.02, help="resampling noise, normalized units")
+    p.add_argument("--out", type=Path, default=None, help="sidecar path (default: DATASET with .tracks.h5)")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_annotate)
+
+    p = sub.add_parser("import-videos", help="a folder of mp4 files (+ instruction sidecars) -> an action-free dataset")
+    p.add_argument("folder", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--view", default="agentview")
+    p.add_argument("--max-frames", type=int, default=None)
+    p.set_defaults(func=cmd_import_videos)
+
+
+def add_viz_parsers(viz: argparse._SubParsersAction) -> None:
+    p = viz.add_parser("tracks", help="overlay an episode's tracks on its video (+ the point-filtering figure)")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--episode", default="0", help="episode index or demo name")
+    p.add_argument("--view", default="agentview")
+    p.add_argument("--tracks", type=Path, default=None, help="sidecar (default: DATASET's .tracks.h5)")
+    p.add_argument("--out", type=Path, default=Path("tracks.mp4"))
+    p.add_argument("--max-points", type=int, default=64, help="draw at most this many tracks")
+    p.add_argument("--tail", type=int, default=8)
+    p.add_argument("--fps", type=int, default=10)
+    p.set_defaults(func=cmd_viz_tracks)

@@ -1,0 +1,129 @@
+"""Evaluation commands: eval, eval-offline, eval-tracks, viz predict."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from anytraj.cli.common import add_task_args, command_line, split_list, write_json
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from anytraj.envs import env_name_of, resolve_tasks
+    from anytraj.evaluation.rollout import EvalConfig, evaluate, format_results, write_results
+    from anytraj.training.checkpoint import read_config
+
+    meta = read_config(args.checkpoint)
+    env_name = env_name_of(meta.get("env", {}))
+    if args.suite is None and args.tasks is None:
+        trained = meta.get("dataset", {}).get("tasks")
+        if not trained:
+            raise ValueError(f"{args.checkpoint} records no training tasks; pass --suite or --tasks")
+        tasks = resolve_tasks(tasks=trained, env_name=env_name)
+        print(f"tasks: the {len(tasks)} the policy was trained on ({', '.join(tasks)})")
+    else:
+        tasks = resolve_tasks(args.suite, args.tasks, env_name=env_name)
+    cfg = EvalConfig(tasks=tasks, episodes=args.episodes, seed=args.seed, horizon=args.horizon, videos=args.videos)
+    out = args.out or Path(args.checkpoint) / f"eval_seed{args.seed}.json"
+    result = evaluate(
+        args.checkpoint, cfg, workers=args.workers, video_dir=out.with_suffix("") if args.videos else None
+    )
+    print(
+        f"{result['method']} policy {args.checkpoint}: {cfg.episodes} episodes per task, horizon {cfg.horizon}, seed {cfg.seed}"
+    )
+    print(format_results(result))
+    print(f"results: {write_results(result, out)}")
+    return 0
+
+
+def cmd_eval_offline(args: argparse.Namespace) -> int:
+    from anytraj.evaluation.policy_offline import format_offline_errors, offline_action_errors
+
+    results = offline_action_errors(args.checkpoint, args.dataset, split=args.split, progress=not args.quiet)
+    print(f"{args.checkpoint} on the '{args.split}' episodes of {args.dataset} (normalized action units)")
+    print(format_offline_errors(results))
+    if args.json:
+        write_json(args.json, {"checkpoint": str(args.checkpoint), "split": args.split, "errors": results})
+    return 0
+
+
+def cmd_eval_tracks(args: argparse.Namespace) -> int:
+    from anytraj.config_io import write_text_atomic
+    from anytraj.evaluation.track_prediction import evaluate_checkpoint, format_track_errors, track_report_markdown
+
+    evaluation = evaluate_checkpoint(
+        args.checkpoint,
+        args.dataset,
+        split=args.split,
+        stride=args.stride,
+        views=split_list(args.views),
+        max_episodes=args.max_episodes,
+        seed=args.seed,
+    )
+    views = evaluation["views"]
+    print(
+        f"{args.checkpoint} on {evaluation['episodes']} '{args.split}' episodes of {args.dataset}, "
+        f"views {', '.join(views)}"
+    )
+    print(format_track_errors(evaluation["results"]))
+    if args.json:
+        write_json(args.json, {key: evaluation[key] for key in ("checkpoint", "split", "views", "results")})
+    if args.markdown:
+        write_text_atomic(args.markdown, track_report_markdown(evaluation, command_line(args.argv), args.stride))
+    return 0
+
+
+def cmd_viz_predict(args: argparse.Namespace) -> int:
+    from anytraj.viz.predictions import prediction_video
+
+    out = prediction_video(args.checkpoint, args.dataset, args.episode, args.view, args.out, num_points=args.num_points)
+    print(f"predicted (filled) vs true (hollow) tracks: {out}")
+    return 0
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="closed-loop success rate of a policy in the env it was trained in")
+    p.add_argument("checkpoint", type=Path, help="a policy checkpoint folder, e.g. runs/atm/last")
+    add_task_args(p, default_suite=None, default_help="the tasks the policy was trained on")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per task")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--horizon", type=int, default=200, help="steps per episode before it counts as a failure")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument(
+        "--videos", type=int, default=0, help="save this many rollout videos per task (with predicted tracks)"
+    )
+    p.add_argument("--out", type=Path, default=None, help="results JSON (default: CHECKPOINT/eval_seed<seed>.json)")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser(
+        "eval-offline", help="a policy's action error vs the expert on held-out episodes (ATM: also with still tracks)"
+    )
+    p.add_argument("checkpoint", type=Path, help="a policy checkpoint folder, e.g. runs/atm/last")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--split", default="valid", help="valid (default: held-out action-free episodes), all, ...")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval_offline)
+
+    p = sub.add_parser("eval-tracks", help="ADE/FDE of predicted tracks on held-out episodes vs 'points stay still'")
+    p.add_argument("checkpoint", type=Path, help="a checkpoint folder, e.g. runs/tt/best")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--split", default="valid", help="valid (default), train, all, ...")
+    p.add_argument("--views", default=None)
+    p.add_argument("--stride", type=int, default=4, help="query frames this far apart")
+    p.add_argument("--max-episodes", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    p.add_argument("--markdown", type=Path, default=None, help="also write a report with the command and date")
+    p.set_defaults(func=cmd_eval_tracks)
+
+
+def add_viz_parsers(viz: argparse._SubParsersAction) -> None:
+    p = viz.add_parser("predict", help="video of a track transformer's predicted vs true tracks on an episode")
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--episode", default="0")
+    p.add_argument("--view", default="agentview")
+    p.add_argument("--num-points", type=int, default=32)
+    p.add_argument("--out", type=Path, default=Path("predict.mp4"))
+    p.set_defaults(func=cmd_viz_predict)

@@ -1,0 +1,118 @@
+"""Training commands: train-tracks, train-policy."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from anytraj.cli.common import add_train_args, parse_params, split_list, train_flags
+
+
+def cmd_train_tracks(args: argparse.Namespace) -> int:
+    from anytraj.training.track_transformer import track_train_config, train_track_transformer
+
+    result = train_track_transformer(
+        args.dataset,
+        track_train_config(args.out, warmup_epochs=args.warmup_epochs, **train_flags(args)),
+        preset=args.preset,
+        model_overrides=parse_params(args.set, "--set"),
+        max_train_episodes=args.max_train_episodes,
+        views=split_list(args.views),
+        resume=args.resume,
+    )
+    print(f"trained {result.step} steps ({result.precision}); best: {result.best_path}; last: {result.last_path}")
+    print(json.dumps({k: round(v, 5) for k, v in result.final_metrics.items()}))
+    return 0
+
+
+def policy_name(args: argparse.Namespace) -> str:
+    """--policy NAME, or --bc as its shorthand for `--policy bc`."""
+    if args.bc and args.policy not in (None, "bc"):
+        raise ValueError(f"--bc means --policy bc, but --policy {args.policy} was given; pass one of them")
+    from anytraj.policies import DEFAULT_POLICY
+
+    return "bc" if args.bc else (args.policy or DEFAULT_POLICY)
+
+
+def upstream_checkpoints(args: argparse.Namespace) -> dict[str, Path]:
+    """--upstream KIND=PATH (repeatable) plus --tracks-ckpt PATH, i.e. --upstream track_transformer=PATH."""
+    upstream: dict[str, Path] = {}
+    for item in args.upstream or []:
+        kind, sep, path = item.partition("=")
+        if not (sep and kind and path):
+            raise ValueError(f"--upstream {item!r}: expected KIND=PATH, e.g. track_transformer=runs/tt/best")
+        if kind in upstream and upstream[kind] != Path(path):
+            raise ValueError(f"--upstream names {kind} twice: {upstream[kind]} and {path}")
+        upstream[kind] = Path(path)
+    if args.tracks_ckpt is not None:
+        known = upstream.get("track_transformer")
+        if known is not None and known != args.tracks_ckpt:
+            raise ValueError(
+                f"--tracks-ckpt {args.tracks_ckpt} and --upstream track_transformer={known} disagree; pass one"
+            )
+        upstream["track_transformer"] = args.tracks_ckpt
+    return upstream
+
+
+def cmd_train_policy(args: argparse.Namespace) -> int:
+    from anytraj.policies import policy_train_config, train_policy
+
+    name = policy_name(args)
+    result = train_policy(
+        name,
+        args.dataset,
+        policy_train_config(args.out, **train_flags(args)),
+        upstream=upstream_checkpoints(args) or None,
+        preset=args.preset,
+        labeled_per_task=args.labeled_per_task,
+        overrides=parse_params(args.set, "--set"),
+        resume=args.resume,
+    )
+    print(f"trained {name}: {result.step} steps ({result.precision}); policy: {result.last_path}")
+    return 0
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train-tracks", help="pre-train the track transformer on an annotated dataset (all videos)")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--preset", default="small", help="small (CPU default) or paper")
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a model config field, repeatable")
+    p.add_argument(
+        "--warmup-epochs", type=float, default=None, help="linear warm-up (default: {track_train.warmup_epochs})"
+    )
+    p.add_argument("--max-train-episodes", type=int, default=None, help="use only the first N training episodes")
+    p.add_argument("--views", default=None, help="comma-separated views to train on (default: all)")
+    add_train_args(p, defaults="track_train")
+    p.set_defaults(func=cmd_train_tracks)
+
+    p = sub.add_parser("train-policy", help="train a policy (ATM, its BC baseline, ...) on the labeled episodes")
+    p.add_argument("dataset", type=Path)
+    p.add_argument(
+        "--policy",
+        default=None,
+        metavar="NAME",
+        help="registered policy: one of {policies} (default: {default_policy})",
+    )
+    p.add_argument(
+        "--bc", action="store_true", help="shorthand for --policy bc: tracks zeroed, the instruction as input"
+    )
+    p.add_argument(
+        "--tracks-ckpt",
+        type=Path,
+        default=None,
+        help="trained track transformer, e.g. runs/tt/best (ATM); = --upstream track_transformer=PATH",
+    )
+    p.add_argument(
+        "--upstream",
+        action="append",
+        metavar="KIND=PATH",
+        help="checkpoint of a stage the policy needs, repeatable (e.g. track_transformer=runs/tt/best)",
+    )
+    p.add_argument("--labeled-per-task", type=int, default=10)
+    p.add_argument("--preset", default="small", help="small (CPU default) or paper")
+    p.add_argument(
+        "--set", action="append", metavar="FIELD=VALUE", help="override a policy config field (e.g. track_length=8)"
+    )
+    add_train_args(p, defaults="policy_train")
+    p.set_defaults(func=cmd_train_policy)

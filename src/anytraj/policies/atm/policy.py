@@ -1,0 +1,196 @@
+"""ATM (and BC, its tracks-zeroed preset) behind the policy interface: training data, acting, diagnostics.
+
+The network is `TrackPolicy` (modeling_atm.py). Around it: ATM trains on windows whose tracks
+come from the frozen track transformer's predictions, cached once per frame and view; in closed
+loop it runs the track transformer on the newest frame of every view, keeps the frame history
+and returns the action in the env's range. The run folder carries its own copy of the track
+transformer under `track_transformer/`, so a policy folder never depends on runs elsewhere.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from anytraj.data.policy_windows import PolicyWindowConfig, PolicyWindowDataset
+from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
+from anytraj.policies.atm.modeling_atm import TrackPolicy
+from anytraj.policies.atm.track_cache import build_track_cache, predict_grid_tracks
+from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
+from anytraj.training.precision import inference_precision
+
+TRACK_MODEL_DIR = "track_transformer"
+NUM_POINTS = 32  # the fixed grid per view (paper)
+
+
+class ATMPolicy(TrackPolicy, Policy):
+    """The track-guided policy as a `Policy`: see the module docstring."""
+
+    config_class = TrackPolicyConfig
+
+    def __init__(self, config: TrackPolicyConfig) -> None:
+        super().__init__(config)
+        # bf16 where the CPU has it natively (measured faster there, docs/benchmarks/policy.md), else fp32
+        self.precision = inference_precision()
+        self._history: deque = deque(maxlen=config.frame_history)
+        self._text: np.ndarray | None = None
+        self.last_tracks: np.ndarray | None = None  # (V, K, horizon, 2) predicted for the newest frame
+
+    # -- declared needs and training ---------------------------------------------------------
+    @classmethod
+    def needs(cls, config: TrackPolicyConfig) -> PolicyNeeds:
+        return PolicyNeeds(
+            upstream=() if config.bc_mode else ("track_transformer",),
+            frame_history=config.frame_history,
+            text=config.bc_mode,
+        )
+
+    @classmethod
+    def build_training(
+        cls, make_config: Callable[..., TrackPolicyConfig], data: TrainingData, upstream: dict[str, Path]
+    ) -> tuple[ATMPolicy, torch.utils.data.Dataset, dict[str, Any]]:
+        from anytraj.training.track_transformer import load_track_transformer
+
+        probe = make_config()
+        track_model, tracks_ckpt = None, None
+        if not probe.bc_mode:
+            tracks_ckpt = upstream.get("track_transformer")
+            if tracks_ckpt is None:
+                raise ValueError(
+                    "an ATM policy needs --tracks-ckpt (a trained track transformer); use --bc for the baseline"
+                )
+            track_model, track_meta = load_track_transformer(tracks_ckpt)
+            if track_meta["dataset"]["views"] != data.views:
+                raise ValueError(
+                    f"track transformer {tracks_ckpt} was trained on views {track_meta['dataset']['views']}, "
+                    f"the dataset has {data.views}"
+                )
+            _copy_track_model(Path(tracks_ckpt), data.out_dir / TRACK_MODEL_DIR)
+        horizon = track_model.config.horizon if track_model is not None else 16
+        config = make_config(num_points=NUM_POINTS, track_horizon=horizon)
+        window_cfg = PolicyWindowConfig(frame_history=config.frame_history, seed=data.seed)
+        cache = None
+        if track_model is not None:
+            cache = build_track_cache(track_model, data.dataset, data.demos, data.views, data.embeddings,
+                                      NUM_POINTS, progress=data.progress)  # fmt: skip
+        train_set = PolicyWindowDataset(data.dataset, data.demos, data.views, cache, data.embeddings,
+                                        data.action_norm, data.proprio_norm, window_cfg,
+                                        proprio_keys=data.proprio_keys)  # fmt: skip
+        torch.manual_seed(data.seed)  # same seed, same initial weights (the caller restores the RNG)
+        policy = cls(config)
+        extra = {
+            "track_transformer": None if config.bc_mode else f"../{TRACK_MODEL_DIR}",
+            "track_transformer_source": None if config.bc_mode else str(tracks_ckpt),
+            "window": asdict(window_cfg),
+        }
+        return policy, train_set, extra
+
+    # -- runtime -----------------------------------------------------------------------------
+    def setup_runtime(self, meta: dict[str, Any], path: Path) -> None:
+        from anytraj.training.track_transformer import load_track_transformer
+
+        super().setup_runtime(meta, path)
+        track_model = None
+        if meta.get("track_transformer"):
+            track_dir = (path / meta["track_transformer"]).resolve()
+            if not (track_dir / "model.safetensors").exists():
+                raise FileNotFoundError(
+                    f"{path}: its track transformer {track_dir} is missing (the run folder should hold it)"
+                )
+            track_model, _ = load_track_transformer(track_dir)
+        self.runtime["track_model"] = track_model
+
+    @property
+    def track_model(self) -> torch.nn.Module | None:
+        return self.runtime.get("track_model")
+
+    def reset(self, instruction: str) -> None:
+        """Clear the frame history; the instruction feeds the track transformer (ATM) or the policy (BC)."""
+        self._history.clear()
+        self._text = self.embed(instruction)
+        self.last_tracks = None
+
+    def _frame_tracks(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        cfg = self.config
+        if self.track_model is None:  # BC: the same network with tracks zeroed
+            return np.zeros((len(self.views), cfg.num_points, cfg.track_horizon, 2), dtype=np.float32)
+        frames = np.stack([obs[f"{v}_rgb"] for v in self.views])  # (V, H, W, 3): one batch of V
+        # All views share the instruction; predict_grid_tracks runs them as one batch.
+        return predict_grid_tracks(self.track_model, frames, self._text, cfg.num_points)  # (V, K, H, 2)
+
+    @torch.no_grad()
+    def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self._text is None:
+            raise RuntimeError("call policy.reset(instruction) at the start of every episode")
+        self.check_views(obs)
+        images = np.stack([obs[f"{v}_rgb"] for v in self.views]).astype(np.float32) / 255.0  # (V, H, W, 3)
+        tracks = self._frame_tracks(obs)
+        self.last_tracks = tracks
+        self._history.append((images.transpose(0, 3, 1, 2), self.proprio(obs), tracks))
+        batch = {
+            "images": torch.from_numpy(np.stack([h[0] for h in self._history]))[None],  # (1, F, V, 3, H, W)
+            "proprio": torch.from_numpy(np.stack([h[1] for h in self._history]))[None],  # (1, F, P)
+            "tracks": torch.from_numpy(np.stack([h[2] for h in self._history]))[None],  # (1, F, V, K, H, 2)
+            "text_emb": torch.from_numpy(self._text)[None],
+        }
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            actions = self.predict_actions(batch)  # (1, F, A)
+        action = self.action_norm.unnormalize(actions[0, -1].float().numpy())
+        return np.clip(action, -1.0, 1.0)
+
+    def extras(self) -> dict[str, np.ndarray]:
+        """{"tracks": (V, K, horizon, 2)}: the future predicted for the newest frame's grid (ATM only)."""
+        return {} if self.track_model is None or self.last_tracks is None else {"tracks": self.last_tracks}
+
+    # -- offline diagnostics -----------------------------------------------------------------
+    @torch.no_grad()
+    def offline_errors(
+        self, dataset: Path, demos: list[str], progress: bool = False, batch_size: int = 64
+    ) -> tuple[dict[str, np.ndarray], list[str]]:
+        """Batched over the training windows (no augmentation). ATM also reports "mse_static_tracks":
+        the same policy given tracks in which every point stays where it is (how much it relies on motion)."""
+        from anytraj.data.format import Dataset
+
+        with Dataset(dataset) as ds:
+            instructions = sorted({str(ds.attrs(d)["instruction"]) for d in demos})
+            task_of = {d: str(ds.attrs(d)["task"]) for d in demos}
+        embeddings = {text: self.embed(text) for text in instructions}
+        cfg = self.config
+        cache = None
+        if self.track_model is not None:
+            cache = build_track_cache(self.track_model, dataset, demos, self.views, embeddings, cfg.num_points,
+                                      progress=progress)  # fmt: skip
+        windows = PolicyWindowConfig(frame_history=cfg.frame_history, augment=False, color_jitter=False)
+        data = PolicyWindowDataset(dataset, demos, self.views, cache, embeddings, self.action_norm,
+                                   self.proprio_norm, windows, allow_action_free=True,
+                                   proprio_keys=self.runtime["proprio_keys"])  # fmt: skip
+        variants = ["mse"] + ([] if cache is None else ["mse_static_tracks"])
+        sq_err: dict[str, list[np.ndarray]] = {v: [] for v in variants}
+        for batch in DataLoader(data, batch_size=batch_size, shuffle=False):
+            for variant in variants:
+                inputs = dict(batch)
+                if variant == "mse_static_tracks":  # each point's track = its current position repeated
+                    inputs["tracks"] = batch["tracks"][..., :1, :].expand_as(batch["tracks"])
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+                    pred = self.predict_actions(inputs)  # (B, F, A)
+                # the window's newest frame is the one the closed loop acts on
+                sq_err[variant].append((pred[:, -1].float() - batch["actions"][:, -1]).pow(2).mean(-1).numpy())
+        return {v: np.concatenate(chunks) for v, chunks in sq_err.items()}, [task_of[d] for d, _ in data.samples]
+
+
+def _copy_track_model(source: Path, target: Path) -> None:
+    """The run folder's own copy of the track transformer, written once, atomically."""
+    if target.exists():
+        return
+    tmp = target.with_name(f".{target.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(source, tmp)
+    tmp.rename(target)

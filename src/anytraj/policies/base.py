@@ -1,0 +1,199 @@
+"""The one interface every policy of anytraj implements (ATM, BC and every baseline).
+
+A policy is an `nn.Module` (the LeRobot pattern): the training loop calls `forward(batch) ->
+(loss, metrics)`, an env loop calls `reset(instruction)` once per episode and `select_action(obs)`
+once per step. What a policy needs is declared, not guessed: `needs(config)` names the upstream
+stages it is built on (e.g. ATM: a trained track transformer) and the observations it reads, and
+`build_training` turns the shared `TrainingData` (labeled episodes, normalization, instruction
+embeddings) into the policy and its training set. Everything else a rollout or a report may show
+(e.g. ATM's predicted tracks) comes from `extras()`, which a caller uses only when present.
+
+Normalization lives outside the network and is saved in the checkpoint's config.json: actions and
+proprio are normalized with statistics fitted on the training episodes, and `select_action`
+returns actions in the env's own range.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from anytraj.data.policy_windows import PROPRIO_KEYS, Normalizer, proprio_of
+from anytraj.text.encoder import TextEncoderConfig, embed_instructions
+
+
+@dataclass(frozen=True)
+class PolicyNeeds:
+    """What a policy needs for training, declared by the policy for a given config."""
+
+    # Upstream stages it is built on, by kind (e.g. ("track_transformer",)); the benchmark trains
+    # them first and passes their checkpoints to `build_training` under the same names.
+    upstream: tuple[str, ...] = ()
+    # Frames of history one decision sees (1 = the newest frame only).
+    frame_history: int = 1
+    # Camera views it reads ("all" of the dataset's views when None).
+    views: tuple[str, ...] | None = None
+    # Low-dimensional observation keys it reads, concatenated into the proprio vector.
+    proprio_keys: tuple[str, ...] = PROPRIO_KEYS
+    # The instruction embedding as an input.
+    text: bool = False
+
+
+@dataclass
+class TrainingData:
+    """What every policy's training starts from, prepared once by `policies.factory.train_policy`."""
+
+    dataset: Path
+    demos: list[str]  # the action-labeled episodes used for training
+    views: list[str]
+    tasks: list[str]
+    image_size: int
+    action_dim: int
+    proprio_keys: tuple[str, ...]
+    proprio_dim: int
+    action_norm: Normalizer
+    proprio_norm: Normalizer
+    text_cfg: TextEncoderConfig
+    embeddings: dict[str, np.ndarray]  # instruction -> (D,) float32
+    env_args: dict[str, Any]
+    labeled_per_task: int | None
+    out_dir: Path
+    progress: bool = True
+    seed: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def text_dim(self) -> int:
+        return len(next(iter(self.embeddings.values())))
+
+
+class Policy(nn.Module):
+    """Base class: subclasses define the network, `forward`, `select_action` and the class hooks."""
+
+    # The registered config dataclass (set by `register_policy`).
+    config_class: ClassVar[type]
+
+    def __init__(self) -> None:
+        super().__init__()
+        # Runtime state set by `setup_runtime` (a plain dict: nothing in it is a parameter or buffer).
+        self.runtime: dict[str, Any] = {}
+
+    # -- declared needs and training ---------------------------------------------------------
+    @classmethod
+    def needs(cls, config: Any) -> PolicyNeeds:
+        """What this policy with this config needs (default: the newest frame, proprio, no upstream)."""
+        return PolicyNeeds()
+
+    @classmethod
+    def build_training(
+        cls, config: Any, data: TrainingData, upstream: dict[str, Path]
+    ) -> tuple[Policy, torch.utils.data.Dataset, dict[str, Any]]:
+        """(the untrained policy, its training set, extra config.json entries). `config` already holds
+        the dataset's shapes; the policy is built under the caller's seed."""
+        raise NotImplementedError(f"{cls.__name__} does not implement build_training")
+
+    @classmethod
+    def shape_overrides(cls, data: TrainingData) -> dict[str, Any]:
+        """Config fields taken from the dataset (image size, widths): filled in before user overrides
+        that are valid for this config class. The default fills the common ones when the config has them."""
+        values = {"image_size": data.image_size, "num_views": len(data.views), "proprio_dim": data.proprio_dim,
+                  "action_dim": data.action_dim, "text_dim": data.text_dim}  # fmt: skip
+        fields = getattr(cls.config_class, "__dataclass_fields__", {})
+        return {k: v for k, v in values.items() if k in fields}
+
+    # -- runtime -----------------------------------------------------------------------------
+    def setup_runtime(self, meta: dict[str, Any], path: Path) -> None:
+        """Attach what acting needs besides the weights (normalization, text encoder), from config.json."""
+        norm = meta["normalization"]
+        self.runtime.update(
+            meta=meta,
+            path=path,
+            views=list(meta["views"]),
+            action_norm=Normalizer.from_dict(norm["actions"]),
+            proprio_norm=Normalizer.from_dict(norm["proprio"]),
+            proprio_keys=tuple(norm.get("proprio_keys", PROPRIO_KEYS)),
+            text_cfg=TextEncoderConfig(**meta["text_encoder"]),
+        )
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        return self.runtime["meta"]
+
+    @property
+    def path(self) -> Path:
+        return self.runtime["path"]
+
+    @property
+    def views(self) -> list[str]:
+        return self.runtime["views"]
+
+    @property
+    def policy_type(self) -> str:
+        """The registered name this policy was trained as (e.g. "atm", "bc")."""
+        return str(self.meta.get("policy") or self.meta.get("method"))
+
+    @property
+    def action_norm(self) -> Normalizer:
+        return self.runtime["action_norm"]
+
+    @property
+    def proprio_norm(self) -> Normalizer:
+        return self.runtime["proprio_norm"]
+
+    @property
+    def text_cfg(self) -> TextEncoderConfig:
+        return self.runtime["text_cfg"]
+
+    def embed(self, instruction: str) -> np.ndarray:
+        """(D,) float32 embedding of an instruction with the text encoder the policy was trained with."""
+        return embed_instructions([instruction], self.text_cfg)[instruction]
+
+    def proprio(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """(P,) normalized proprio vector of one observation."""
+        return self.proprio_norm.normalize(proprio_of(obs, self.runtime["proprio_keys"]))
+
+    def check_views(self, obs: dict[str, np.ndarray]) -> None:
+        missing = [f"{v}_rgb" for v in self.views if f"{v}_rgb" not in obs]
+        if missing:
+            raise ValueError(f"observation lacks {missing}: the policy {self.path} was trained on views {self.views}")
+
+    def reset(self, instruction: str) -> None:
+        """Start an episode (clear any history); `instruction` is what the robot is told."""
+        raise NotImplementedError
+
+    def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """One observation (the env's flat dict) -> one action (A,) float32 in the env's range."""
+        raise NotImplementedError
+
+    def extras(self) -> dict[str, np.ndarray]:
+        """Optional things to display after `select_action`, e.g. {"tracks": (V, K, H, 2)}; empty by default."""
+        return {}
+
+    # -- offline diagnostics -----------------------------------------------------------------
+    def offline_errors(
+        self, dataset: Path, demos: list[str], progress: bool = False
+    ) -> tuple[dict[str, np.ndarray], list[str]]:
+        """Per-frame squared error (normalized action units) of the action chosen at every frame of
+        `demos` against the stored one: ({variant: (N,)}, task of each frame). The default replays
+        each episode's observations through `reset` + `select_action`; a policy may batch it."""
+        from tqdm.auto import tqdm
+
+        from anytraj.data.format import Dataset
+
+        errors, tasks = [], []
+        with Dataset(dataset) as ds:
+            for demo in tqdm(demos, desc="offline", unit="ep", disable=not progress):
+                ep = ds.episode(demo)
+                self.reset(ep.instruction)
+                target = self.action_norm.normalize(ep.actions)  # (T, A)
+                for t in range(ep.length):
+                    obs = {key: value[t] for key, value in ep.obs.items()}
+                    action = self.action_norm.normalize(self.select_action(obs))
+                    errors.append(float(np.mean((action - target[t]) ** 2)))
+                    tasks.append(ep.task)
+        return {"mse": np.asarray(errors)}, tasks

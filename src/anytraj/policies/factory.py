@@ -1,0 +1,259 @@
+"""Policies by name: register, make, train, load.
+
+    register_policy("atm", ATMPolicy, presets=PRESETS)                 # in policies/atm/__init__.py
+    register_policy("bc", ATMPolicy, presets=PRESETS, fixed={"bc_mode": True})
+    policy = make_policy("bc", preset="small", frame_history=3)        # untrained
+    result = train_policy("atm", "data/mw10.h5", policy_train_config("runs/atm"),
+                          upstream={"track_transformer": "runs/tt/best"})
+    policy = load_policy("runs/atm/last")                              # dispatches on config.json
+
+A name is a policy class plus fixed config fields (BC is ATM's network with `bc_mode=True`, as
+the paper defines it). Each class is also registered with the checkpoint registry under its
+`model_type`, so a checkpoint folder rebuilds the right class from `config.json` alone.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from anytraj.data.format import Dataset
+from anytraj.data.policy_windows import Normalizer, proprio_of
+from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
+from anytraj.text.encoder import TextEncoderConfig, embed_instructions
+from anytraj.training.checkpoint import CheckpointError, load_checkpoint, read_config, register_model
+from anytraj.training.config import TrainConfig
+from anytraj.training.loop import TrainResult, train
+from anytraj.training.rng import preserved_global_state
+
+# Policy training defaults (paper appendix: AdamW, lr 5e-4, wd 1e-4, clip 100, no warm-up; the
+# last checkpoint is kept; batch and epochs at CPU scale): `anytraj train-policy` and the benchmark
+# (which sets its own length and batch) both start from these.
+POLICY_TRAIN_DEFAULTS: dict[str, Any] = {
+    "lr": 5e-4,
+    "batch_size": 64,
+    "epochs": 20,
+    "warmup_epochs": 0.0,
+    "grad_clip": 100.0,
+    "weight_decay": 1e-4,
+}
+
+
+# What `anytraj train-policy` trains without --policy: the method of the paper.
+DEFAULT_POLICY = "atm"
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    name: str
+    policy_cls: type[Policy]
+    model_type: str  # the checkpoint registry's name for the class
+    presets: dict[str, dict[str, Any]] = field(default_factory=dict)  # preset -> config fields
+    fixed: dict[str, Any] = field(default_factory=dict)  # config fields this name always sets
+    description: str = ""
+
+
+_POLICIES: dict[str, PolicySpec] = {}
+
+
+def register_policy(
+    name: str,
+    policy_cls: type[Policy],
+    *,
+    model_type: str | None = None,
+    presets: dict[str, dict[str, Any]] | None = None,
+    fixed: dict[str, Any] | None = None,
+    description: str = "",
+) -> PolicySpec:
+    """Make `name` known to `make_policy`, `train_policy`, the benchmark and `load_policy`.
+
+    `policy_cls.config_class` must be a dataclass with `from_dict`/`to_dict`. Registering the
+    same spec again is a no-op; another spec under a taken name is an error."""
+    if not (isinstance(policy_cls, type) and issubclass(policy_cls, Policy)):
+        raise TypeError(f"{policy_cls!r} is not a subclass of anytraj.policies.Policy")
+    if not hasattr(policy_cls, "config_class"):
+        raise TypeError(f"{policy_cls.__name__} has no config_class")
+    spec = PolicySpec(name, policy_cls, model_type or name, dict(presets or {}), dict(fixed or {}), description)
+    known = _POLICIES.get(name)
+    if known is not None and known != spec:
+        raise ValueError(f"policy {name!r} is already registered to {known.policy_cls.__name__}")
+    register_model(spec.model_type, policy_cls.config_class, policy_cls)
+    _POLICIES[name] = spec
+    return spec
+
+
+def unregister_policy(name: str) -> None:
+    """Forget a policy name (for tests that register a toy policy); its model type stays loadable."""
+    _POLICIES.pop(name, None)
+
+
+def available_policies() -> list[str]:
+    return sorted(_POLICIES)
+
+
+def policy_spec(name: str) -> PolicySpec:
+    if name not in _POLICIES:
+        raise ValueError(f"unknown policy {name!r}; registered: {available_policies()}")
+    return _POLICIES[name]
+
+
+def _config_fields(spec: PolicySpec, preset: str | None, overrides: dict[str, Any]) -> dict[str, Any]:
+    """preset fields, then the name's fixed fields, then the caller's overrides (which may not undo the fixed ones)."""
+    if preset is not None and spec.presets and preset not in spec.presets:
+        raise ValueError(f"policy {spec.name!r} has no preset {preset!r}; presets: {sorted(spec.presets)}")
+    clash = {k: v for k, v in overrides.items() if k in spec.fixed and spec.fixed[k] != v}
+    if clash:
+        raise ValueError(f"policy {spec.name!r} fixes {spec.fixed}; the override {clash} contradicts it")
+    base = spec.presets.get(preset, {}) if preset is not None else {}
+    return {**base, **spec.fixed, **overrides}
+
+
+def policy_config(name: str, preset: str | None = None, **overrides: Any) -> Any:
+    """The config of a policy name at a preset, before the dataset's shapes are known (for fingerprints)."""
+    spec = policy_spec(name)
+    return spec.policy_cls.config_class.from_dict(_config_fields(spec, preset, overrides))
+
+
+def policy_needs(name: str, preset: str | None = None, **overrides: Any) -> PolicyNeeds:
+    """What a policy name needs for training (upstream stages, frame history, inputs)."""
+    return policy_spec(name).policy_cls.needs(policy_config(name, preset, **overrides))
+
+
+def make_policy(name: str, preset: str | None = None, **overrides: Any) -> Policy:
+    """An untrained policy (initialized from torch's global RNG, as any nn.Module)."""
+    return policy_spec(name).policy_cls(policy_config(name, preset, **overrides))
+
+
+def policy_train_config(out_dir: str | Path, **values: Any) -> TrainConfig:
+    """TrainConfig with the policy defaults; `values` (None = keep the default) override them."""
+    return TrainConfig(
+        out_dir=str(out_dir), **{**POLICY_TRAIN_DEFAULTS, **{k: v for k, v in values.items() if v is not None}}
+    )
+
+
+def labeled_demos(ds: Dataset, labeled_per_task: int | None) -> list[str]:
+    """The first `labeled_per_task` action-labeled episodes of every task, in dataset order."""
+    if "labeled" in ds.splits():
+        labeled = ds.mask("labeled")
+    else:
+        labeled = [d for d in ds.demo_names if ds.attrs(d)["has_actions"]]
+    per_task: dict[str, list[str]] = {}
+    for demo in labeled:
+        per_task.setdefault(str(ds.attrs(demo)["task"]), []).append(demo)
+    if labeled_per_task is not None:
+        short = {t: len(d) for t, d in per_task.items() if len(d) < labeled_per_task}
+        if short:
+            raise ValueError(f"{ds.path}: fewer than {labeled_per_task} labeled episodes for {short}")
+    return [d for demos in per_task.values() for d in demos[:labeled_per_task]]
+
+
+def training_data(
+    dataset: str | Path,
+    needs: PolicyNeeds,
+    out_dir: Path,
+    labeled_per_task: int | None = 10,
+    text_cfg: TextEncoderConfig | None = None,
+    progress: bool = True,
+    seed: int = 0,
+) -> TrainingData:
+    """The labeled episodes of `dataset`, normalization fitted on them, and their instruction embeddings."""
+    dataset = Path(dataset)
+    text_cfg = text_cfg or TextEncoderConfig()
+    with Dataset(dataset) as ds:
+        demos = labeled_demos(ds, labeled_per_task)
+        views = list(needs.views) if needs.views else ds.views()
+        episodes = [ds.episode(d, keys=list(needs.proprio_keys)) for d in demos]  # actions + proprio, no images
+        actions = np.concatenate([ep.actions for ep in episodes])
+        proprio = np.concatenate([proprio_of(ep.obs, needs.proprio_keys) for ep in episodes])
+        image_size = ds.episode(demos[0], keys=[f"{views[0]}_rgb"]).obs[f"{views[0]}_rgb"].shape[1]
+        instructions = sorted({ep.instruction for ep in episodes})
+        tasks = sorted({ep.task for ep in episodes})
+        env_args = json.loads(json.dumps(ds.env_args))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    embeddings = embed_instructions(instructions, text_cfg, cache_path=out_dir / "text_cache.json")
+    return TrainingData(dataset=dataset, demos=demos, views=views, tasks=tasks, image_size=image_size,
+                        action_dim=actions.shape[1], proprio_keys=tuple(needs.proprio_keys),
+                        proprio_dim=proprio.shape[1], action_norm=Normalizer.fit(actions),
+                        proprio_norm=Normalizer.fit(proprio), text_cfg=text_cfg, embeddings=embeddings,
+                        env_args=env_args, labeled_per_task=labeled_per_task, out_dir=out_dir,
+                        progress=progress, seed=seed)  # fmt: skip
+
+
+def train_policy(
+    name: str,
+    dataset: str | Path,
+    train_cfg: TrainConfig,
+    upstream: dict[str, str | Path] | None = None,
+    preset: str | None = "small",
+    labeled_per_task: int | None = 10,
+    overrides: dict[str, Any] | None = None,
+    text_cfg: TextEncoderConfig | None = None,
+    resume: bool = False,
+    on_step: Any = None,
+) -> TrainResult:
+    """Train policy `name` on the labeled episodes of `dataset`; checkpoints land in `train_cfg.out_dir`.
+
+    `upstream` maps the stages the policy needs (see `policy_needs`) to their checkpoints, e.g.
+    {"track_transformer": "runs/tt/best"}. The global RNGs and thread count are as before afterwards."""
+    spec = policy_spec(name)
+    fields = _config_fields(spec, preset, dict(overrides or {}))
+    needs = spec.policy_cls.needs(spec.policy_cls.config_class.from_dict(fields))
+    upstream = {k: Path(v) for k, v in (upstream or {}).items()}
+    out = Path(train_cfg.out_dir)
+    with preserved_global_state():
+        data = training_data(dataset, needs, out, labeled_per_task, text_cfg, train_cfg.progress, train_cfg.seed)
+        shapes = spec.policy_cls.shape_overrides(data)
+
+        def make_config(**derived: Any) -> Any:
+            # dataset shapes, then what the policy derives (e.g. from its upstream), then the caller's fields
+            return spec.policy_cls.config_class.from_dict({**shapes, **derived, **fields})
+
+        policy, train_set, extra = spec.policy_cls.build_training(make_config, data, upstream)
+        meta = {
+            "policy": name,
+            "method": name,
+            "preset": preset,
+            "normalization": {
+                "actions": data.action_norm.to_dict(),
+                "proprio": data.proprio_norm.to_dict(),
+                "proprio_keys": list(data.proprio_keys),
+            },
+            "views": data.views,
+            "env": data.env_args,
+            "dataset": {
+                "path": str(data.dataset),
+                "tasks": data.tasks,
+                "labeled_per_task": labeled_per_task,
+                "episodes": len(data.demos),
+            },
+            "text_encoder": asdict(data.text_cfg),
+            **extra,
+        }
+        return train(policy, train_set, None, train_cfg, checkpoint_extra=meta, resume=resume, on_step=on_step)
+
+
+def load_policy(path: str | Path) -> Policy:
+    """Rebuild a trained policy from its checkpoint folder: weights, normalization, text encoder and
+    whatever its class attaches (ATM: its frozen track transformer). Eval mode."""
+    import anytraj.policies  # noqa: F401 - the project's policies register on import
+
+    path = Path(path)
+    meta = read_config(path)
+    name = meta.get("policy") or meta.get("method")
+    if name not in _POLICIES:
+        by_type = [s.name for s in _POLICIES.values() if s.model_type == meta.get("model_type")]
+        if not by_type:
+            raise CheckpointError(
+                f"{path}: policy {name!r} (model_type {meta.get('model_type')!r}) is not registered; "
+                f"registered: {available_policies()}"
+            )
+        name = by_type[0]
+    spec = _POLICIES[name]
+    policy, meta = load_checkpoint(path, expected_type=spec.model_type)
+    policy.eval()
+    policy.setup_runtime(meta, path)
+    return policy

@@ -1,0 +1,218 @@
+"""The plug-in contract: every registered policy trains, saves, loads in a fresh process and acts in a
+real env; a toy policy registered here runs the tiny benchmark end to end without touching package code."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
+from anytraj.config_io import dataclass_from_dict
+from anytraj.envs import make
+from anytraj.policies import (
+    Policy,
+    PolicyNeeds,
+    available_policies,
+    load_policy,
+    make_policy,
+    policy_config,
+    policy_needs,
+    policy_spec,
+    register_policy,
+    train_policy,
+    unregister_policy,
+)
+from anytraj.policies.factory import training_data
+from anytraj.training.config import TrainConfig
+from anytraj.training.track_transformer import train_track_transformer
+
+# Tiny widths per registered policy, so that every one trains in seconds; a policy added to the
+# package without an entry here trains at its "small" preset.
+TINY = {
+    "atm": {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32, "temporal_depth": 1,
+            "temporal_heads": 2, "head_hidden": 64, "frame_history": 2, "dropout": 0.0},
+}  # fmt: skip
+TINY["bc"] = TINY["atm"]
+
+
+def _cfg(out: Path, steps: int) -> TrainConfig:
+    return TrainConfig(out_dir=str(out), max_steps=steps, batch_size=4, lr=1e-3, warmup_steps=1, precision="fp32",
+                       progress=False, tensorboard=False, log_every=1)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def upstream(tiny_dataset, tiny_tracks, tmp_path_factory) -> dict[str, Path]:
+    tt = train_track_transformer(tiny_dataset, _cfg(tmp_path_factory.mktemp("tt"), 2),
+                                 model_overrides={"dim": 32, "depth": 1, "heads": 2})  # fmt: skip
+    return {"track_transformer": tt.last_path}
+
+
+@pytest.mark.parametrize("name", available_policies())
+def test_config_defaults_and_needs(name):
+    spec = policy_spec(name)
+    config = policy_config(name, "small")
+    assert type(config) is spec.policy_cls.config_class
+    assert type(config).from_dict(config.to_dict()) == config  # the dict a checkpoint stores round-trips
+    for field, value in spec.fixed.items():
+        assert getattr(config, field) == value
+    needs = policy_needs(name, "small")
+    assert isinstance(needs, PolicyNeeds) and needs.frame_history >= 1
+    assert isinstance(make_policy(name, "small"), Policy)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", available_policies())
+def test_policy_trains_reloads_in_a_fresh_process_and_acts(name, tiny_dataset, upstream, tmp_path):
+    result = train_policy(name, tiny_dataset, _cfg(tmp_path / name, 3), upstream=upstream, labeled_per_task=1,
+                          overrides=TINY.get(name, {}))  # fmt: skip
+    policy = load_policy(result.last_path)
+    assert policy.policy_type == name and not policy.training
+    env = make("metaworld", "reach", image_size=64)
+    policy.reset(env.instruction)
+    obs, _ = env.reset(seed=3)
+    actions = []
+    for _ in range(3):
+        actions.append(policy.select_action(obs))
+        obs, *_ = env.step(actions[-1])
+    actions = np.stack(actions)
+    assert actions.shape == (3, env.action_dim) and np.all(np.isfinite(actions))
+    assert env.action_space.contains(actions[0].astype(env.action_space.dtype))
+
+    # A fresh interpreter rebuilds the same policy from the folder alone and acts identically.
+    script = (
+        "import numpy as np, anytraj; from anytraj.envs import make\n"
+        f"p = anytraj.load_policy({str(result.last_path)!r}); env = make('metaworld', 'reach', image_size=64)\n"
+        "p.reset(env.instruction); obs, _ = env.reset(seed=3); out = []\n"
+        "for _ in range(3):\n    out.append(p.select_action(obs).tolist()); obs, *_ = env.step(np.array(out[-1], np.float32))\n"
+        "print(out)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    np.testing.assert_allclose(np.array(json.loads(proc.stdout.strip().splitlines()[-1])), actions, atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", available_policies())
+def test_policy_overfits_a_tiny_batch(name, tiny_dataset, upstream, tmp_path):
+    spec = policy_spec(name)
+    fields = {**spec.presets.get("small", {}), **spec.fixed, **TINY.get(name, {})}
+    needs = spec.policy_cls.needs(spec.policy_cls.config_class.from_dict(fields))
+    data = training_data(tiny_dataset, needs, tmp_path, labeled_per_task=1, progress=False)
+    shapes = spec.policy_cls.shape_overrides(data)
+    with torch.random.fork_rng():
+        policy, train_set, _ = spec.policy_cls.build_training(
+            lambda **derived: spec.policy_cls.config_class.from_dict({**shapes, **derived, **fields}), data, upstream
+        )
+    batch = torch.utils.data.default_collate([train_set[i] for i in range(4)])
+    if hasattr(train_set, "cfg"):  # no augmentation: the same batch every step
+        train_set.cfg.augment = False
+        batch = torch.utils.data.default_collate([train_set[i] for i in range(4)])
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    policy.train()
+    first = None
+    for _ in range(150):
+        loss, _ = policy(batch)
+        first = first if first is not None else loss.item()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert loss.item() < first / 5, (first, loss.item())
+
+
+def test_fresh_process_loads_every_model_type(tmp_path):
+    """Registration happens on import of the packages: `load_checkpoint` works in a new interpreter."""
+    script = (
+        "from anytraj.training.checkpoint import load_checkpoint\n"
+        "model, meta = load_checkpoint('docs/results/mw10/upstream/track_transformer/checkpoint')\n"
+        "print(meta['model_type'], type(model).__name__)\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=root)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split()[-2:] == ["track_transformer", "TrackTransformer"]
+
+
+# -- a toy policy, registered by this test only ----------------------------------------------------
+
+
+@dataclass
+class ConstantConfig:
+    """One learned action for every observation."""
+
+    action_dim: int = 4
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ConstantConfig:
+        return dataclass_from_dict(cls, d)
+
+
+class _Actions(torch.utils.data.Dataset):
+    def __init__(self, actions: np.ndarray) -> None:
+        self.actions = torch.from_numpy(actions)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {"actions": self.actions[i]}
+
+
+class ConstantPolicy(Policy):
+    config_class = ConstantConfig
+
+    def __init__(self, config: ConstantConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.action = nn.Parameter(torch.zeros(config.action_dim))  # (A,) normalized
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        loss = (self.action - batch["actions"]).pow(2).mean()
+        return loss, {"loss": loss.item()}
+
+    @classmethod
+    def build_training(cls, make_config, data, upstream):
+        from anytraj.data.format import Dataset
+
+        with Dataset(data.dataset) as ds:
+            actions = np.concatenate([data.action_norm.normalize(ds.episode(d, keys=[]).actions) for d in data.demos])
+        return cls(make_config()), _Actions(actions), {}
+
+    def reset(self, instruction: str) -> None:
+        pass
+
+    def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        self.check_views(obs)
+        return np.clip(self.action_norm.unnormalize(self.action.detach().numpy()), -1.0, 1.0)
+
+
+@pytest.fixture
+def constant_policy():
+    register_policy("constant", ConstantPolicy, description="one learned action, whatever the observation")
+    yield "constant"
+    unregister_policy("constant")
+
+
+@pytest.mark.slow
+def test_a_toy_policy_runs_the_tiny_benchmark(constant_policy, tmp_path):
+    cfg = benchmark_config("tiny", methods=["constant", "bc"], seeds=1)
+    results = run_benchmark(cfg, tmp_path / "bench", progress=False)
+    assert list(results["methods"]) == ["constant", "bc"]
+    assert results["methods"]["constant"]["description"].startswith("one learned action")
+    assert set(results["methods"]["constant"]["seeds"]["0"]["tasks"]) == {"reach", "button-press-topdown"}
+    offline = results["offline_action_mse"]["constant"]["0"]["errors"]["all"]
+    assert offline["frames"] > 0 and np.isfinite(offline["mse"])  # the default replay through select_action
+    assert "track_transformer" not in {s["name"] for s in results["stages"]}  # neither method needs one
+    assert "constant" in (tmp_path / "bench" / "report.md").read_text()
+    policy = load_policy(tmp_path / "bench" / "policies" / "seed0" / "constant" / "last")
+    assert isinstance(policy, ConstantPolicy)
