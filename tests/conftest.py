@@ -8,8 +8,13 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
+import torch
 
 from anytraj.envs.collect import CollectConfig, collect
+
+# The suite must pass with any torch thread count: `ANYTRAJ_TEST_TORCH_THREADS=1 make test` runs it on one.
+if os.environ.get("ANYTRAJ_TEST_TORCH_THREADS"):
+    torch.set_num_threads(int(os.environ["ANYTRAJ_TEST_TORCH_THREADS"]))
 
 TINY_TASKS = ["reach", "button-press-topdown"]
 
@@ -36,3 +41,12 @@ def tiny_tracks(tiny_dataset) -> str:
     return str(
         annotate(tiny_dataset, AnnotateConfig(sampling=SamplingConfig(grid_size=8, num_points=48)), progress=False)
     )
+
+
+@pytest.fixture(autouse=True)
+def torch_threads_are_left_alone():
+    """No library call may change torch's process-wide thread count without restoring it (a test that
+    ran after one that did would run on another thread count than it was written for)."""
+    before = torch.get_num_threads()
+    yield
+    assert torch.get_num_threads() == before, "the test left torch on another thread count"

@@ -11,6 +11,7 @@ from anytraj.benchmark.pipeline import ABLATIONS, BenchmarkConfig, benchmark_con
 from anytraj.benchmark.stages import StageRunner
 from anytraj.cli import main
 from anytraj.data.format import Dataset
+from anytraj.policies import load_policy
 
 
 def quiet(_: str) -> None:
@@ -91,6 +92,7 @@ def test_tiny_benchmark_end_to_end(tmp_path, capsys):
     html = (out / "report.html").read_text()
     assert "data:image/png;base64," in html and "data:video/mp4;base64," in html
     assert (out / "report.md").read_text().count("|") > 10
+    assert (out / "entries" / "atm_late" / "seed1" / "entry.json").exists()  # the run folder is its results folder
     policy = json.loads((out / "policies" / "seed1" / "atm_track4" / "last" / "config.json").read_text())
     assert policy["model_config"]["track_length"] == 4
     assert not json.loads((out / "policies" / "seed0" / "atm_early" / "last" / "config.json").read_text())[
@@ -160,6 +162,8 @@ def test_results_accumulate_across_machines(tmp_path):
     assert list(second["methods"]) == ["atm", "bc"]  # bc joins from the results folder: same protocol
     assert second["methods"]["bc"] == first["methods"]["bc"]
     assert not stages["track_transformer"]["skipped"] and (store / "upstream" / "track_transformer").is_dir()
+    stored = load_policy(store / "entries" / "atm" / "seed0" / "policy")  # with its track transformer beside it
+    assert stored.policy_type == "atm" and stored.track_model is not None
 
     third, stages = bench("c", methods=["atm", "bc"], seeds=2)
     assert stages["seed0/atm/eval"]["source"] == "results" and stages["seed0/bc/offline"]["source"] == "results"

@@ -88,6 +88,8 @@ def test_policy_trains_reloads_in_a_fresh_process_and_acts(name, tiny_dataset, u
 
     # A fresh interpreter rebuilds the same policy from the folder alone and acts identically.
     script = (
+        "from anytraj.training.checkpoint import load_checkpoint\n"  # before anything imports anytraj.policies
+        f"model, _ = load_checkpoint({str(result.last_path)!r}); assert type(model).__name__ == {type(policy).__name__!r}\n"
         "import numpy as np, anytraj; from anytraj.envs import make\n"
         f"p = anytraj.load_policy({str(result.last_path)!r}); env = make('metaworld', 'reach', image_size=64)\n"
         "p.reset(env.instruction); obs, _ = env.reset(seed=3); out = []\n"

@@ -288,12 +288,15 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | Path, command: str = "", prog
     plan = plan_benchmark(cfg, out, store, progress, runner.log)
     if plan.track_eval is not None:
         graph.ensure(plan.track_eval)
+    planned = {(m.name, seed): evaluation.fp for m, seed, _, evaluation, _ in plan.runs}
+    results: dict = {}
     for method, seed, train, evaluation, offline in plan.runs:
         graph.ensure(evaluation)
         graph.ensure(offline)
         _store_entry(cfg, out, store, method, seed, train, evaluation, offline, plan.data, command)
-    planned = {(m.name, seed): evaluation.fp for m, seed, _, evaluation, _ in plan.runs}
-    return write_results(cfg, out, runner, methods_for(cfg), command, store, planned, plan.protocol)
+        # rewritten after every entry: a run cut short still has a report
+        results = write_results(cfg, out, runner, methods_for(cfg), command, store, planned, plan.protocol)
+    return results
 
 
 def protocol_fingerprint(cfg: BenchmarkConfig, data: Step) -> str:
@@ -690,10 +693,23 @@ def write_results(
 
 
 def software_versions() -> dict[str, str]:
-    versions = {"python": platform.python_version(), "platform": platform.platform()}
+    from anytraj.training.precision import inference_precision
+
+    versions = {"python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu_model(),
+                "inference_precision": inference_precision()}  # fmt: skip
     for package in ("anytraj", "torch", "mujoco", "metaworld", "numpy", "h5py", "transformers"):
         try:
             versions[package] = metadata.version(package)
         except metadata.PackageNotFoundError:
             versions[package] = "not installed"
     return versions
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()

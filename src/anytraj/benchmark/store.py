@@ -43,6 +43,13 @@ def _copy_dir(source: Path, target: Path) -> None:
     tmp.rename(target)
 
 
+def _siblings_referenced(checkpoint: Path) -> list[str]:
+    """Folders beside a checkpoint that its config.json points to as "../<name>"."""
+    meta = _read(checkpoint / "config.json") or {}
+    return [v.removeprefix("../") for v in meta.values() if isinstance(v, str) and v.startswith("../")
+            and (checkpoint.parent / v.removeprefix("../")).is_dir()]  # fmt: skip
+
+
 class ResultsStore:
     """The entries under one results folder (see the module docstring)."""
 
@@ -98,6 +105,9 @@ class ResultsStore:
         stored = weights is not None and weights.exists() and weights.stat().st_size <= MAX_STORED_CHECKPOINT_BYTES
         if stored:
             _copy_dir(policy_dir, folder / "policy")
+            # what the checkpoint references beside it (ATM: "../track_transformer"), so that it loads from here
+            for name in _siblings_referenced(policy_dir):
+                _copy_dir(policy_dir.parent / name, folder / name)
         else:
             shutil.rmtree(folder / "policy", ignore_errors=True)
         write_json_atomic(folder / "entry.json", {**info, "method": method, "seed": seed, "policy_stored": stored})

@@ -4,9 +4,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
-from anytraj.cli.common import add_task_args, parse_params, split_list
+from anytraj.cli.common import (
+    add_task_args,
+    fraction,
+    name_list,
+    non_negative_float,
+    non_negative_int,
+    parse_params,
+    positive_int,
+    task_list,
+)
+
+VIEW_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")  # becomes the obs key <view>_rgb
 
 
 def cmd_tasks(args: argparse.Namespace) -> int:
@@ -25,11 +37,17 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from anytraj.envs import resolve_tasks
+    from anytraj.envs import available_envs
     from anytraj.envs.collect import CollectConfig, collect
 
+    if args.env not in available_envs():
+        raise ValueError(f"--env {args.env!r}: unknown simulator; expected one of {available_envs()}")
+    if args.labeled_per_task > args.episodes_per_task:
+        raise ValueError(
+            f"--labeled-per-task {args.labeled_per_task} exceeds --episodes-per-task {args.episodes_per_task}"
+        )
     cfg = CollectConfig(
-        tasks=resolve_tasks(args.suite, args.tasks, env_name=args.env),
+        tasks=task_list(args, args.env),
         episodes_per_task=args.episodes_per_task,
         labeled_per_task=args.labeled_per_task,
         valid_fraction=args.valid_fraction,
@@ -73,7 +91,7 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     cfg = AnnotateConfig(
         tracker=args.tracker,
         tracker_params=parse_params(args.param),
-        views=split_list(args.views),
+        views=name_list(args.views, "--views"),
         sampling=sampling,
         seed=args.seed,
     )
@@ -87,32 +105,23 @@ def cmd_annotate(args: argparse.Namespace) -> int:
 def cmd_import_videos(args: argparse.Namespace) -> int:
     from anytraj.data.video_import import import_videos
 
+    if not VIEW_NAME.fullmatch(args.view) or args.view.endswith("_rgb"):
+        raise ValueError(f"--view {args.view!r}: expected a camera name of letters, digits and '_', e.g. agentview")
+    if not args.folder.is_dir():
+        raise FileNotFoundError(f"{args.folder}: no such folder of videos")
+
     n = import_videos(args.folder, args.out, image_size=args.image_size, view=args.view, max_frames=args.max_frames)
     print(f"imported {n} videos into {args.out} (action-free; annotate with --tracker lk)")
     return 0
 
 
 def cmd_viz_tracks(args: argparse.Namespace) -> int:
-    import numpy as np
+    from anytraj.viz.tracks import episode_track_video
 
-    from anytraj.data.format import Dataset
-    from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
-    from anytraj.viz.tracks import filtering_figure, overlay_tracks, write_video
-
-    with Dataset(args.dataset) as ds:
-        demo = ds.resolve_name(args.episode)
-        episode = ds.episode(demo, keys=[f"{args.view}_rgb"])
-        with TrackSidecar(args.tracks or sidecar_path(args.dataset)) as sidecar:
-            tracks, vis = sidecar.tracks(demo, args.view)
-            group = sidecar.group(demo, args.view)
-            grid, kept, queries = group["grid_queries"][()], group["kept"][()], group["queries"][()]
-            query_frame = int(group.attrs["query_frame"])
-    video = episode.obs[f"{args.view}_rgb"]
-    keep = np.random.default_rng(0).permutation(tracks.shape[1])[: args.max_points]
-    out = write_video(overlay_tracks(video, tracks[:, keep], vis[:, keep], tail=args.tail), args.out, fps=args.fps)
-    print(f"overlay video: {out}")
-    figure = Path(args.out).with_suffix(".filtering.png")
-    filtering_figure(video[query_frame], grid[:, 1:], kept, queries[:, 1:], figure)
+    video, figure, query_frame = episode_track_video(args.dataset, args.episode, args.view, args.out,
+                                                     tracks=args.tracks, max_points=args.max_points, tail=args.tail,
+                                                     fps=args.fps)  # fmt: skip
+    print(f"overlay video: {video}")
     print(f"point filtering figure (frame {query_frame}): {figure}")
     return 0
 
@@ -128,24 +137,24 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "--env", default=DEFAULT_ENV, help=f"simulator: one of {', '.join(available_envs())} (default: %(default)s)"
     )
     add_task_args(p, default_suite=env_spec(DEFAULT_ENV).default_suite)
-    p.add_argument("--episodes-per-task", type=int, default=60)
+    p.add_argument("--episodes-per-task", type=positive_int, default=60)
     p.add_argument(
         "--labeled-per-task",
-        type=int,
+        type=non_negative_int,
         default=10,
         help="first N episodes per task keep actions for training",
     )
     p.add_argument(
         "--valid-fraction",
-        type=float,
+        type=fraction,
         default=0.1,
         help="share of action-free episodes held out as 'valid'",
     )
-    p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--max-steps", type=int, default=500, help="episode horizon (Meta-World: 500)")
+    p.add_argument("--image-size", type=positive_int, default=128)
+    p.add_argument("--max-steps", type=positive_int, default=500, help="episode horizon (Meta-World: 500)")
     p.add_argument("--out", type=Path, required=True, help="output HDF5 file, e.g. data/mw10.h5")
-    p.add_argument("--workers", type=int, default=1, help="processes rolling out episodes")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=positive_int, default=1, help="processes rolling out episodes")
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_collect)
@@ -162,18 +171,20 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "--param", action="append", metavar="NAME=VALUE", help="tracker parameter, repeatable (e.g. win_size=21)"
     )
     p.add_argument("--views", default=None, help="comma-separated views (default: all)")
-    p.add_argument("--grid-size", type=int, default=20, help="n of the n x n grid sampled at a random frame")
+    p.add_argument("--grid-size", type=positive_int, default=20, help="n of the n x n grid sampled at a random frame")
     p.add_argument(
         "--variance-threshold",
-        type=float,
+        type=non_negative_float,
         default=6e-4,
         help="drop grid points whose position variance is below (normalized^2)",
     )
-    p.add_argument("--num-points", type=int, default=400, help="points resampled around the moving ones and tracked")
-    p.add_argument("--noise-std", type=float, default=0.02, help="resampling noise, normalized units")
+    p.add_argument(
+        "--num-points", type=positive_int, default=400, help="points resampled around the moving ones and tracked"
+    )
+    p.add_argument("--noise-std", type=non_negative_float, default=0.02, help="resampling noise, normalized units")
     p.add_argument("--out", type=Path, default=None, help="sidecar path (default: DATASET with .tracks.h5)")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=positive_int, default=1)
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_annotate)
@@ -181,9 +192,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("import-videos", help="a folder of mp4 files (+ instruction sidecars) -> an action-free dataset")
     p.add_argument("folder", type=Path)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--image-size", type=positive_int, default=128)
     p.add_argument("--view", default="agentview")
-    p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--max-frames", type=positive_int, default=None)
     p.set_defaults(func=cmd_import_videos)
 
 
@@ -194,7 +205,7 @@ def add_viz_parsers(viz: argparse._SubParsersAction) -> None:
     p.add_argument("--view", default="agentview")
     p.add_argument("--tracks", type=Path, default=None, help="sidecar (default: DATASET's .tracks.h5)")
     p.add_argument("--out", type=Path, default=Path("tracks.mp4"))
-    p.add_argument("--max-points", type=int, default=64, help="draw at most this many tracks")
-    p.add_argument("--tail", type=int, default=8)
-    p.add_argument("--fps", type=int, default=10)
+    p.add_argument("--max-points", type=positive_int, default=64, help="draw at most this many tracks")
+    p.add_argument("--tail", type=non_negative_int, default=8)
+    p.add_argument("--fps", type=positive_int, default=10)
     p.set_defaults(func=cmd_viz_tracks)

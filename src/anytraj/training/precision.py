@@ -123,7 +123,7 @@ def cpu_has_native_bf16() -> bool:
 
 
 def inference_precision() -> str:
-    """"bf16" or "fp32" for CPU inference (policies in closed loop, the frozen track transformer's
+    """ "bf16" or "fp32" for CPU inference (policies in closed loop, the frozen track transformer's
     predictions): bf16 where the CPU has it natively, else fp32. `ANYTRAJ_INFERENCE_PRECISION` overrides."""
     forced = os.environ.get("ANYTRAJ_INFERENCE_PRECISION")
     if forced is not None:

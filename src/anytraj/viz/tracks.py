@@ -242,3 +242,32 @@ def _circle(
     """A filled disc (visible) or a ring (not visible) of `radius` pixels, in place."""
     line = cv2.FILLED if filled else thickness
     cv2.circle(canvas, _pt(centre), radius * _ONE, color, line, cv2.LINE_AA, _SHIFT)
+
+
+def episode_track_video(
+    dataset: str | Path,
+    episode: str | int,
+    view: str,
+    out: str | Path,
+    tracks: str | Path | None = None,
+    max_points: int = 64,
+    tail: int = 8,
+    fps: int = 10,
+) -> tuple[Path, Path, int]:
+    """`anytraj viz tracks`: an episode's annotated tracks drawn on its video (at most `max_points`, a
+    fixed random subset), plus the point-filtering figure of its query frame next to it
+    (`<out>.filtering.png`). Returns (video, figure, query frame)."""
+    from anytraj.data.format import Dataset
+    from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
+
+    with Dataset(dataset) as ds:
+        demo = ds.resolve_name(str(episode))
+        frames = ds.episode(demo, keys=[f"{view}_rgb"]).obs[f"{view}_rgb"]  # (T, H, W, 3)
+        with TrackSidecar(tracks or sidecar_path(dataset), ds) as sidecar:  # checked against the dataset
+            points, vis = sidecar.tracks(demo, view)  # (T, N, 2), (T, N)
+            grid, kept, queries, query_frame = sidecar.sampling(demo, view)
+    keep = np.random.default_rng(0).permutation(points.shape[1])[:max_points]
+    video = write_video(overlay_tracks(frames, points[:, keep], vis[:, keep], tail=tail), out, fps=fps)
+    figure = Path(out).with_suffix(".filtering.png")
+    filtering_figure(frames[query_frame], grid[:, 1:], kept, queries[:, 1:], figure)
+    return Path(video), figure, query_frame
