@@ -20,6 +20,7 @@ PACKAGE = SRC / "anytraj"
 # nothing above layer 2 (`viz predict` loads a track transformer), so it could sit as low as 2.
 LAYERS: dict[str, int] = {
     "config_io": 0,
+    "workers": 0,
     "data": 0,
     "envs": 1,
     "tracking": 1,

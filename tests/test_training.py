@@ -385,6 +385,58 @@ def test_resume_is_bit_identical(tmp_path, error, stop_at, resumes_at):
         a = safetensors.torch.load_file(str(tmp_path / "full" / name / "model.safetensors"))
         b = safetensors.torch.load_file(str(tmp_path / "cut" / name / "model.safetensors"))
         assert all(torch.equal(a[k], b[k]) for k in a)
+    # metrics.jsonl: the steps logged past the resume point before the cut are not there twice.
+    full_log, cut_log = _metrics(tmp_path / "full"), _metrics(tmp_path / "cut")
+    kinds = [(h["step"], sorted(k.split("/")[0] for k in h if "/" in k)[0]) for h in cut_log]
+    assert len(kinds) == len(set(kinds)) == 24 + 3  # each step's train entry once, a valid entry per epoch
+    assert cut_log == full_log
+
+
+def _metrics(run: Path) -> list[dict[str, Any]]:
+    """metrics.jsonl entries, timings aside."""
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(line).items() if k != "train/samples_per_s"} for line in lines]
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_run_removes_what_killed_writes_left_and_keeps_live_ones(tmp_path):
+    data, valid = ToyDataset(64), ToyDataset(24, seed=1)
+    cfg = base_config(tmp_path / "run", save_every_steps=5)
+    with pytest.raises(RuntimeError):
+        train(fresh_model(), data, valid, cfg, on_step=_StopAt(13, RuntimeError))
+    # What `kill -9` in the middle of atomic writes leaves beside best/last/resume and metrics.jsonl.
+    run, dead = tmp_path / "run", _dead_pid()
+    stale = [run / f".resume.tmp-{dead}-0badc0de", run / f".best.tmp-{dead}-12345678", run / ".last.old"]
+    for folder in stale:
+        folder.mkdir()
+        (folder / "model.safetensors").write_bytes(b"half a file")
+    (run / f".metrics.jsonl.tmp-{dead}-abcdef01").write_text('{"step": 1}\n')
+    stale.append(run / f".metrics.jsonl.tmp-{dead}-abcdef01")
+    live = run / f".resume.tmp-{os.getppid()}-11111111"  # a live process (pytest's parent) may still be writing
+    live.mkdir()
+    with (run / "metrics.jsonl").open("a") as f:
+        f.write('{"step": 14, "epoch": 1, "train/lo')  # torn by the kill
+    train(fresh_model(seed=5), data, valid, cfg, resume=True)
+    assert [p for p in stale if p.exists()] == []
+    assert live.is_dir()
+    live.rmdir()
+    assert not [p for p in run.iterdir() if ".tmp-" in p.name or p.name.endswith(".old")]
+    full = train(fresh_model(), data, valid, base_config(tmp_path / "full", save_every_steps=5))
+    assert _metrics(run) == _metrics(tmp_path / "full") and full.step == 24
+
+    # A kill between atomic_folder's two renames leaves the previous resume point only as .resume.old:
+    # it is put back, and a fresh start (no resume) cleans up as well.
+    os.replace(run / "resume", run / ".resume.old")
+    rest = train(fresh_model(seed=5), data, valid, cfg, resume=True)
+    assert rest.step == 24 and not (run / ".resume.old").exists()
+    (run / f".best.tmp-{dead}-87654321").mkdir()
+    train(fresh_model(), data, valid, base_config(run, epochs=1))
+    assert not [p for p in run.iterdir() if ".tmp-" in p.name or p.name.endswith(".old")]
 
 
 def test_resume_refuses_what_cannot_be_replayed(tmp_path):

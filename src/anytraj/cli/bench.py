@@ -5,14 +5,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from anytraj.cli.common import command_line, split_list
+from anytraj.cli.common import command_line, name_list, positive_int
 
 
 def cmd_bench_collect(args: argparse.Namespace) -> int:
+    from anytraj.envs import resolve_tasks
     from anytraj.envs.bench import bench_collect, write_collect_report
 
     result = bench_collect(
-        tasks=split_list(args.tasks),
+        tasks=resolve_tasks(tasks=name_list(args.tasks, "--tasks")),  # canonical names, checked before any rollout
         episodes_per_task=args.episodes_per_task,
         image_size=args.image_size,
         workers=args.workers,
@@ -51,27 +52,27 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p = bench.add_parser("collect", help="collection throughput vs raw render rate")
     p.add_argument("--tasks", default="reach,drawer-close,button-press-topdown")
-    p.add_argument("--episodes-per-task", type=int, default=8)
-    p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--episodes-per-task", type=positive_int, default=8)
+    p.add_argument("--image-size", type=positive_int, default=128)
+    p.add_argument("--workers", type=positive_int, default=2)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/collect.md"))
     p.set_defaults(func=cmd_bench_collect)
 
     p = bench.add_parser("tracking", help="lk (and cotracker) against exact sim tracks: TAP metrics, throughput")
     p.add_argument("--dataset", type=Path, default=Path("data/mw10.h5"))
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--grid", type=int, default=16)
+    p.add_argument("--episodes", type=positive_int, default=20)
+    p.add_argument("--grid", type=positive_int, default=16)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/tracking.md"))
     p.set_defaults(func=cmd_bench_tracking)
 
     p = bench.add_parser(
         "tracks", help="track transformer: params, FLOPs, latency (fp32/bf16, 1/2 views) vs matmul peak"
     )
-    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--repeats", type=positive_int, default=30)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/track_transformer.md"))
     p.set_defaults(func=cmd_bench_tracks)
 
     p = bench.add_parser("policy", help="one control step split into track transformer, policy and env time")
-    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--repeats", type=positive_int, default=10)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/policy.md"))
     p.set_defaults(func=cmd_bench_policy)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from anytraj.cli.common import command_line, parse_params, split_list
+from anytraj.cli.common import command_line, name_list, parse_params, positive_int
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
@@ -13,21 +13,23 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     from anytraj.benchmark.report import format_table
 
     overrides = parse_params(args.set, "--set")
+    tasks = name_list(args.tasks, "--tasks")
     flags = {
-        "methods": split_list(args.methods),
+        "methods": name_list(args.methods, "--methods"),
         "results": str(args.results) if args.results else None,
         "env": args.env,
         "suite": args.suite,
-        "tasks": args.tasks,
+        "tasks": ",".join(tasks) if tasks else None,
         "seeds": args.seeds,
         "workers": args.workers,
         "dataset": str(args.dataset) if args.dataset else None,
-        "ablations": split_list(args.ablations),
+        "ablations": name_list(args.ablations, "--ablations"),
     }
     overrides.update({k: v for k, v in flags.items() if v is not None})
     if args.suite and not args.tasks:
         overrides["tasks"] = None  # a suite on the command line replaces the preset's task list
     cfg = benchmark_config(args.preset, **overrides)
+    cfg.task_list()  # an unknown task or suite fails here, before the run folder is made
     results = run_benchmark(cfg, args.out, command=command_line(args.argv), progress=not args.quiet)
     if results and results["methods"]:
         print(format_table(results))
@@ -66,10 +68,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--suite", default=None, help="a suite of the env, e.g. mw3, mw10 or mt50 (default: the preset's)")
     p.add_argument("--tasks", default=None, help="comma-separated tasks instead of a suite")
-    p.add_argument("--seeds", type=int, default=None, help="policy training + evaluation seeds")
+    p.add_argument("--seeds", type=positive_int, default=None, help="policy training + evaluation seeds")
     p.add_argument("--dataset", type=Path, default=None, help="use this (annotated) dataset instead of collecting")
     p.add_argument("--ablations", default=None, help="comma-separated: labeled, track_length, masking, fusion")
-    p.add_argument("--workers", type=int, default=None, help="processes for collection, annotation and evaluation")
+    p.add_argument(
+        "--workers", type=positive_int, default=None, help="processes for collection, annotation and evaluation"
+    )
     p.add_argument(
         "--set", action="append", metavar="FIELD=VALUE", help="override a BenchmarkConfig field (e.g. eval_episodes=10)"
     )

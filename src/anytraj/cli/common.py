@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -74,6 +75,88 @@ class Parser(argparse.ArgumentParser):
         kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
 
+    def error(self, message: str) -> None:  # type: ignore[override]
+        """A bad command line: one line on stderr (the usage is one `--help` away), exit code 2."""
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
+# Argument types: argparse turns their ArgumentTypeError into "argument --flag: <message>", exit 2.
+
+
+def _number(text: str, kind: type) -> Any:
+    try:
+        value = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected {'an integer' if kind is int else 'a number'}, got {text!r}"
+        ) from None
+    if kind is float and not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1 (counts, sizes, horizons, worker counts)."""
+    value = _number(text, int)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """An integer >= 0 (seeds, optional counts)."""
+    value = _number(text, int)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0 (learning rates)."""
+    value = _number(text, float)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """A finite number >= 0 (thresholds, noise scales, warm-up lengths)."""
+    value = _number(text, float)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def fraction(text: str) -> float:
+    """A number in [0, 1)."""
+    value = _number(text, float)
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
+    return value
+
+
+def name_list(text: str | None, flag: str) -> list[str] | None:
+    """`--views a,b` -> ["a", "b"]; None stays None; an empty name or a name given twice is refused
+    (`--views ""` must not silently mean "all")."""
+    if text is None:
+        return None
+    names = [n.strip() for n in text.split(",")]
+    if not all(names):
+        raise ValueError(f"{flag} {text!r}: expected comma-separated names, found an empty one")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"{flag} {text!r} names {twice} more than once")
+    return names
+
+
+def task_list(args: argparse.Namespace, env_name: str) -> list[str]:
+    """`--suite` / `--tasks` as validated task names (`--tasks ""` or `--tasks ,` is refused, not read as
+    "no task list given")."""
+    from anytraj.envs import resolve_tasks
+
+    tasks = name_list(args.tasks, "--tasks")
+    return resolve_tasks(args.suite, tasks, env_name=env_name)
+
 
 def command_line(argv: list[str] | None = None) -> str:
     """The command as typed (`argv`, default sys.argv), for the reports that record how they were made."""
@@ -97,9 +180,11 @@ def parse_params(items: list[str] | None, flag: str = "--param") -> dict[str, An
     """`--param win_size=21 --param strategy=chain` -> {"win_size": 21, "strategy": "chain"} (values as JSON, else text)."""
     params = {}
     for item in items or []:
-        if "=" not in item:
+        if "=" not in item or not item.split("=", 1)[0].strip():
             raise ValueError(f"{flag} {item!r}: expected NAME=VALUE")
         key, value = item.split("=", 1)
+        if key in params:
+            raise ValueError(f"{flag} {key}: given twice")
         try:
             params[key] = json.loads(value)
         except json.JSONDecodeError:
@@ -115,14 +200,16 @@ def add_train_args(p: argparse.ArgumentParser, defaults: str) -> None:
         return f"(default: {{{defaults}.{field}}})"  # e.g. "(default: {track_train.lr})", filled on --help
 
     p.add_argument("--out", type=Path, required=True, help="run folder: best/, last/, resume/, tb/")
-    p.add_argument("--epochs", type=int, default=None, help=f"passes over the training set {default('epochs')}")
     p.add_argument(
-        "--max-steps", type=int, default=None, help="stop after this many optimizer steps (overrides --epochs)"
+        "--epochs", type=positive_int, default=None, help=f"passes over the training set {default('epochs')}"
     )
     p.add_argument(
-        "--batch-size", type=int, default=None, help=f"global batch over all processes {default('batch_size')}"
+        "--max-steps", type=positive_int, default=None, help="stop after this many optimizer steps (overrides --epochs)"
     )
-    p.add_argument("--lr", type=float, default=None, help=f"AdamW peak learning rate {default('lr')}")
+    p.add_argument(
+        "--batch-size", type=positive_int, default=None, help=f"global batch over all processes {default('batch_size')}"
+    )
+    p.add_argument("--lr", type=positive_float, default=None, help=f"AdamW peak learning rate {default('lr')}")
     p.add_argument(
         "--precision",
         choices=["auto", "fp32", "bf16"],
@@ -130,9 +217,14 @@ def add_train_args(p: argparse.ArgumentParser, defaults: str) -> None:
         help=f"auto: bf16 where it measures faster, else fp32 {default('precision')}",
     )
     p.add_argument(
-        "--num-workers", type=int, default=None, help=f"DataLoader worker processes {default('num_workers')}"
+        "--num-workers",
+        type=non_negative_int,
+        default=None,
+        help=f"DataLoader worker processes {default('num_workers')}",
     )
-    p.add_argument("--seed", type=int, default=None, help=f"initial weights, sample order, dropout {default('seed')}")
+    p.add_argument(
+        "--seed", type=non_negative_int, default=None, help=f"initial weights, sample order, dropout {default('seed')}"
+    )
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out exactly")
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (opt-in)")

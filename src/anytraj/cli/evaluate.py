@@ -5,15 +5,25 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from anytraj.cli.common import add_task_args, command_line, split_list, write_json
+from anytraj.cli.common import (
+    add_task_args,
+    command_line,
+    name_list,
+    non_negative_int,
+    positive_int,
+    task_list,
+    write_json,
+)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from anytraj.envs import env_name_of, resolve_tasks
     from anytraj.evaluation.rollout import EvalConfig, evaluate, format_results, write_results
-    from anytraj.training.checkpoint import read_config
+    from anytraj.training.checkpoint import CheckpointError, read_config
 
     meta = read_config(args.checkpoint)
+    if not isinstance(meta.get("env", {}), dict):
+        raise CheckpointError(f"{Path(args.checkpoint) / 'config.json'}: env: expected an object")
     env_name = env_name_of(meta.get("env", {}))
     if args.suite is None and args.tasks is None:
         trained = meta.get("dataset", {}).get("tasks")
@@ -22,7 +32,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         tasks = resolve_tasks(tasks=trained, env_name=env_name)
         print(f"tasks: the {len(tasks)} the policy was trained on ({', '.join(tasks)})")
     else:
-        tasks = resolve_tasks(args.suite, args.tasks, env_name=env_name)
+        tasks = task_list(args, env_name)
     cfg = EvalConfig(tasks=tasks, episodes=args.episodes, seed=args.seed, horizon=args.horizon, videos=args.videos)
     out = args.out or Path(args.checkpoint) / f"eval_seed{args.seed}.json"
     result = evaluate(
@@ -56,7 +66,7 @@ def cmd_eval_tracks(args: argparse.Namespace) -> int:
         args.dataset,
         split=args.split,
         stride=args.stride,
-        views=split_list(args.views),
+        views=name_list(args.views, "--views"),
         max_episodes=args.max_episodes,
         seed=args.seed,
     )
@@ -85,12 +95,15 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="closed-loop success rate of a policy in the env it was trained in")
     p.add_argument("checkpoint", type=Path, help="a policy checkpoint folder, e.g. runs/atm/last")
     add_task_args(p, default_suite=None, default_help="the tasks the policy was trained on")
-    p.add_argument("--episodes", type=int, default=20, help="episodes per task")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--horizon", type=int, default=200, help="steps per episode before it counts as a failure")
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--episodes", type=positive_int, default=20, help="episodes per task")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--horizon", type=positive_int, default=200, help="steps per episode before it counts as a failure")
+    p.add_argument("--workers", type=positive_int, default=1)
     p.add_argument(
-        "--videos", type=int, default=0, help="save this many rollout videos per task (with predicted tracks)"
+        "--videos",
+        type=non_negative_int,
+        default=0,
+        help="save this many rollout videos per task (with predicted tracks)",
     )
     p.add_argument("--out", type=Path, default=None, help="results JSON (default: CHECKPOINT/eval_seed<seed>.json)")
     p.set_defaults(func=cmd_eval)
@@ -110,9 +123,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("dataset", type=Path)
     p.add_argument("--split", default="valid", help="valid (default), train, all, ...")
     p.add_argument("--views", default=None)
-    p.add_argument("--stride", type=int, default=4, help="query frames this far apart")
-    p.add_argument("--max-episodes", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stride", type=positive_int, default=4, help="query frames this far apart")
+    p.add_argument("--max-episodes", type=positive_int, default=None)
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
     p.add_argument("--markdown", type=Path, default=None, help="also write a report with the command and date")
     p.set_defaults(func=cmd_eval_tracks)
@@ -124,6 +137,6 @@ def add_viz_parsers(viz: argparse._SubParsersAction) -> None:
     p.add_argument("dataset", type=Path)
     p.add_argument("--episode", default="0")
     p.add_argument("--view", default="agentview")
-    p.add_argument("--num-points", type=int, default=32)
+    p.add_argument("--num-points", type=positive_int, default=32)
     p.add_argument("--out", type=Path, default=Path("predict.mp4"))
     p.set_defaults(func=cmd_viz_predict)

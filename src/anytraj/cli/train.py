@@ -6,19 +6,53 @@ import argparse
 import json
 from pathlib import Path
 
-from anytraj.cli.common import add_train_args, parse_params, split_list, train_flags
+from anytraj.cli.common import (
+    add_train_args,
+    name_list,
+    non_negative_float,
+    parse_params,
+    positive_int,
+    train_flags,
+)
+
+
+def check_track_training(args: argparse.Namespace, views: list[str] | None, overrides: dict) -> None:
+    """Before train-tracks writes anything: the dataset, its sidecar (structure and every value the
+    training reads), the views, the preset and the model fields."""
+    from anytraj.data.format import Dataset
+    from anytraj.data.splits import split_demos
+    from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
+    from anytraj.models.configuration_track_transformer import config_from_preset
+
+    with Dataset(args.dataset) as ds, TrackSidecar(sidecar_path(args.dataset), ds) as sidecar:
+        views = views or ds.views()
+        unknown = [v for v in views if v not in sidecar.views]
+        if unknown:
+            raise ValueError(f"--views: {sidecar.path} holds no tracks for {unknown}; it has {sidecar.views}")
+        demos = split_demos(ds, "train")[: args.max_train_episodes]
+        demos += ds.mask("valid") if "valid" in ds.splits() else []
+        sidecar.check_values(demos, views)
+        image_size = ds.episode(ds.demo_names[0], keys=[f"{views[0]}_rgb"]).obs[f"{views[0]}_rgb"].shape[1]
+    try:  # text_dim: MiniLM's; the text encoder is loaded only once training starts
+        config_from_preset(args.preset, **{"image_size": image_size, "text_dim": 384, **overrides})
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"--preset {args.preset} / --set: {e}") from e
 
 
 def cmd_train_tracks(args: argparse.Namespace) -> int:
     from anytraj.training.track_transformer import track_train_config, train_track_transformer
 
+    overrides = parse_params(args.set, "--set")
+    views = name_list(args.views, "--views")
+    if not args.resume:  # a resumed run reuses what it was started with
+        check_track_training(args, views, overrides)
     result = train_track_transformer(
         args.dataset,
         track_train_config(args.out, warmup_epochs=args.warmup_epochs, **train_flags(args)),
         preset=args.preset,
-        model_overrides=parse_params(args.set, "--set"),
+        model_overrides=overrides,
         max_train_episodes=args.max_train_episodes,
-        views=split_list(args.views),
+        views=views,
         resume=args.resume,
     )
     print(f"trained {result.step} steps ({result.precision}); best: {result.best_path}; last: {result.last_path}")
@@ -42,6 +76,8 @@ def upstream_checkpoints(args: argparse.Namespace) -> dict[str, Path]:
         kind, sep, path = item.partition("=")
         if not (sep and kind and path):
             raise ValueError(f"--upstream {item!r}: expected KIND=PATH, e.g. track_transformer=runs/tt/best")
+        if not Path(path).is_dir():
+            raise FileNotFoundError(f"--upstream {kind}={path}: no such checkpoint folder")
         if kind in upstream and upstream[kind] != Path(path):
             raise ValueError(f"--upstream names {kind} twice: {upstream[kind]} and {path}")
         upstream[kind] = Path(path)
@@ -51,6 +87,8 @@ def upstream_checkpoints(args: argparse.Namespace) -> dict[str, Path]:
             raise ValueError(
                 f"--tracks-ckpt {args.tracks_ckpt} and --upstream track_transformer={known} disagree; pass one"
             )
+        if not args.tracks_ckpt.is_dir():
+            raise FileNotFoundError(f"--tracks-ckpt {args.tracks_ckpt}: no such checkpoint folder")
         upstream["track_transformer"] = args.tracks_ckpt
     return upstream
 
@@ -79,9 +117,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="small", help="small (CPU default) or paper")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a model config field, repeatable")
     p.add_argument(
-        "--warmup-epochs", type=float, default=None, help="linear warm-up (default: {track_train.warmup_epochs})"
+        "--warmup-epochs",
+        type=non_negative_float,
+        default=None,
+        help="linear warm-up (default: {track_train.warmup_epochs})",
     )
-    p.add_argument("--max-train-episodes", type=int, default=None, help="use only the first N training episodes")
+    p.add_argument(
+        "--max-train-episodes", type=positive_int, default=None, help="use only the first N training episodes"
+    )
     p.add_argument("--views", default=None, help="comma-separated views to train on (default: all)")
     add_train_args(p, defaults="track_train")
     p.set_defaults(func=cmd_train_tracks)
@@ -109,7 +152,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         metavar="KIND=PATH",
         help="checkpoint of a stage the policy needs, repeatable (e.g. track_transformer=runs/tt/best)",
     )
-    p.add_argument("--labeled-per-task", type=int, default=10)
+    p.add_argument("--labeled-per-task", type=positive_int, default=10)
     p.add_argument("--preset", default="small", help="small (CPU default) or paper")
     p.add_argument(
         "--set", action="append", metavar="FIELD=VALUE", help="override a policy config field (e.g. track_length=8)"

@@ -20,9 +20,12 @@ Write with :class:`DatasetWriter`, read with :class:`Dataset`, inspect with :fun
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
 import re
+from collections import Counter
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +45,10 @@ PER_FRAME_SIM_KEYS = frozenset({"extrinsics"})
 # Per-demo attrs every native file must carry.
 DEMO_ATTRS = ("num_samples", "instruction", "task", "success", "seed", "has_actions")
 
+# Splits that must not share an episode (also with a common prefix, as robomimic's "20_percent_train"
+# and "20_percent_valid").
+DISJOINT_SPLITS = (("train", "valid"), ("train", "test"), ("valid", "test"), ("labeled", "action_free"))
+
 _RGB = "_rgb"
 _DEMO_RE = re.compile(r"demo_(\d+)")
 
@@ -52,6 +59,14 @@ class DatasetFormatError(ValueError):
     The message names the file, and where relevant the episode and key, and says what was
     expected and what was found.
     """
+
+
+class DatasetKeyError(KeyError, ValueError):
+    """An episode, obs key or split that the dataset does not hold (a KeyError, and a ValueError
+    so that the command line reports it like any other bad input). The message names the file."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
 
 
 @dataclass(eq=False)  # arrays make field-wise == ambiguous; compare fields explicitly
@@ -113,6 +128,50 @@ def _check_frames(where: str, key: str, arr: Any, T: int, t_source: str) -> None
         _fail(where, f"{key}: length mismatch: expected {T} frames ({t_source}), found {found}")
 
 
+# attr -> (accepted types, their name): h5py reads bools back as numpy.bool_, ints as numpy.int64.
+_ATTR_TYPES: dict[str, tuple[tuple[type, ...], str]] = {
+    "num_samples": ((int, np.integer), "an integer"),
+    "seed": ((int, np.integer), "an integer"),
+    "success": ((bool, np.bool_), "a bool"),
+    "has_actions": ((bool, np.bool_), "a bool"),
+    "instruction": ((str, bytes), "a string"),
+    "task": ((str, bytes), "a string"),
+}
+
+
+def _check_attr(where: str, key: str, value: Any) -> None:
+    """An attr must have its documented type: e.g. has_actions stored as the string "False" is refused
+    (bool("False") would count the episode as labeled)."""
+    kinds, name = _ATTR_TYPES[key]
+    is_bool = isinstance(value, bool | np.bool_)
+    if not isinstance(value, kinds) or (is_bool and bool not in kinds):
+        _fail(where, f"attr '{key}': expected {name}, found {type(value).__name__} {_py(value)!r}")
+
+
+def _check_int_attr(where: str, key: str, value: Any) -> int:
+    """A file-level integer attr (anytraj_format, total) as int."""
+    if not isinstance(value, int | np.integer) or isinstance(value, bool | np.bool_):
+        _fail(where, f"attr '{key}': expected an integer, found {type(value).__name__} {_py(value)!r}")
+    return int(value)
+
+
+def check_stored(where: str, key: str, ds: h5py.Dataset) -> None:
+    """The file must hold the data its shape claims, before anything is read: HDF5 returns fill values
+    for chunks that were never written, so a small file could declare a huge episode."""
+    shape, chunks = ds.shape, ds.chunks
+    if not shape or 0 in shape:
+        return
+    if chunks is None:
+        needed = math.prod(shape) * ds.dtype.itemsize
+        if ds.id.get_offset() is None and ds.id.get_storage_size() < needed:  # contiguous, never written
+            _fail(where, f"{key}: shape {shape} declared but its data was never written to the file")
+        return
+    needed = math.prod(-(-n // c) for n, c in zip(shape, chunks, strict=True))
+    stored = ds.id.get_num_chunks()
+    if stored < needed:
+        _fail(where, f"{key}: shape {shape} declared but the file holds only {stored} of its {needed} chunks")
+
+
 def _check_finite(where: str, key: str, arr: Any) -> None:
     values = np.asarray(arr[()])  # reads an h5py dataset; a view of a numpy array
     bad = ~np.isfinite(values)
@@ -134,7 +193,7 @@ def _check_arrays(
 ) -> None:
     """Check one episode's arrays; ``actions`` is None when absent or empty."""
     if T <= 0:
-        _fail(where, f"empty episode: expected at least 1 frame, found {T}")
+        _fail(where, f"empty episode: expected at least 1 frame, found {T} ({t_source})")
     if not any(k.endswith(_RGB) for k in obs):
         _fail(where, f"obs: expected at least one '<view>_rgb' key, found {sorted(obs)}")
     for key, arr in obs.items():
@@ -192,8 +251,10 @@ def validate_episode(ep: Episode, where: str) -> None:
         ("task", ep.task, str, "str"),
         ("states_spec", ep.states_spec, str, "str"),
         ("seed", ep.seed, (int, np.integer), "int"),
+        ("success", ep.success, (bool, np.bool_), "bool"),
+        ("has_actions", ep.has_actions, (bool, np.bool_), "bool"),
     ]:
-        if not isinstance(value, kind):
+        if not isinstance(value, kind) or (kind_name == "int" and isinstance(value, bool | np.bool_)):
             _fail(where, f"{key}: expected {kind_name}, found {type(value).__name__}")
     first = next(iter(ep.obs))
     actions = ep.actions if ep.actions is not None and ep.actions.size > 0 else None
@@ -363,6 +424,23 @@ def _instruction_from(info: Any) -> str:
     return str(text).strip().strip('"')
 
 
+def _disjoint_pairs(splits: Mapping[str, object]) -> list[tuple[str, str]]:
+    """The pairs of DISJOINT_SPLITS present in `splits`, also under a common prefix ("20_percent_train")."""
+    pairs = []
+    for a, b in DISJOINT_SPLITS:
+        prefixes = {""} | {s[: -len(a)] for s in splits if s.endswith(f"_{a}")}
+        pairs += [(p + a, p + b) for p in sorted(prefixes) if p + a in splits and p + b in splits]
+    return pairs
+
+
+def hdf5_reason(error: OSError) -> str:
+    """The useful part of h5py's error on open, on one line: "truncated file: eof = ..."."""
+    text = " ".join(str(error).split())
+    if "(" in text and text.endswith(")"):
+        text = text.split("(", 1)[1][:-1]
+    return text if len(text) <= 200 else text[:200] + " ..."
+
+
 def _datasets_under(grp: h5py.Group) -> dict[str, h5py.Dataset]:
     """All datasets below ``grp``, keyed by their path relative to it."""
     found: dict[str, h5py.Dataset] = {}
@@ -380,17 +458,24 @@ class Dataset:
     shapes/dtypes/lengths from metadata; check NaN/inf on the float datasets actions, states and
     proprio — those are small — but NOT on the uint8 images).
 
+    Also checked on open: attr types (e.g. has_actions a bool, not the string "False"), the same obs
+    keys in every episode, splits without duplicates and disjoint where they must be (DISJOINT_SPLITS),
+    and that the file stores the data every shape claims before any of it is read (a small file
+    declaring a huge episode is refused instead of being read as fill values).
+
     The file stays open until :meth:`close` (or the end of a ``with`` block).
     """
 
     def __init__(self, path: str | os.PathLike, validate: bool = True) -> None:
         self.path = Path(path)
+        if self.path.is_dir():
+            raise DatasetFormatError(f"{self.path}: is a folder, not an HDF5 dataset file")
         try:
             self._file = h5py.File(self.path, "r")
         except FileNotFoundError:  # a missing file is not a format problem
             raise
         except OSError as e:
-            raise DatasetFormatError(f"{self.path}: not a readable HDF5 file ({e})") from e
+            raise DatasetFormatError(f"{self.path}: not a readable HDF5 file ({hdf5_reason(e)})") from e
         try:
             self._open(validate)
         except BaseException:
@@ -404,7 +489,9 @@ class Dataset:
         attrs = self._data.attrs
 
         version = attrs.get("anytraj_format")
-        self.format_version: int | None = None if version is None else int(version)
+        self.format_version: int | None = None
+        if version is not None:
+            self.format_version = _check_int_attr(f"{self.path} data", "anytraj_format", version)
         if self.format_version is not None and self.format_version not in SUPPORTED_FORMATS:
             _fail(
                 str(self.path),
@@ -419,9 +506,12 @@ class Dataset:
             raw_env = "{}"
         try:
             self.env_args: dict = json.loads(_py(raw_env))
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, TypeError, UnicodeDecodeError) as e:
             msg = f"{self.path}: data: attr 'env_args' is not JSON ({e})"
             raise DatasetFormatError(msg) from e
+        if not isinstance(self.env_args, dict):
+            found = type(self.env_args).__name__
+            _fail(str(self.path), f"data: attr 'env_args': expected a JSON object, found a JSON {found}")
 
         # External (LIBERO) files keep the instruction once per file, not per demo.
         self._default_instruction = _instruction_from(self.env_args.get("problem_info", {}))
@@ -440,15 +530,19 @@ class Dataset:
 
     def _validate(self) -> None:
         action_dim, action_demo = None, ""  # every episode with actions must share A
+        obs_keys, obs_demo = None, ""  # every episode must hold the same obs keys
         for name in self.demo_names:
             grp = self._data[name]
             where = self._where(name)
             if not isinstance(grp, h5py.Group):
                 _fail(where, "expected a group, found a dataset")
+            attrs = {k: grp.attrs[k] for k in DEMO_ATTRS if k in grp.attrs}  # each attr read once
             required = DEMO_ATTRS if self.native else ("num_samples",)
             for key in required:
-                if key not in grp.attrs:
+                if key not in attrs:
                     _fail(where, f"missing attr '{key}'")
+            for key, value in attrs.items():
+                _check_attr(where, key, value)
             if not isinstance(grp.get("obs"), h5py.Group):
                 _fail(where, "missing group 'obs'")
             obs = dict(grp["obs"].items())
@@ -460,17 +554,30 @@ class Dataset:
             if states is not None and not isinstance(states, h5py.Dataset):
                 _fail(where, "states: expected a dataset, found a group")
             sim = _datasets_under(grp["sim"]) if isinstance(grp.get("sim"), h5py.Group) else {}
+            stored = {f"obs/{k}": v for k, v in sorted(obs.items())} | {"actions": actions, "states": states}
+            stored |= {f"sim/{k}": v for k, v in sim.items()}
+            for key, ds in stored.items():
+                if ds is not None:
+                    check_stored(where, key, ds)
+            has_actions = bool(attrs["has_actions"]) if self.native else actions is not None  # as _has_actions
             _check_arrays(
                 where,
-                int(grp.attrs["num_samples"]),
+                int(attrs["num_samples"]),
                 "num_samples",
                 obs,
                 actions,
                 states,
                 sim,
-                self._has_actions(grp),
+                has_actions,
                 exact=self.native,
             )
+            if obs_keys is None:
+                obs_keys, obs_demo = set(obs), name
+            elif set(obs) != obs_keys:
+                missing = [f"obs/{k}" for k in sorted(obs_keys - set(obs))]
+                extra = [f"obs/{k}" for k in sorted(set(obs) - obs_keys)]
+                msg = f"obs keys differ from {obs_demo}'s (every episode must hold the same ones)"
+                _fail(where, f"{msg}: missing {missing}, extra {extra}")
             if actions is not None:
                 A = actions.shape[1]
                 if action_dim is None:
@@ -480,7 +587,7 @@ class Dataset:
                     _fail(where, f"actions: {msg}")
 
         if self.native and "total" in self._data.attrs:
-            total = int(self._data.attrs["total"])
+            total = _check_int_attr(f"{self.path} data", "total", self._data.attrs["total"])
             found = sum(self.length(n) for n in self.demo_names)
             if total != found:
                 msg = f"attr 'total' is {total}, but num_samples sum to {found}"
@@ -490,13 +597,28 @@ class Dataset:
         if mask is not None and not isinstance(mask, h5py.Group):
             _fail(str(self.path), "mask: expected a group of splits, found a dataset")
         if mask is not None:
+            members: dict[str, list[str]] = {}
             for split in mask:
                 where = f"{self.path} mask/{split}"
-                if not isinstance(mask[split], h5py.Dataset) or mask[split].ndim != 1:
+                ds = mask[split]
+                if not isinstance(ds, h5py.Dataset) or ds.ndim != 1:
                     _fail(where, "expected a 1-D dataset of demo names")
-                unknown = [n for n in self.mask(split) if n not in self._names]
+                check_stored(where, "names", ds)
+                names = self.mask(split)
+                strange = [n for n in names if not isinstance(n, str)]
+                if strange:
+                    _fail(where, f"expected demo names (strings), found {type(strange[0]).__name__} {strange[0]!r}")
+                unknown = [n for n in names if n not in self._names]
                 if unknown:
                     _fail(where, f"names demos that do not exist: {unknown}")
+                twice = sorted((n for n, k in Counter(names).items() if k > 1), key=_demo_sort_key)
+                if twice:
+                    _fail(where, f"names demos more than once: {twice}")
+                members[split] = names
+            for a, b in _disjoint_pairs(members):
+                shared = sorted(set(members[a]) & set(members[b]), key=_demo_sort_key)
+                if shared:
+                    _fail(f"{self.path} mask/{b}", f"shares demos with mask/{a} (they must be disjoint): {shared}")
 
     def _actions_ds(self, grp: h5py.Group) -> h5py.Dataset | None:
         """The actions dataset, or None when absent or empty (action-free video)."""
@@ -516,7 +638,7 @@ class Dataset:
 
     def _group(self, name: str) -> h5py.Group:
         if name not in self._names:
-            raise KeyError(f"{self.path}: no episode {name!r}")
+            raise DatasetKeyError(f"{self.path}: no episode {name!r}")
         return self._data[name]
 
     def __len__(self) -> int:
@@ -553,6 +675,16 @@ class Dataset:
         """Number of frames T of an episode."""
         return int(self._group(name).attrs["num_samples"])
 
+    def has_states(self, name: str) -> bool:
+        """Whether the episode stores its simulator states (what the sim tracker replays)."""
+        return isinstance(self._group(name).get("states"), h5py.Dataset)
+
+    def fingerprint(self) -> str:
+        """A hash of what identifies this dataset's content: its demo names, their lengths and env_args.
+        A track sidecar records it, so tracks are never paired with another dataset."""
+        content = {"demos": [[n, self.length(n)] for n in self.demo_names], "env_args": self.env_args}
+        return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()
+
     def episode(self, name: str, keys: list[str] | None = None) -> Episode:
         """Load an episode; only the obs keys in ``keys`` if given (actions/states/sim always)."""
         grp = self._group(name)
@@ -561,7 +693,7 @@ class Dataset:
         obs = {}
         for key in keys:
             if key not in obs_grp:
-                raise KeyError(f"{self._where(name)}: no obs key {key!r}, have {list(obs_grp)}")
+                raise DatasetKeyError(f"{self._where(name)}: no obs key {key!r}, have {list(obs_grp)}")
             arr = obs_grp[key][()]
             obs[key] = arr if key.endswith(_RGB) else arr.astype(np.float32, copy=False)
         ds = self._actions_ds(grp)
@@ -592,7 +724,7 @@ class Dataset:
     def mask(self, split: str) -> list[str]:
         """Demo names of a split."""
         if split not in self.splits():
-            raise KeyError(f"{self.path}: no split {split!r}, have {self.splits()}")
+            raise DatasetKeyError(f"{self.path}: no split {split!r}, have {self.splits()}")
         return [_py(n) for n in self._file["mask"][split][()]]
 
     def splits(self) -> list[str]:

@@ -13,9 +13,8 @@ import json
 import os
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 
 import h5py
@@ -25,6 +24,7 @@ from tqdm.auto import tqdm
 from anytraj.data.format import Dataset, DatasetWriter, Episode
 from anytraj.envs.base import SimulatorStateEnv
 from anytraj.envs.factory import DEFAULT_ENV, env_spec, make
+from anytraj.workers import worker_pool
 
 COLLECT_STREAM = 0  # seed streams: collection and evaluation never share an episode seed
 EVAL_STREAM = 1
@@ -46,15 +46,28 @@ class CollectConfig:
     env_name: str = DEFAULT_ENV  # the registered simulator (see `anytraj.envs.available_envs`)
 
     def __post_init__(self) -> None:
-        env_spec(self.env_name)  # an unknown simulator fails here, naming the known ones
-        if self.episodes_per_task < 1:
-            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
+        """Every field is checked here, so a bad configuration fails before anything is written."""
+        spec = env_spec(self.env_name)  # an unknown simulator fails here, naming the known ones
+        if isinstance(self.tasks, str) or not isinstance(self.tasks, list | tuple) or not self.tasks:
+            raise ValueError(f"tasks must be a non-empty list of task names, got {self.tasks!r}")
+        unknown = [t for t in self.tasks if not isinstance(t, str) or t not in spec.instructions]
+        if unknown:
+            raise ValueError(f"unknown {spec.display_name} task(s) {unknown} (see `anytraj tasks`)")
+        twice = sorted({t for t in self.tasks if self.tasks.count(t) > 1})
+        if twice:
+            raise ValueError(f"tasks name {twice} more than once")
+        minimum = {"episodes_per_task": 1, "labeled_per_task": 0, "image_size": 1, "seed": 0, "max_steps": 1,
+                   "steps_after_success": 0, "max_attempts": 1}  # fmt: skip
+        for name, low in minimum.items():
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
         if not 0 <= self.labeled_per_task <= self.episodes_per_task:
             raise ValueError(
                 f"labeled_per_task must be in [0, episodes_per_task={self.episodes_per_task}], "
                 f"got {self.labeled_per_task}"
             )
-        if not 0.0 <= self.valid_fraction < 1.0:
+        if not isinstance(self.valid_fraction, int | float) or not 0.0 <= self.valid_fraction < 1.0:
             raise ValueError(f"valid_fraction must be in [0, 1), got {self.valid_fraction}")
 
 
@@ -214,6 +227,12 @@ def collect(
 
     With `overwrite`, an existing `out` is replaced only once the new file is complete."""
     out = Path(out)
+    if not isinstance(cfg, CollectConfig):
+        raise TypeError(f"cfg must be a CollectConfig, got {type(cfg).__name__}")
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    if out.is_dir():
+        raise FileExistsError(f"--out {out} is a folder; give the dataset's file name, e.g. {out / 'data.h5'}")
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; remove it, pass --overwrite or choose another --out")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -249,8 +268,8 @@ def collect(
         for task, ep in todo:
             record(_collect_unit(cfg_dict, task, ep, str(parts / _part_name(task, ep))))
     else:
-        # spawn, not fork: each worker opens its own EGL context.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        # Spawned workers (each opens its own EGL context) that end with this process, however it ends.
+        with worker_pool(workers) as pool:
             futures = [pool.submit(_collect_unit, cfg_dict, t, e, str(parts / _part_name(t, e))) for t, e in todo]
             for future in as_completed(futures):
                 record(future.result())

@@ -12,9 +12,8 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ from tqdm.auto import tqdm
 
 from anytraj.config_io import write_json_atomic
 from anytraj.envs.collect import EVAL_STREAM, episode_seed
+from anytraj.workers import worker_pool
 
 DEFAULT_HORIZON = 200
 
@@ -33,6 +33,18 @@ class EvalConfig:
     seed: int = 0
     horizon: int = DEFAULT_HORIZON
     videos: int = 0  # rollout videos saved per task (the first K episodes), with predicted tracks
+
+    def __post_init__(self) -> None:
+        """Checked here, so a bad configuration fails before any policy is loaded or file written."""
+        if isinstance(self.tasks, str) or not isinstance(self.tasks, list | tuple) or not self.tasks:
+            raise ValueError(f"EvalConfig.tasks must be a non-empty list of task names, got {self.tasks!r}")
+        twice = sorted({t for t in self.tasks if list(self.tasks).count(t) > 1})
+        if twice:
+            raise ValueError(f"EvalConfig.tasks names {twice} more than once")
+        for name, low in (("episodes", 1), ("horizon", 1), ("seed", 0), ("videos", 0)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ValueError(f"EvalConfig.{name} must be an integer >= {low}, got {value!r}")
 
 
 _POLICIES: dict = {}
@@ -163,8 +175,8 @@ def evaluate(
                 bar.update(1)
                 bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
     else:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_init_worker)
-        with pool:
+        # Spawned workers that end with this process, however it ends; one torch thread each.
+        with worker_pool(workers, initializer=_init_worker) as pool:
             futures = [pool.submit(_eval_unit, policy_path, t, e, cfg_dict, vdir) for t, e in units]
             for future in as_completed(futures):
                 results.append(future.result())

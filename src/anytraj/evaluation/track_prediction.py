@@ -105,6 +105,11 @@ def evaluate_track_model(
                         a = displacement_errors(pred, true, kept_vis, frames.shape[1:3])
                         s = displacement_errors(stay, true, kept_vis, frames.shape[1:3])
                         sums[f"{view}, {name} points"] += [a[0], a[1], a[2], a[3], s[0], s[1], len(chunk)]
+    if demos and sums["all"][2] == 0:
+        where = tracks or sidecar_path(dataset)
+        raise ValueError(
+            f"{where}: vis: no visible future position in any window of {len(demos)} episodes; nothing to score"
+        )
     results = {}
     for key, v in sums.items():
         results[key] = TrackErrors(
@@ -149,11 +154,15 @@ def evaluate_checkpoint(
     from anytraj.training.track_transformer import load_track_transformer
 
     model, meta = load_track_transformer(checkpoint)
-    with Dataset(dataset) as ds:
+    views = views or meta["dataset"]["views"]
+    with Dataset(dataset) as ds, TrackSidecar(sidecar_path(dataset), ds) as sidecar:
         demos = split_demos(ds, split)[:max_episodes]
         instructions = sorted({str(ds.attrs(d)["instruction"]) for d in demos})
+        unknown = [v for v in views if v not in sidecar.views]
+        if unknown:
+            raise ValueError(f"--views: {sidecar.path} holds no tracks for {unknown}; it has {sidecar.views}")
+        sidecar.check_values(demos, views)  # every track scored, before the text encoder loads
     embeddings = embed_instructions(instructions, TextEncoderConfig(**meta["text_encoder"]))
-    views = views or meta["dataset"]["views"]
     results = evaluate_track_model(model, dataset, demos, embeddings, views, stride=stride, seed=seed,
                                    progress=progress)  # fmt: skip
     return {"checkpoint": str(checkpoint), "split": split, "episodes": len(demos), "views": views,

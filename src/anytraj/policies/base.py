@@ -108,16 +108,65 @@ class Policy(nn.Module):
 
     # -- runtime -----------------------------------------------------------------------------
     def setup_runtime(self, meta: dict[str, Any], path: Path) -> None:
-        """Attach what acting needs besides the weights (normalization, text encoder), from config.json."""
-        norm = meta["normalization"]
+        """Attach what acting needs besides the weights (normalization, text encoder), from config.json.
+
+        Every field read here is checked first: a missing or malformed one raises CheckpointError
+        naming the config.json and the field."""
+        from anytraj.training.checkpoint import CONFIG_FILE, CheckpointError, config_entry
+
+        where = Path(path) / CONFIG_FILE
+
+        def normalizer(entry: str) -> Normalizer:  # equal-length lists: finite `mean`, positive `std`
+            arrays = {}
+            for key in ("mean", "std"):
+                values = config_entry(meta, where, f"{entry}.{key}", list)
+                numbers = all(isinstance(x, int | float) and not isinstance(x, bool) for x in values)
+                if not values or not numbers or not np.isfinite(values).all():
+                    raise CheckpointError(f"{where}: field '{entry}.{key}' must be a non-empty list of finite numbers")
+                arrays[key] = np.asarray(values, dtype=np.float32)
+            if arrays["mean"].shape != arrays["std"].shape:
+                raise CheckpointError(
+                    f"{where}: field {entry!r} has {arrays['mean'].size} means, {arrays['std'].size} stds"
+                )
+            if (arrays["std"] <= 0).any():
+                raise CheckpointError(f"{where}: field '{entry}.std' must be positive, got {arrays['std'].tolist()}")
+            return Normalizer(arrays["mean"], arrays["std"])
+
+        views = config_entry(meta, where, "views", list)
+        if not views or not all(isinstance(v, str) and v for v in views):
+            raise CheckpointError(f"{where}: field 'views' must be a non-empty list of view names, got {views!r}")
+        action_norm = normalizer("normalization.actions")
+        proprio_norm = normalizer("normalization.proprio")
+        proprio_keys = config_entry(meta, where, "normalization", dict).get("proprio_keys", list(PROPRIO_KEYS))
+        if not isinstance(proprio_keys, list) or not all(isinstance(k, str) and k for k in proprio_keys):
+            raise CheckpointError(
+                f"{where}: field 'normalization.proprio_keys' must be a list of observation keys, got {proprio_keys!r}"
+            )
+        config_entry(meta, where, "env", dict)  # the env to act in (evaluation builds it from here)
+        text = config_entry(meta, where, "text_encoder", dict)
+        try:
+            text_cfg = TextEncoderConfig(**text)
+        except (TypeError, ValueError) as e:
+            raise CheckpointError(f"{where}: field 'text_encoder' does not fit TextEncoderConfig: {e}") from e
+        # The network's own widths (when its config has them) must match what config.json says.
+        config = getattr(self, "config", None)
+        widths = [
+            ("normalization.actions", action_norm.mean.size, "action_dim"),
+            ("normalization.proprio", proprio_norm.mean.size, "proprio_dim"),
+            ("views", len(views), "num_views"),
+        ]
+        for entry, size, dim in widths:
+            expected = getattr(config, dim, None)
+            if isinstance(expected, int) and size != expected:
+                raise CheckpointError(f"{where}: field {entry!r} has {size} entries, the model's {dim} is {expected}")
         self.runtime.update(
             meta=meta,
             path=path,
-            views=list(meta["views"]),
-            action_norm=Normalizer.from_dict(norm["actions"]),
-            proprio_norm=Normalizer.from_dict(norm["proprio"]),
-            proprio_keys=tuple(norm.get("proprio_keys", PROPRIO_KEYS)),
-            text_cfg=TextEncoderConfig(**meta["text_encoder"]),
+            views=list(views),
+            action_norm=action_norm,
+            proprio_norm=proprio_norm,
+            proprio_keys=tuple(proprio_keys),
+            text_cfg=text_cfg,
         )
 
     @property

@@ -9,12 +9,13 @@ there, and the parts are merged into the sidecar (temp file + rename) at the end
 
 from __future__ import annotations
 
+import inspect
 import json
+import math
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -23,10 +24,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from anytraj.data.format import Dataset
-from anytraj.data.tracks_sidecar import sidecar_path
+from anytraj.data.tracks_sidecar import FINGERPRINT_ATTR, sidecar_path
 from anytraj.tracking.base import TrackContext
 from anytraj.tracking.registry import make_tracker
 from anytraj.tracking.sampling import SamplingConfig, sample_and_track
+from anytraj.workers import worker_pool
 
 
 @dataclass
@@ -88,29 +90,43 @@ def annotate(
     progress: bool = True,
     overwrite: bool = False,
 ) -> Path:
-    """Track every episode and view of `dataset`; returns the sidecar path."""
+    """Track every episode and view of `dataset`; returns the sidecar path.
+
+    Every argument, the dataset and the tracker are checked before anything is written."""
     dataset = Path(dataset)
     out = Path(out) if out else sidecar_path(dataset)
+    check_annotate_args(cfg, workers)
+    if out.resolve() == dataset.resolve():
+        raise ValueError(f"--out {out} is the source dataset itself; the sidecar must be another file")
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass --overwrite to annotate again")
+    if out.is_dir():
+        raise FileExistsError(f"--out {out} is a folder; give the sidecar's file name")
     with Dataset(dataset) as ds:  # validate once, up front
         demos = list(ds.demo_names)
         views = cfg.views or ds.views()
         unknown = [v for v in views if v not in ds.views()]
         if unknown:
             raise ValueError(f"{dataset}: no view(s) {unknown}; the dataset has {ds.views()}")
-        if cfg.tracker == "sim" and demos and ds.episode(demos[0], keys=[]).states is None:
-            raise ValueError(
-                f"{dataset} {demos[0]}: no stored simulator state, so the sim tracker cannot run; use --tracker lk"
-            )
-    make_tracker(cfg.tracker, **cfg.tracker_params)  # fail early on a bad name or parameter
+        if cfg.tracker == "sim":
+            for demo in demos:
+                if not ds.has_states(demo):
+                    raise ValueError(
+                        f"{dataset} {demo}: no stored simulator states, so the sim tracker cannot run; use --tracker lk"
+                    )
+        fingerprint = ds.fingerprint()
+    check_tracker(cfg.tracker, cfg.tracker_params)  # fail early on a bad name or parameter
     cfg = AnnotateConfig(cfg.tracker, cfg.tracker_params, views, cfg.sampling, cfg.seed)
     cfg_json = json.dumps(asdict(cfg), sort_keys=True)
 
     parts = out.with_name(out.name + ".parts")
     stamp = parts / "config.json"
     if stamp.exists() and stamp.read_text() != cfg_json:
-        raise ValueError(f"{parts} holds an interrupted annotation with other options; delete it or use the same ones")
+        if any(parts.glob("demo_*.h5")):
+            raise ValueError(
+                f"{parts} holds an interrupted annotation with other options; delete it or use the same ones"
+            )
+        stamp.unlink()  # a run that failed before finishing any episode: nothing to resume
     parts.mkdir(parents=True, exist_ok=True)
     stamp.write_text(cfg_json)
 
@@ -127,15 +143,69 @@ def annotate(
             _annotate_episode(str(dataset), demo, cfg_json, str(parts / f"{demo}.h5"))
             bar.update(1)
     else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with worker_pool(workers) as pool:  # spawned workers that end with this process, however it ends
             futures = [pool.submit(_annotate_episode, str(dataset), d, cfg_json, str(parts / f"{d}.h5")) for d in todo]
             for future in as_completed(futures):
                 future.result()
                 bar.update(1)
     bar.close()
-    _merge(out, parts, demos, dataset, cfg)
+    _merge(out, parts, demos, dataset, cfg, fingerprint)
     shutil.rmtree(parts)
     return out
+
+
+def check_annotate_args(cfg: AnnotateConfig, workers: int = 1) -> None:
+    """Refuse non-positive counts and sizes, negative or non-finite scales and seeds, bad view lists."""
+
+    def integer(name: str, value: Any, low: int) -> None:
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+
+    def scale(name: str, value: Any) -> None:
+        if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value) or value < 0:
+            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+
+    s = cfg.sampling
+    integer("--grid-size (sampling.grid_size)", s.grid_size, 1)
+    integer("--num-points (sampling.num_points)", s.num_points, 1)
+    scale("--noise-std (sampling.noise_std)", s.noise_std)
+    scale("--variance-threshold (sampling.variance_threshold)", s.variance_threshold)
+    integer("sampling.seed", s.seed, 0)
+    integer("--seed", cfg.seed, 0)
+    integer("--workers", workers, 1)
+    if not isinstance(cfg.tracker_params, dict):
+        raise ValueError(f"tracker_params must be a dict, got {type(cfg.tracker_params).__name__}")
+    if cfg.views is not None:
+        if not cfg.views or not all(isinstance(v, str) and v.strip() for v in cfg.views):
+            raise ValueError(f"--views: expected one or more view names, got {cfg.views!r}")
+        twice = sorted({v for v in cfg.views if cfg.views.count(v) > 1})
+        if twice:
+            raise ValueError(f"--views names {twice} more than once")
+
+
+def check_tracker(name: str, params: dict[str, Any]) -> None:
+    """Build the tracker once: an unknown name, an unknown parameter or a value of the wrong type or
+    range fails here with a message naming it (and the parameters the tracker takes)."""
+    from anytraj.tracking.registry import TRACKERS, available_trackers
+
+    if name not in TRACKERS:
+        raise ValueError(f"unknown tracker {name!r}; expected one of {available_trackers()}")
+    signature = inspect.signature(TRACKERS[name].__init__)
+    known = {k: p for k, p in signature.parameters.items() if k != "self" and p.kind is p.POSITIONAL_OR_KEYWORD}
+    unknown = sorted(set(params) - set(known))
+    if unknown:
+        raise ValueError(f"tracker {name!r} has no parameter(s) {unknown}; it takes {sorted(known)}")
+    for key, value in params.items():
+        default = known[key].default
+        kinds = (int, float) if isinstance(default, float) else (type(default),)
+        if default is not inspect.Parameter.empty and default is not None and not isinstance(value, kinds):
+            raise ValueError(f"tracker {name!r} parameter {key}: expected {type(default).__name__}, got {value!r}")
+        if isinstance(value, bool) and not isinstance(default, bool) and default is not None:
+            raise ValueError(f"tracker {name!r} parameter {key}: expected {type(default).__name__}, got {value!r}")
+    try:
+        make_tracker(name, **params)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"tracker {name!r}: {e}") from e
 
 
 def _part_ok(path: Path, views: list[str]) -> bool:
@@ -146,7 +216,7 @@ def _part_ok(path: Path, views: list[str]) -> bool:
         return False
 
 
-def _merge(out: Path, parts: Path, demos: list[str], dataset: Path, cfg: AnnotateConfig) -> None:
+def _merge(out: Path, parts: Path, demos: list[str], dataset: Path, cfg: AnnotateConfig, fingerprint: str) -> None:
     import anytraj
 
     tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
@@ -166,6 +236,7 @@ def _merge(out: Path, parts: Path, demos: list[str], dataset: Path, cfg: Annotat
                     "seed": cfg.seed,
                     "views": json.dumps(cfg.views),
                     "source": dataset.name,
+                    FINGERPRINT_ATTR: fingerprint,  # what TrackSidecar(path, dataset) checks the dataset against
                     "anytraj_version": anytraj.__version__,
                 }
             )

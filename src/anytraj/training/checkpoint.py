@@ -135,17 +135,67 @@ def atomic_folder(path: str | Path) -> Iterator[Path]:
         raise
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    except OSError:  # e.g. a pid beyond the system's range
+        return False
+    return True
+
+
+def remove_stale_temporaries(folder: str | Path, names: tuple[str, ...] | list[str]) -> list[Path]:
+    """Clean up what an atomic write killed mid-way (SIGKILL, power loss) left beside `folder/<name>`.
+
+    `.<name>.tmp-<pid>-<id>` (a folder or file being written) is removed unless process <pid> is
+    alive; this process's own pid counts as dead, as a reused pid must not protect an old leftover,
+    so call this only before this process writes there. `.<name>.old` (where `atomic_folder` parks
+    the previous folder during its swap) is removed when `<name>` exists, and otherwise renamed back
+    to `<name>`: it is complete, and it is all that is left. Returns the paths removed or restored.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    touched = []
+    for name in names:
+        prefix = f".{name}.tmp-"
+        for entry in folder.iterdir():
+            if not entry.name.startswith(prefix):
+                continue
+            pid = entry.name[len(prefix) :].split("-")[0]
+            if pid.isdigit() and int(pid) != os.getpid() and _pid_alive(int(pid)):
+                continue  # another live process may still be writing it
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry, ignore_errors=True)
+            else:
+                entry.unlink(missing_ok=True)
+            touched.append(entry)
+        old = folder / f".{name}.old"
+        if old.is_dir():
+            if (folder / name).exists():
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(old, folder / name)
+            touched.append(old)
+    return touched
+
+
 def _fsync(path: Path) -> None:
     with open(path, "rb") as f:
         os.fsync(f.fileno())
 
 
-def _tmp_name(path: Path) -> Path:
+def tmp_sibling(path: Path) -> Path:
+    """`.<name>.tmp-<pid>-<id>` beside `path`: where an atomic write of `path` goes first (see
+    `remove_stale_temporaries` for what a killed write leaves)."""
     return path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
 
 
 def _write_json(path: Path, obj: dict[str, Any]) -> None:
-    tmp = _tmp_name(path)
+    tmp = tmp_sibling(path)
     # allow_nan=False: config.json must stay plain JSON that any reader accepts.
     tmp.write_text(json.dumps(obj, indent=2, allow_nan=False, default=_to_json) + "\n")
     _fsync(tmp)
@@ -208,7 +258,7 @@ def write_checkpoint_files(folder: Path, model: nn.Module, extra: dict[str, Any]
         raise ValueError(f"checkpoint extra must not set {clash}: those keys describe the model")
     tensors, aliases = _dedupe_shared(model.state_dict())
     weights = folder / WEIGHTS_FILE
-    tmp = _tmp_name(weights)
+    tmp = tmp_sibling(weights)
     safetensors.torch.save_file(tensors, str(tmp), metadata={"format": "pt", "aliases": json.dumps(aliases)})
     _fsync(tmp)
     os.replace(tmp, weights)
@@ -241,15 +291,58 @@ def read_config(directory: str | Path) -> dict[str, Any]:
         config = json.loads((directory / CONFIG_FILE).read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{directory / CONFIG_FILE} is not valid JSON: {e}") from e
-    if not isinstance(config, dict) or not isinstance(config.get("model_type"), str):
-        raise CheckpointError(f"{directory / CONFIG_FILE} has no model_type")
-    if not isinstance(config.get("model_config"), dict):
-        raise CheckpointError(f"{directory / CONFIG_FILE} has no model_config object")
+    except UnicodeDecodeError as e:
+        raise CheckpointError(f"{directory / CONFIG_FILE} is not UTF-8 text: {e}") from e
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{directory / CONFIG_FILE} must hold a JSON object, got {type(config).__name__}")
+    config_entry(config, directory / CONFIG_FILE, "model_type", str)
+    config_entry(config, directory / CONFIG_FILE, "model_config", dict)
     return config
 
 
+_MISSING = object()
+
+
+def config_entry(config: dict[str, Any], where: str | Path, entry: str, kind: type | tuple[type, ...]) -> Any:
+    """`config["a"]["b"]` for `entry="a.b"`, checked to be there and an instance of `kind`.
+
+    Raises CheckpointError naming `where` (the config.json, or its folder) and the field, so that a
+    checkpoint from another version or a hand-edited one fails with its fault named, not a KeyError.
+    """
+    value: Any = config
+    parts = entry.split(".")
+    for i, key in enumerate(parts):
+        if not isinstance(value, dict):
+            parent = ".".join(parts[:i])
+            raise CheckpointError(f"{where}: field {parent!r} must be an object, got {type(value).__name__}")
+        value = value.get(key, _MISSING)
+        if value is _MISSING:
+            raise CheckpointError(f"{where}: required field {'.'.join(parts[: i + 1])!r} is missing")
+    # bool is an int in Python: never accept one where a number is asked for (nor the reverse).
+    if not isinstance(value, kind) or (isinstance(value, bool) and bool not in _as_tuple(kind)):
+        names = " or ".join(k.__name__ for k in _as_tuple(kind))
+        raise CheckpointError(f"{where}: field {entry!r} must be {names}, got {type(value).__name__} {value!r:.80}")
+    return value
+
+
+def _as_tuple(kind: type | tuple[type, ...]) -> tuple[type, ...]:
+    return kind if isinstance(kind, tuple) else (kind,)
+
+
+def _check_finite(path: Path, state: dict[str, torch.Tensor]) -> None:
+    """Refuse weights holding NaN or inf: a model built on them would act on garbage, silently."""
+    for name in sorted(state):
+        t = state[name]
+        if (t.is_floating_point() or t.is_complex()) and t.numel() and not bool(torch.isfinite(t).all()):
+            bad = int((~torch.isfinite(t)).sum())
+            raise CheckpointError(
+                f"{path}: tensor {name!r} {tuple(t.shape)} holds {bad} non-finite value(s) (NaN or inf); "
+                "refusing to load it"
+            )
+
+
 def load_weights(directory: str | Path, model: nn.Module) -> None:
-    """Load `directory/model.safetensors` into `model`, checking names and shapes first."""
+    """Load `directory/model.safetensors` into `model`, checking names, shapes and finiteness first."""
     directory = Path(directory)
     path = directory / WEIGHTS_FILE
     if not path.is_file():
@@ -260,6 +353,7 @@ def load_weights(directory: str | Path, model: nn.Module) -> None:
             metadata = f.metadata() or {}
     except Exception as e:  # safetensors raises its own error type on a corrupt file
         raise CheckpointError(f"{path} cannot be read: {e}") from e
+    _check_finite(path, state)
     for alias, kept in json.loads(metadata.get("aliases", "{}")).items():
         state[alias] = state[kept]
 
@@ -351,7 +445,7 @@ def save_training_state(
         "scheduler": scheduler.state_dict(),
         "extra": dict(extra or {}),
     }
-    tmp = _tmp_name(path)
+    tmp = tmp_sibling(path)
     torch.save(state, tmp)
     _fsync(tmp)
     os.replace(tmp, path)

@@ -12,7 +12,10 @@ Files under cfg.out_dir (written by rank 0 only):
     last/      the end of the latest epoch
     resume/    the resume point: model.safetensors + config.json + training_state.pt, one
                folder renamed into place so weights and optimizer state can never disagree
-    tb/, metrics.jsonl
+    tb/, metrics.jsonl (cut back to the resume point on resume, so that no step appears twice)
+
+A killed write (SIGKILL, power loss) can leave `.<name>.tmp-<pid>-<id>` or `.<name>.old` beside
+best/last/resume; every run (fresh or resumed) first removes those no live process is writing.
 
 Resume replays the run exactly: the sample order is a function of (seed, epoch, batch), the
 optimizer, schedule and every rank's RNG states (dropout) are restored, so on CPU a resumed
@@ -48,6 +51,7 @@ from anytraj.training.checkpoint import (
     load_weights,
     model_type_of,
     read_config,
+    remove_stale_temporaries,
     save_checkpoint,
     save_training_state,
     unwrap_model,
@@ -55,7 +59,7 @@ from anytraj.training.checkpoint import (
 )
 from anytraj.training.config import TrainConfig
 from anytraj.training.distributed import DistEnv, ShardedBatchSampler
-from anytraj.training.loggers import MetricLoggers
+from anytraj.training.loggers import METRICS_FILE, MetricLoggers
 from anytraj.training.optim import make_optimizer, make_scheduler, schedule_steps
 from anytraj.training.precision import autocast, resolve_precision
 from anytraj.training.rng import capture_rng_states, preserved_global_state, restore_rng_states, seed_everything
@@ -140,6 +144,10 @@ def _train(
     optimizer = make_optimizer(model, cfg)
     scheduler = make_scheduler(optimizer, warmup, total, cfg.min_lr_ratio)
     sample_order = {"num_samples": len(train_set), "batch_size": cfg.batch_size, "seed": cfg.seed}
+    if env.is_main:
+        for stale in remove_stale_temporaries(Path(cfg.out_dir), (BEST_DIR, LAST_DIR, RESUME_DIR, METRICS_FILE)):
+            logger.warning("cleaned up %s, left by an interrupted write", stale)
+    distributed.barrier(env)  # a restored `.resume.old` is in place before any rank reads resume/
     state, precision = TrainingState(), None
     if resume:
         state = _load_resume_point(Path(cfg.out_dir), model, optimizer, scheduler, sample_order)
@@ -275,9 +283,11 @@ class _Loop:
     def run(self, state: TrainingState, resume: bool, on_step: StepCallback | None) -> TrainResult:
         self.step, self.best = state.step, state.best_metric
         self.on_step = on_step
-        self.loggers = (
-            MetricLoggers(self.cfg, self.out_dir, state.step if resume else None) if self.env.is_main else None
-        )
+        self.loggers = None
+        if self.env.is_main:
+            entries = state.extra.get("metrics_entries") if resume else None
+            self.loggers = MetricLoggers(self.cfg, self.out_dir, state.step if resume else None, entries)
+        self.entries_at_point = self._entries()
         self.pbar = tqdm(
             total=self.total,
             initial=self.step,
@@ -367,6 +377,7 @@ class _Loop:
         self.pbar.set_postfix(loss=f"{values['loss']:.4g}", samples_s=f"{self._samples_per_s():.0f}", refresh=False)
         if self.step % self.cfg.log_every == 0 or self.step == self.total:
             self._log_train(epoch)
+        self.entries_at_point = self._entries()  # this step's log belongs before the point: it is not replayed
         every = self.cfg.save_every_steps
         if every and self.step % every == 0 and b + 1 < self.steps_per_epoch and self.step < self.total:
             self._save_resume()  # epoch ends and the last step save anyway
@@ -391,6 +402,7 @@ class _Loop:
             save_checkpoint(self.out_dir / LAST_DIR, self.model, self._checkpoint_extra(epoch))
         next_epoch, next_batch = (epoch + 1, 0) if finished else (epoch, end)
         self.point = _Point(self.step, next_epoch, next_batch, capture_rng_states())
+        self.entries_at_point = self._entries()  # now including this validation, which is not replayed
         self._save_resume()
 
     @torch.no_grad()
@@ -429,6 +441,10 @@ class _Loop:
         self.last_train = entry
         self._reset_window()
 
+    def _entries(self) -> int:
+        """How many entries metrics.jsonl holds (rank 0; the others write none)."""
+        return self.loggers.entries if self.loggers is not None else 0
+
     def _record(self, entry: dict[str, Any]) -> None:
         self.history.append(entry)
         if self.loggers is not None:
@@ -465,7 +481,12 @@ class _Loop:
                 p.batch_in_epoch,
                 rng_states,
                 self.best,
-                extra={"precision": self.precision, "sample_order": self.sample_order},
+                # metrics_entries: what metrics.jsonl holds up to this point; a resume cuts it back to that
+                extra={
+                    "precision": self.precision,
+                    "sample_order": self.sample_order,
+                    "metrics_entries": self.entries_at_point,
+                },
             )
 
     def _save_on_interrupt(self) -> None:

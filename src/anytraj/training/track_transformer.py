@@ -96,6 +96,16 @@ def train_track_transformer(
 
 def load_track_transformer(checkpoint: str | Path) -> tuple[TrackTransformer, dict[str, Any]]:
     """A trained track transformer (eval mode) and its config.json, from `model.safetensors` only."""
+    from anytraj.training.checkpoint import CONFIG_FILE, CheckpointError, config_entry
+
     model, meta = load_checkpoint(checkpoint, expected_type=MODEL_TYPE)
+    where = Path(checkpoint) / CONFIG_FILE
+    try:  # what every user of a track transformer reads besides the weights
+        TextEncoderConfig(**config_entry(meta, where, "text_encoder", dict))
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{where}: field 'text_encoder' does not fit TextEncoderConfig: {e}") from e
+    views = config_entry(meta, where, "dataset.views", list)
+    if not views or not all(isinstance(v, str) and v for v in views):
+        raise CheckpointError(f"{where}: field 'dataset.views' must be a non-empty list of view names, got {views!r}")
     model.eval()
     return model, meta

@@ -95,13 +95,29 @@ class ATMPolicy(TrackPolicy, Policy):
 
     # -- runtime -----------------------------------------------------------------------------
     def setup_runtime(self, meta: dict[str, Any], path: Path) -> None:
+        from anytraj.training.checkpoint import CONFIG_FILE, WEIGHTS_FILE, CheckpointError
         from anytraj.training.track_transformer import load_track_transformer
 
         super().setup_runtime(meta, path)
+        where = Path(path) / CONFIG_FILE
+        entry = meta.get("track_transformer")
+        if not self.config.bc_mode and not entry:
+            raise CheckpointError(f"{where}: required field 'track_transformer' is missing (an ATM policy needs one)")
         track_model = None
-        if meta.get("track_transformer"):
-            track_dir = (path / meta["track_transformer"]).resolve()
-            if not (track_dir / "model.safetensors").exists():
+        if entry:
+            if not isinstance(entry, str):
+                raise CheckpointError(f"{where}: field 'track_transformer' must be a relative path, got {entry!r}")
+            # Only ever inside the policy's own run folder (training puts its copy at ../track_transformer):
+            # a config.json must not make loading read a model from anywhere else. resolve() follows
+            # symlinks, so a link that leaves the run folder is refused too.
+            run_dir = Path(path).parent.resolve()
+            track_dir = (Path(path) / entry).resolve()
+            if run_dir not in track_dir.parents:
+                raise CheckpointError(
+                    f"{where}: field 'track_transformer' ({entry!r}) resolves to {track_dir}, outside the "
+                    f"policy's run folder {run_dir}; only a track transformer inside it is loaded"
+                )
+            if not (track_dir / WEIGHTS_FILE).exists():
                 raise FileNotFoundError(
                     f"{path}: its track transformer {track_dir} is missing (the run folder should hold it)"
                 )
