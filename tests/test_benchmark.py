@@ -126,8 +126,9 @@ def test_a_given_dataset_is_used_as_it_is_or_annotated(tmp_path, tiny_dataset, t
     dataset, step, split = _data_steps(cfg, tmp_path / "run", cfg.task_list(), progress=False)
     assert str(dataset) == str(Path(tiny_dataset).resolve()) and split in ("valid", "all")
     Graph(runner).ensure(step)
-    # collected and annotated by anytraj: the same stages (and fingerprints) as the benchmark's own
-    assert [r.name for r in runner.records] == ["collect", "annotate"]
+    # collected by anytraj: the same stage (and fingerprint) as the benchmark's own collection; its tracks
+    # were made with other sampling than the benchmark's, so they are taken as they are
+    assert [r.name for r in runner.records] == ["collect", "tracks"]
     with Dataset(tiny_dataset) as ds:
         assert step.upstream[0].config == json.loads(json.dumps(ds.env_args["collect"]))
     assert _data_steps(cfg, tmp_path / "run", cfg.task_list(), progress=False)[1].fp == step.fp
@@ -136,10 +137,13 @@ def test_a_given_dataset_is_used_as_it_is_or_annotated(tmp_path, tiny_dataset, t
     shutil.copy(tiny_dataset, bare)  # no sidecar: the benchmark annotates it
     cfg = benchmark_config("tiny", dataset=str(bare))
     runner = StageRunner(tmp_path / "run2", log=quiet)
-    _, again, _ = _data_steps(cfg, tmp_path / "run2", cfg.task_list(), progress=False)
-    Graph(runner).ensure(again)
-    assert [r.name for r in runner.records] == ["collect", "annotate"] and again.fp == step.fp
-    assert (tmp_path / "bare.tracks.h5").exists()
+    _, annotated, _ = _data_steps(cfg, tmp_path / "run2", cfg.task_list(), progress=False)
+    Graph(runner).ensure(annotated)
+    assert [r.name for r in runner.records] == ["collect", "annotate"]
+    assert (tmp_path / "bare.tracks.h5").exists() and annotated.upstream[0].fp == step.upstream[0].fp
+    # the sidecar the benchmark made is recognized as its own on another machine (a fresh run folder)
+    _, again, _ = _data_steps(cfg, tmp_path / "run3", cfg.task_list(), progress=False)
+    assert again.name == "annotate" and again.fp == annotated.fp
     with pytest.raises(FileNotFoundError, match="does not exist"):
         _data_steps(benchmark_config("tiny", dataset=str(tmp_path / "nope.h5")), tmp_path, [], False)
 

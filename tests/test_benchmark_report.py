@@ -104,7 +104,7 @@ def test_write_report_files_and_markdown(results, tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))  # temp files renamed into place
     md = md_path.read_text()
     assert "`anytraj benchmark --suite mw2 --seeds 2 --out runs/mw2`" in md and "2026-12-12" in md
-    assert "ATM mean success 56 ± 19 % vs BC 20 ± 10 % over 2 seeds." in md
+    assert "Mean success: atm 56 ± 19 %, bc 20 ± 10 % over 2 seeds." in md  # the methods of the results
     assert "![success](success.png)" in md
     # Aggregate track rows come before the tasks, "all" first.
     assert md.index("| all | 40 | 4.60 |") < md.index("| all (agentview) |") < md.index("| reach | 10 | 3.00 |")
@@ -163,7 +163,7 @@ def test_partial_run_without_track_prediction_renders(results, tmp_path):
     partial["methods"]["atm_track4"] = {"description": "ablation, not run yet", "seeds": {}}
     md_path, html_path = write_report(partial, tmp_path)
     md = md_path.read_text()
-    assert "2 seeds (bc: 1)" in md and "over 2 (ATM) and 1 (BC) seeds" in md
+    assert "2 seeds (bc: 1)" in md and "Mean success: atm 56 ± 19 %, bc 10 % (seeds: atm 2, bc 1)." in md
     assert "| reach | 75 ± 25 % | 20 % |" in md
     assert "## Track prediction" not in md and "## Notes" not in md and "## Stage wall time" not in md
     assert "Track prediction" not in html_path.read_text()

@@ -185,7 +185,9 @@ def _tiny_track_transformer(folder: Path) -> Path:
     torch.manual_seed(0)
     config = TrackTransformerConfig(image_size=32, patch_size=8, num_points=4, horizon=8, track_patch_size=4, dim=32,
                                     depth=1, heads=2, text_dim=16)  # fmt: skip
-    return save_checkpoint(folder, TrackTransformer(config))
+    # the metadata every track transformer checkpoint carries (train-tracks writes it)
+    extra = {"text_encoder": {}, "dataset": {"views": ["agentview", "eye_in_hand"]}}
+    return save_checkpoint(folder, TrackTransformer(config), extra)
 
 
 def test_the_track_transformer_loads_from_inside_the_run_folder_only(bc_checkpoint, tmp_path):

@@ -347,7 +347,7 @@ def _data_steps(cfg: BenchmarkConfig, out: Path, tasks: list[str], progress: boo
 
     sidecar = sidecar_path(dataset)
     if cfg.dataset and sidecar.exists():
-        recorded = _recorded_annotate_config(sidecar)
+        recorded = _recorded_annotate_config(sidecar, dataset)
         if recorded == annotate_config:  # the tracks the benchmark would make: the same fingerprint
             return dataset, Step("annotate", annotate_config, [data], [], _noop), split
         stat = sidecar.stat()  # other tracks brought along: taken as they are
@@ -377,10 +377,12 @@ def _recorded_collect_config(dataset: Path) -> dict[str, Any] | None:
         return None
 
 
-def _recorded_annotate_config(sidecar: Path) -> dict[str, Any] | None:
-    """The annotation config a sidecar written by `anytraj annotate` records, else None."""
+def _recorded_annotate_config(sidecar: Path, dataset: Path) -> dict[str, Any] | None:
+    """The annotation config a sidecar written by `anytraj annotate` records, else None. Every view
+    of the dataset recorded by name counts as "every view" (views=None), as the benchmark asks."""
     import h5py
 
+    from anytraj.data.format import Dataset
     from anytraj.tracking.annotate import AnnotateConfig
     from anytraj.tracking.registry import make_tracker
     from anytraj.tracking.sampling import SamplingConfig
@@ -392,7 +394,10 @@ def _recorded_annotate_config(sidecar: Path) -> dict[str, Any] | None:
         params = json.loads(attrs["tracker_params"])
         if params != make_tracker(tracker).params():
             return None  # non-default tracker parameters: not what the benchmark would make
-        cfg = AnnotateConfig(tracker=tracker, views=json.loads(attrs["views"]), seed=int(attrs["seed"]),
+        views = json.loads(attrs["views"])
+        with Dataset(dataset) as ds:
+            views = None if views == ds.views() else views
+        cfg = AnnotateConfig(tracker=tracker, views=views, seed=int(attrs["seed"]),
                              sampling=dataclass_from_dict(SamplingConfig, json.loads(attrs["sampling"])))  # fmt: skip
     except (OSError, KeyError, ValueError, TypeError):
         return None

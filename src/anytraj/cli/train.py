@@ -76,8 +76,6 @@ def upstream_checkpoints(args: argparse.Namespace) -> dict[str, Path]:
         kind, sep, path = item.partition("=")
         if not (sep and kind and path):
             raise ValueError(f"--upstream {item!r}: expected KIND=PATH, e.g. track_transformer=runs/tt/best")
-        if not Path(path).is_dir():
-            raise FileNotFoundError(f"--upstream {kind}={path}: no such checkpoint folder")
         if kind in upstream and upstream[kind] != Path(path):
             raise ValueError(f"--upstream names {kind} twice: {upstream[kind]} and {path}")
         upstream[kind] = Path(path)
@@ -87,9 +85,13 @@ def upstream_checkpoints(args: argparse.Namespace) -> dict[str, Path]:
             raise ValueError(
                 f"--tracks-ckpt {args.tracks_ckpt} and --upstream track_transformer={known} disagree; pass one"
             )
-        if not args.tracks_ckpt.is_dir():
-            raise FileNotFoundError(f"--tracks-ckpt {args.tracks_ckpt}: no such checkpoint folder")
         upstream["track_transformer"] = args.tracks_ckpt
+    for kind, path in upstream.items():  # contradictions first, then what exists
+        if not path.is_dir():
+            flag = (
+                "--tracks-ckpt" if kind == "track_transformer" and path == args.tracks_ckpt else f"--upstream {kind}="
+            )
+            raise FileNotFoundError(f"{flag}{'' if flag.endswith('=') else ' '}{path}: no such checkpoint folder")
     return upstream
 
 

@@ -100,8 +100,9 @@ def load_track_transformer(checkpoint: str | Path) -> tuple[TrackTransformer, di
 
     model, meta = load_checkpoint(checkpoint, expected_type=MODEL_TYPE)
     where = Path(checkpoint) / CONFIG_FILE
-    try:  # what every user of a track transformer reads besides the weights
-        TextEncoderConfig(**config_entry(meta, where, "text_encoder", dict))
+    text = config_entry(meta, where, "text_encoder", dict)  # what every user reads besides the weights
+    try:
+        TextEncoderConfig(**text)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{where}: field 'text_encoder' does not fit TextEncoderConfig: {e}") from e
     views = config_entry(meta, where, "dataset.views", list)
