@@ -392,6 +392,41 @@ def test_resume_is_bit_identical(tmp_path, error, stop_at, resumes_at):
     assert cut_log == full_log
 
 
+@pytest.mark.parametrize("trial", range(3))
+def test_sigkill_at_a_random_moment_resumes_bit_identically(tmp_path, trial):
+    """The training process SIGKILLed at a random moment (seeded per trial) after its first resume point:
+    `resume=True` ends with the weights, checkpoints and metrics log of an uninterrupted run."""
+    import random
+    import time
+
+    cut = tmp_path / "cut"
+    script = textwrap.dedent(f"""
+        import sys, time
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from test_training import ToyDataset, base_config, fresh_model
+        from anytraj.training import train
+        cfg = base_config({str(cut)!r}, save_every_steps=5)
+        train(fresh_model(), ToyDataset(64), ToyDataset(24, seed=1), cfg, on_step=lambda s, m: time.sleep(0.1))
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], env={**os.environ, "PYTHONPATH": "src"})
+    deadline = time.monotonic() + 120
+    while not (cut / "resume" / "training_state.pt").exists() and proc.poll() is None:
+        assert time.monotonic() < deadline, "no resume point appeared"
+        time.sleep(0.02)
+    time.sleep(random.Random(trial).uniform(0.0, 1.4))  # the other 19 steps take >= 1.9 s
+    proc.kill()
+    assert proc.wait() == -9, "the run ended before the kill: the trial tested nothing"
+
+    data, valid = ToyDataset(64), ToyDataset(24, seed=1)
+    reference = fresh_model()
+    train(reference, data, valid, base_config(tmp_path / "full", save_every_steps=5))
+    resumed = fresh_model(seed=123)
+    train(resumed, data, valid, base_config(cut, save_every_steps=5), resume=True)
+    _assert_same_weights(resumed, reference)
+    assert _metrics(cut) == _metrics(tmp_path / "full")
+    assert not [p.name for p in cut.iterdir() if ".tmp-" in p.name or p.name.endswith(".old")]
+
+
 def _metrics(run: Path) -> list[dict[str, Any]]:
     """metrics.jsonl entries, timings aside."""
     lines = (run / "metrics.jsonl").read_text().splitlines()
