@@ -116,11 +116,19 @@ class TextEncoder:
         self.cfg = cfg or TextEncoderConfig()
         self.path = Path(self.cfg.model_path).expanduser().resolve() if self.cfg.model_path else default_model_path()
         _check_model_folder(self.path)
+        from transformers.utils import logging as hf_logging
+
+        # transformers draws a "Loading weights" bar per load: noise in every stage that embeds text
+        bars = hf_logging.is_progress_bar_enabled()
+        hf_logging.disable_progress_bar()
         try:
             self.tokenizer = AutoTokenizer.from_pretrained(str(self.path), local_files_only=True)
             self.model = AutoModel.from_pretrained(str(self.path), local_files_only=True)
         except Exception as e:  # transformers raises many types; all mean "this folder is not usable"
             raise ValueError(f"could not load a BERT-like tokenizer + model from {self.path}: {e}") from e
+        finally:
+            if bars:
+                hf_logging.enable_progress_bar()
         if getattr(self.model.config, "is_encoder_decoder", False):
             raise ValueError(f"{self.path} holds an encoder-decoder model; expected a BERT-like encoder")
         self.device = torch.device(device)
