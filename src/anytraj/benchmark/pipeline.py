@@ -213,19 +213,18 @@ class Graph:
 
     def __init__(self, runner: StageRunner) -> None:
         self.runner = runner
-        self.ran: set[str] = set()  # steps computed (not cached, not restored) in this run
         self._seen: set[str] = set()
 
     def ensure(self, step: Step) -> None:
         if step.name in self._seen:
             return
-        if not self.runner.is_done(step.name, step.fp) and step.restore is not None and step.restore():
+        done = self.runner.is_done(step.name, step.fp)
+        if not done and step.restore is not None and step.restore():
             self.runner.record_restored(step.name, step.config, step.fp)
         else:
-            if not self.runner.is_done(step.name, step.fp):
+            if not done:
                 for upstream in step.upstream:
                     self.ensure(upstream)
-                self.ran.add(step.name)
             self.runner.run(step.name, step.config, step.outputs, step.fn, [u.fp for u in step.upstream])
         self._seen.add(step.name)
 
@@ -238,6 +237,7 @@ def _noop(resume: bool) -> None:
 class Plan:
     """Every step of a benchmark, with its fingerprint, before anything runs."""
 
+    methods: list[Method]
     dataset: Path
     data: Step
     split: str
@@ -274,7 +274,7 @@ def plan_benchmark(
         evaluation = _eval_step(cfg, out, store, method, seed, tasks, train, progress, log)
         offline = _offline_step(out, store, dataset, method, seed, train, split)
         runs.append((method, seed, train, evaluation, offline))
-    return Plan(dataset, data, split, upstream, track_eval, runs, protocol_fingerprint(cfg, data))
+    return Plan(methods, dataset, data, split, upstream, track_eval, runs, protocol_fingerprint(cfg, data))
 
 
 def run_benchmark(cfg: BenchmarkConfig, out: str | Path, command: str = "", progress: bool = True) -> dict:
@@ -295,7 +295,7 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | Path, command: str = "", prog
         graph.ensure(offline)
         _store_entry(cfg, out, store, method, seed, train, evaluation, offline, plan.data, command)
         # rewritten after every entry: a run cut short still has a report
-        results = write_results(cfg, out, runner, methods_for(cfg), command, store, planned, plan.protocol)
+        results = write_results(cfg, out, runner, plan.methods, command, store, planned, plan.protocol)
     return results
 
 
@@ -404,11 +404,11 @@ def _recorded_annotate_config(sidecar: Path, dataset: Path) -> dict[str, Any] | 
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
-# Upstream stages by name: (the kind of thing they make, model overrides). A policy's needs name kinds;
-# a method may take a kind from another stage of that kind (the masking ablation).
-UPSTREAM_STAGES: dict[str, tuple[str, dict[str, Any]]] = {
-    "track_transformer": ("track_transformer", {}),
-    "track_transformer_nomask": ("track_transformer", {"mask_ratio": 0.0}),
+# Upstream stages by name -> track transformer overrides (every upstream kind a policy needs so far is a
+# track transformer). A method may take its track transformer from another of them (the masking ablation).
+UPSTREAM_STAGES: dict[str, dict[str, Any]] = {
+    "track_transformer": {},
+    "track_transformer_nomask": {"mask_ratio": 0.0},
 }
 
 
@@ -417,9 +417,7 @@ def _upstream_step(
 ) -> Step:
     if name not in UPSTREAM_STAGES:
         raise ValueError(f"no benchmark stage makes {name!r}; known upstream stages: {sorted(UPSTREAM_STAGES)}")
-    kind, overrides = UPSTREAM_STAGES[name]
-    assert kind == "track_transformer"  # the only kind so far
-    return _track_step(cfg, out, store, dataset, data, name, progress, **overrides)
+    return _track_step(cfg, out, store, dataset, data, name, progress, **UPSTREAM_STAGES[name])
 
 
 def _track_step(

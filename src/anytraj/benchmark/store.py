@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from anytraj.config_io import write_json_atomic
+from anytraj.training.checkpoint import atomic_folder
 
 # A policy checkpoint up to this size is stored with its entry (the small presets: ~4 MB).
 MAX_STORED_CHECKPOINT_BYTES = 8 * 2**20
@@ -35,12 +36,9 @@ def _read(path: Path) -> dict[str, Any] | None:
 
 
 def _copy_dir(source: Path, target: Path) -> None:
-    """Replace `target` by a copy of `source`, through a temporary sibling."""
-    tmp = target.with_name(f".{target.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(source, tmp)
-    shutil.rmtree(target, ignore_errors=True)
-    tmp.rename(target)
+    """Replace `target` by a copy of `source`, atomically (the checkpoints' own folder swap)."""
+    with atomic_folder(target) as tmp:
+        shutil.copytree(source, tmp, dirs_exist_ok=True)
 
 
 def _siblings_referenced(checkpoint: Path) -> list[str]:

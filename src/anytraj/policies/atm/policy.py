@@ -25,6 +25,7 @@ from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
 from anytraj.policies.atm.modeling_atm import TrackPolicy
 from anytraj.policies.atm.track_cache import build_track_cache, predict_grid_tracks
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
+from anytraj.training.checkpoint import atomic_folder
 from anytraj.training.precision import inference_precision
 
 TRACK_MODEL_DIR = "track_transformer"
@@ -204,9 +205,6 @@ class ATMPolicy(TrackPolicy, Policy):
 
 def _copy_track_model(source: Path, target: Path) -> None:
     """The run folder's own copy of the track transformer, written once, atomically."""
-    if target.exists():
-        return
-    tmp = target.with_name(f".{target.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(source, tmp)
-    tmp.rename(target)
+    if not target.exists():
+        with atomic_folder(target) as tmp:
+            shutil.copytree(source, tmp, dirs_exist_ok=True)
