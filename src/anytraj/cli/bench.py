@@ -40,8 +40,15 @@ def cmd_bench_tracks(args: argparse.Namespace) -> int:
 
 def cmd_bench_policy(args: argparse.Namespace) -> int:
     from anytraj.evaluation.bench_policy import bench_policy, write_policy_report
+    from anytraj.training.precision import cpu_has_native_bf16
 
-    result = bench_policy(repeats=args.repeats)
+    # bf16 without hardware support is emulated (~10x slower than fp32): measured only when asked for
+    precisions = tuple(args.precisions.split(",")) if args.precisions else (
+        ("fp32", "bf16") if cpu_has_native_bf16() else ("fp32",))  # fmt: skip
+    bad = sorted(set(precisions) - {"fp32", "bf16"})
+    if bad:
+        raise SystemExit(f"anytraj bench policy: --precisions takes fp32 and/or bf16, got {bad}")
+    result = bench_policy(repeats=args.repeats, precisions=precisions)
     print(write_policy_report(result, args.out, command=command_line(args.argv)))
     return 0
 
@@ -74,5 +81,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
     p = bench.add_parser("policy", help="one control step split into track transformer, policy and env time")
     p.add_argument("--repeats", type=positive_int, default=10)
+    p.add_argument(
+        "--precisions", default=None, help="fp32,bf16 (default: bf16 too only where the CPU computes it natively)"
+    )
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/policy.md"))
     p.set_defaults(func=cmd_bench_policy)

@@ -9,25 +9,33 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from anytraj.config_io import write_text_atomic
+from anytraj.models.bench import matmul_peak, median_latency
 from anytraj.training.rng import preserved_global_state
 
 
 def _median_ms(fn, repeats: int) -> float:
-    from anytraj.models.bench import median_latency
-
     return 1e3 * median_latency(fn, repeats)
+
+
+def _flops(fn) -> float:
+    """Floating-point operations of one call of `fn` (matmuls and convolutions, as torch counts them)."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return float(counter.get_total_flops())
 
 
 @torch.inference_mode()
 @preserved_global_state()  # seeds torch for the random weights; the caller's RNG is restored
-def bench_policy(presets: tuple[str, ...] = ("small", "paper"), repeats: int = 10, task: str = "reach") -> dict:
+def bench_policy(
+    presets: tuple[str, ...] = ("small", "paper"),
+    repeats: int = 10,
+    task: str = "reach",
+    precisions: tuple[str, ...] = ("fp32", "bf16"),
+) -> dict:
     from anytraj.envs import DEFAULT_ENV, make
-    from anytraj.models.configuration_track_transformer import config_from_preset
-    from anytraj.models.modeling_track_transformer import TrackTransformer
-    from anytraj.policies.atm.configuration_atm import policy_config_from_preset
-    from anytraj.policies.atm.modeling_atm import TrackPolicy
 
     torch.manual_seed(0)
     env = make(DEFAULT_ENV, task, image_size=128)
@@ -41,37 +49,72 @@ def bench_policy(presets: tuple[str, ...] = ("small", "paper"), repeats: int = 1
             obs, _ = env.reset(seed=0)
 
     env_ms = _median_ms(env_step, repeats * 3)
-    rows = []
-    for name in presets:
-        tt = TrackTransformer(config_from_preset(name)).eval()
-        policy = TrackPolicy(policy_config_from_preset(name)).eval()
-        cfg = policy.config
-        V, F = cfg.num_views, cfg.frame_history
-        images = torch.rand(V, 3, cfg.image_size, cfg.image_size)
-        text, grid = torch.randn(V, tt.config.text_dim), torch.rand(V, cfg.num_points, 2)
-        batch = {
-            "images": torch.rand(1, F, V, 3, cfg.image_size, cfg.image_size),
-            "proprio": torch.randn(1, F, cfg.proprio_dim),
-            "tracks": torch.rand(1, F, V, cfg.num_points, cfg.track_horizon, 2),
-            "text_emb": torch.randn(1, cfg.text_dim),
-        }
-        for precision in ("fp32", "bf16"):
-            bf16 = precision == "bf16"
-
-            def run_tt(tt=tt, bf16=bf16, images=images, text=text, grid=grid):
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    tt.predict(images, text, grid)
-
-            def run_policy(policy=policy, bf16=bf16, batch=batch):
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    policy.predict_actions(batch)
-
-            tt_ms, policy_ms = _median_ms(run_tt, repeats), _median_ms(run_policy, repeats)
-            rows.append({"preset": name, "precision": precision, "track_transformer_ms": tt_ms, "policy_ms": policy_ms,
-                         "env_ms": env_ms, "total_ms": tt_ms + policy_ms + env_ms,
-                         "tt_params": tt.num_parameters(), "policy_params": policy.num_parameters(), "frames": F})  # fmt: skip
     env.close()
-    return {"rows": rows, "threads": torch.get_num_threads(), "task": task}
+    peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    rows = [row for name in presets for row in _bench_preset(name, repeats, peaks, env_ms, precisions)]
+    return {"rows": rows, "threads": torch.get_num_threads(), "task": task, "peaks": peaks}
+
+
+def _bench_preset(
+    name: str, repeats: int, peaks: dict[str, float], env_ms: float, precisions: tuple[str, ...]
+) -> list[dict]:
+    """One row per precision for the track transformer + policy presets `name`, random weights."""
+    from anytraj.models.configuration_track_transformer import config_from_preset
+    from anytraj.models.modeling_track_transformer import TrackTransformer
+    from anytraj.policies.atm.configuration_atm import policy_config_from_preset
+    from anytraj.policies.atm.modeling_atm import TrackPolicy
+
+    tt = TrackTransformer(config_from_preset(name)).eval()
+    policy = TrackPolicy(policy_config_from_preset(name)).eval()
+    cfg = policy.config
+    V, F, S, L = cfg.num_views, cfg.frame_history, cfg.image_size, cfg.track_length
+    images = torch.rand(V, 3, S, S)
+    text, grid = torch.randn(V, tt.config.text_dim), torch.rand(V, cfg.num_points, 2)
+    batch = {
+        "images": torch.rand(1, F, V, 3, S, S),
+        "proprio": torch.randn(1, F, cfg.proprio_dim),
+        "tracks": torch.rand(1, F, V, cfg.num_points, cfg.track_horizon, 2),
+        "text_emb": torch.randn(1, cfg.text_dim),
+    }
+    frame_tracks = policy.encode_tracks(batch["tracks"][0, :1, ..., :L, :])  # (1, V, K, L, 2)
+    window_tracks = frame_tracks[None].expand(1, F, -1, -1, -1, -1)  # (1, F, V, K, L, 2)
+    encodings = torch.randn(1, F, cfg.temporal_dim)  # the window's cached frame encodings
+
+    def track_transformer() -> None:
+        tt.predict(images, text, grid)
+
+    def policy_full() -> None:
+        policy.predict_actions(batch)
+
+    def policy_step() -> None:
+        # what `ATMPolicy.select_action` runs: the newest frame through the spatial encoder, then the
+        # temporal decoder over the window's cached encodings
+        policy.encode_frames(batch["images"][0, :1], frame_tracks, batch["text_emb"])
+        policy.decode_actions(encodings, batch["proprio"], window_tracks)
+
+    flops = {"track_transformer": _flops(track_transformer), "policy_full": _flops(policy_full),
+             "policy_incremental": _flops(policy_step)}  # fmt: skip
+    rows = []
+    for precision in precisions:
+        bf16 = precision == "bf16"
+
+        def timed(fn, bf16: bool = bf16) -> float:
+            def run() -> None:
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    fn()
+
+            return _median_ms(run, repeats)
+
+        tt_ms, full_ms, step_ms = timed(track_transformer), timed(policy_full), timed(policy_step)
+        peak = peaks[precision]
+        rows.append({"preset": name, "precision": precision, "track_transformer_ms": tt_ms,
+                     "policy_full_ms": full_ms, "policy_ms": step_ms, "env_ms": env_ms,
+                     "step_ms": tt_ms + step_ms, "total_ms": tt_ms + step_ms + env_ms,
+                     "tt_peak_share": flops["track_transformer"] / (tt_ms / 1e3) / peak,
+                     "policy_peak_share": flops["policy_incremental"] / (step_ms / 1e3) / peak,
+                     "flops": flops, "tt_params": tt.num_parameters(), "policy_params": policy.num_parameters(),
+                     "frames": F})  # fmt: skip
+    return rows
 
 
 def write_policy_report(result: dict, out: Path, command: str) -> str:
@@ -85,17 +128,34 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
         f"Machine: {platform.machine()}, {result['threads']} torch threads, torch {torch.__version__}",
         "",
         "One control step of an ATM policy = the track transformer on the newest frame of both views (one batch of 2, "
-        "32 grid points each) + the policy on the frame history + one env step with two 128 px cameras "
-        f"(Meta-World {result['task']}). Random weights (latency does not depend on training). Medians.",
+        "32 grid points each) + the policy + one env step with two 128 px cameras "
+        f"(Meta-World {result['task']}). The policy runs incrementally, as `select_action` does: only the newest "
+        "frame goes through its spatial encoder, the earlier frames' encodings are cached (the full recomputation of "
+        "the window is shown beside it). Random weights (latency does not depend on training). Medians. "
+        f"Matmul peak measured in the same run (2048x2048): fp32 {result['peaks']['fp32'] / 1e9:.0f} GFLOP/s, "
+        f"bf16 {result['peaks']['bf16'] / 1e9:.0f} GFLOP/s; 'share' = the model's FLOP/s as a fraction of it.",
         "",
-        "| preset | precision | TT params | policy params | frames | track transformer (ms) | policy (ms) | env (ms) | total (ms) | steps/s |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| preset | precision | frames | TT (ms) | TT share | policy step (ms) | policy share | policy, full window (ms) "
+        "| TT + policy (ms) | env (ms) | total (ms) | steps/s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["rows"]:
         lines.append(
-            f"| {r['preset']} | {r['precision']} | {r['tt_params'] / 1e6:.2f} M | {r['policy_params'] / 1e6:.2f} M | {r['frames']} | "
-            f"{r['track_transformer_ms']:.1f} | {r['policy_ms']:.1f} | {r['env_ms']:.1f} | {r['total_ms']:.1f} | {1e3 / r['total_ms']:.1f} |"
+            f"| {r['preset']} | {r['precision']} | {r['frames']} | {r['track_transformer_ms']:.1f} | "
+            f"{100 * r['tt_peak_share']:.0f} % | {r['policy_ms']:.1f} | {100 * r['policy_peak_share']:.0f} % | "
+            f"{r['policy_full_ms']:.1f} | {r['step_ms']:.1f} | {r['env_ms']:.1f} | {r['total_ms']:.1f} | "
+            f"{1e3 / r['total_ms']:.1f} |"
         )
+    lines += ["", "Model sizes and FLOPs per call:", "",
+              "| preset | TT params | policy params | TT GFLOP | policy step GFLOP | policy full window GFLOP |",
+              "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for r in result["rows"]:
+        if r["precision"] == result["rows"][0]["precision"]:  # one row per preset
+            f = r["flops"]
+            lines.append(
+                f"| {r['preset']} | {r['tt_params'] / 1e6:.2f} M | {r['policy_params'] / 1e6:.2f} M | "
+                f"{f['track_transformer'] / 1e9:.3f} | {f['policy_incremental'] / 1e9:.3f} | {f['policy_full'] / 1e9:.3f} |"
+            )
     lines += ["", "A BC policy skips the track transformer column.", ""]
     text = "\n".join(lines)
     write_text_atomic(out, text)

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from anytraj.data.policy_windows import PROPRIO_KEYS, Normalizer, proprio_of
-from anytraj.text.encoder import TextEncoderConfig, embed_instructions
+from anytraj.text.encoder import TextEncoder, TextEncoderConfig
 
 
 @dataclass(frozen=True)
@@ -167,6 +167,7 @@ class Policy(nn.Module):
             proprio_norm=proprio_norm,
             proprio_keys=tuple(proprio_keys),
             text_cfg=text_cfg,
+            text_encoder=None,  # loaded on first use, by `embed`
         )
 
     @property
@@ -200,7 +201,10 @@ class Policy(nn.Module):
 
     def embed(self, instruction: str) -> np.ndarray:
         """(D,) float32 embedding of an instruction with the text encoder the policy was trained with."""
-        return embed_instructions([instruction], self.text_cfg)[instruction]
+        encoder = self.runtime.get("text_encoder")
+        if encoder is None:  # loaded once per policy, not per episode (each load costs ~0.1 s)
+            encoder = self.runtime["text_encoder"] = TextEncoder(self.text_cfg)
+        return encoder.embed([instruction])[0]
 
     def proprio(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """(P,) normalized proprio vector of one observation."""

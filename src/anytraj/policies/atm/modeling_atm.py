@@ -270,40 +270,59 @@ class TrackPolicy(nn.Module):
 
     def _actions(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """A checked batch -> predicted actions (B, T, A) float32."""
+        images = batch["images"]
+        B, T = images.shape[:2]
+        tracks = self._policy_tracks(batch)  # (B, T, V, K, L, 2)
+        text = batch.get("text_emb")
+        frames = self.encode_frames(images.flatten(0, 1), tracks.flatten(0, 1),
+                                    None if text is None else text.repeat_interleave(T, dim=0))  # fmt: skip
+        proprio = batch["proprio"].to(images.dtype) if self.config.use_proprio else None
+        return self.decode_actions(frames.view(B, T, -1), proprio, tracks)
+
+    def _policy_tracks(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The first L steps of the batch's tracks, encoded (B, T, V, K, L, 2); all zeros in BC mode (the batch's
+        are not read)."""
         c = self.config
         images = batch["images"]
         B, T, V = images.shape[:3]
-        K, L, P = c.num_points, c.track_length, c.num_patches
-
-        # tracks: the first L steps of the predicted tracks; all zeros in BC mode (the batch's are not read)
         if c.bc_mode or not (c.early_fusion or c.late_fusion):
-            tracks = images.new_zeros(B, T, V, K, L, 2)  # (B, T, V, K, L, 2)
-        else:
-            tracks = self.encode_tracks(batch["tracks"][:, :, :, :, :L].to(images.dtype))  # (B, T, V, K, L, 2)
+            return images.new_zeros(B, T, V, c.num_points, c.track_length, 2)
+        return self.encode_tracks(batch["tracks"][:, :, :, :, : c.track_length].to(images.dtype))
 
-        # --- spatial encoder: B*T independent sequences ---
-        x = images.reshape(B * T, V, 3, *images.shape[-2:])  # (B*T, V, 3, S, S)
-        x = (x - self.pixel_mean.unsqueeze(1)) / self.pixel_std.unsqueeze(1)  # (B*T, V, 3, S, S) normalized
-        x_img = torch.stack([enc(x[:, v]) for v, enc in enumerate(self.image_encoders)], dim=1)  # (B*T, V, P, Ds)
-        x_img = x_img + self.image_pos + self.view_embed + self.image_type  # (B*T, V, P, Ds)
-        tokens = [self.spatial_cls.expand(B * T, -1, -1), x_img.reshape(B * T, V * P, -1)]  # (B*T, 1 | V*P, Ds)
+    def encode_frames(self, images: torch.Tensor, tracks: torch.Tensor, text_emb: torch.Tensor | None) -> torch.Tensor:
+        """The spatial encoder, one frame at a time: images (N, V, 3, S, S) in [0, 1], encoded tracks (N, V, K, L, 2),
+        text_emb (N, D_text) (bc_mode) -> (N, Dt) each frame's CLS output. Frames are independent: closed loop
+        encodes only the newest one and keeps the rest (`ATMPolicy.select_action`)."""
+        c = self.config
+        N, V = images.shape[:2]
+        K, L, P = c.num_points, c.track_length, c.num_patches
+        x = (images - self.pixel_mean.unsqueeze(1)) / self.pixel_std.unsqueeze(1)  # (N, V, 3, S, S) normalized
+        x_img = torch.stack([enc(x[:, v]) for v, enc in enumerate(self.image_encoders)], dim=1)  # (N, V, P, Ds)
+        x_img = x_img + self.image_pos + self.view_embed + self.image_type  # (N, V, P, Ds)
+        tokens = [self.spatial_cls.expand(N, -1, -1), x_img.reshape(N, V * P, -1)]  # (N, 1 | V*P, Ds)
         if c.early_fusion:
-            x_trk = self.track_mlp(tracks.reshape(B * T, V, K, L * 2))  # (B*T, V, K, Ds)
-            x_trk = x_trk + self.view_embed + self.track_type  # (B*T, V, K, Ds)
-            tokens.append(x_trk.reshape(B * T, V * K, -1))  # (B*T, V*K, Ds)
+            x_trk = self.track_mlp(tracks.reshape(N, V, K, L * 2))  # (N, V, K, Ds)
+            x_trk = x_trk + self.view_embed + self.track_type  # (N, V, K, Ds)
+            tokens.append(x_trk.reshape(N, V * K, -1))  # (N, V*K, Ds)
         if c.bc_mode:
-            x_txt = self.text_proj(batch["text_emb"]).unsqueeze(1) + self.text_type  # (B, 1, Ds)
-            tokens.append(x_txt.repeat_interleave(T, dim=0))  # (B*T, 1, Ds), row b*T + t as the images
-        x = torch.cat(tokens, dim=1)  # (B*T, N_s, Ds)
+            tokens.append(self.text_proj(text_emb).unsqueeze(1) + self.text_type)  # (N, 1, Ds)
+        x = torch.cat(tokens, dim=1)  # (N, N_s, Ds)
         for block in self.spatial_blocks:
             x = block(x)
-        spatial = self.spatial_to_temporal(self.spatial_ln(x[:, 0]))  # (B*T, Dt) the CLS output
-        spatial = spatial.view(B, T, 1, -1)  # (B, T, 1, Dt)
+        return self.spatial_to_temporal(self.spatial_ln(x[:, 0]))  # (N, Dt) the CLS output
 
-        # --- temporal decoder: per step [action CLS, spatial CLS, proprio], causal over steps ---
-        steps = [self.action_cls.expand(B, T, -1, -1), spatial]  # 2 x (B, T, 1, Dt)
+    def decode_actions(self, frames: torch.Tensor, proprio: torch.Tensor | None, tracks: torch.Tensor) -> torch.Tensor:
+        """The temporal decoder and action head: frames (B, T, Dt) from `encode_frames`, proprio (B, T, P)
+        (use_proprio), encoded tracks (B, T, V, K, L, 2) -> actions (B, T, A) float32.
+
+        Per step the tokens [action CLS, spatial CLS, proprio], causal over steps. Its positional embeddings
+        are the window's (the oldest frame at position 0), so they shift as the window slides: this part is
+        recomputed every step (it is small: T * 3 tokens)."""
+        c = self.config
+        B, T = frames.shape[:2]
+        steps = [self.action_cls.expand(B, T, -1, -1), frames.unsqueeze(2)]  # 2 x (B, T, 1, Dt)
         if c.use_proprio:
-            steps.append(self.proprio_proj(batch["proprio"].to(images.dtype)).unsqueeze(2))  # (B, T, 1, Dt)
+            steps.append(self.proprio_proj(proprio).unsqueeze(2))  # (B, T, 1, Dt)
         y = torch.cat(steps, dim=2) + self.temporal_pos[:, :T]  # (B, T, n, Dt)
         n = y.shape[2]
         y = y.reshape(B, T * n, -1)  # (B, T*n, Dt) interleaved: step 0's n tokens, then step 1's, ...
@@ -312,9 +331,9 @@ class TrackPolicy(nn.Module):
             y = block(y, mask)
         act_tokens = self.temporal_ln(y.view(B, T, n, -1)[:, :, 0])  # (B, T, Dt) the action CLS outputs
 
-        # --- action head (per step), late fusion with that step's tracks ---
+        # late fusion: each step's action token with that step's tracks
         if c.late_fusion:
-            act_tokens = torch.cat([act_tokens, tracks.reshape(B, T, V * K * L * 2)], dim=-1)  # (B, T, Dt + V*K*L*2)
+            act_tokens = torch.cat([act_tokens, tracks.reshape(B, T, -1)], dim=-1)  # (B, T, Dt + V*K*L*2)
         return self.action_head(act_tokens).float()  # (B, T, A)
 
     @torch.no_grad()

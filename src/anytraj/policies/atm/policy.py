@@ -145,21 +145,33 @@ class ATMPolicy(TrackPolicy, Policy):
 
     @torch.no_grad()
     def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Incremental: only the newest frame goes through the spatial encoder; the encodings of the
+        earlier frames of the window are kept from their own steps (frames are encoded independently,
+        so this equals recomputing the whole window: tests/test_incremental_inference.py)."""
         if self._text is None:
             raise RuntimeError("call policy.reset(instruction) at the start of every episode")
         self.check_views(obs)
         images = np.stack([obs[f"{v}_rgb"] for v in self.views]).astype(np.float32) / 255.0  # (V, H, W, 3)
-        tracks = self._frame_tracks(obs)
-        self.last_tracks = tracks
-        self._history.append((images.transpose(0, 3, 1, 2), self.proprio(obs), tracks))
-        batch = {
-            "images": torch.from_numpy(np.stack([h[0] for h in self._history]))[None],  # (1, F, V, 3, H, W)
-            "proprio": torch.from_numpy(np.stack([h[1] for h in self._history]))[None],  # (1, F, P)
-            "tracks": torch.from_numpy(np.stack([h[2] for h in self._history]))[None],  # (1, F, V, K, H, 2)
-            "text_emb": torch.from_numpy(self._text)[None],
-        }
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            actions = self.predict_actions(batch)  # (1, F, A)
+        raw_tracks = self._frame_tracks(obs)  # (V, K, H_track, 2)
+        self.last_tracks = raw_tracks
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+                frame = {
+                    "images": torch.from_numpy(images.transpose(0, 3, 1, 2))[None, None],  # (1, 1, V, 3, H, W)
+                    "tracks": torch.from_numpy(raw_tracks)[None, None],  # (1, 1, V, K, H_track, 2)
+                }
+                tracks = self._policy_tracks(frame)[:, 0]  # (1, V, K, L, 2)
+                text = torch.from_numpy(self._text)[None] if self.config.bc_mode else None  # (1, D_text)
+                encoding = self.encode_frames(frame["images"][:, 0], tracks, text)  # (1, Dt)
+                self._history.append((encoding, torch.from_numpy(self.proprio(obs))[None], tracks))
+                window = [torch.stack(parts, dim=1) for parts in zip(*self._history, strict=True)]
+                frames, proprio, window_tracks = window  # (1, T, Dt), (1, T, P), (1, T, V, K, L, 2)
+                proprio = proprio if self.config.use_proprio else None
+                actions = self.decode_actions(frames, proprio, window_tracks)  # (1, T, A)
+        finally:
+            self.train(was_training)
         action = self.action_norm.unnormalize(actions[0, -1].float().numpy())
         return np.clip(action, -1.0, 1.0)
 
