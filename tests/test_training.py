@@ -511,6 +511,19 @@ def test_auto_precision_measures_without_side_effects():
     assert resolve_precision("bf16", model, batch, cpu, single) == "bf16"
 
 
+def test_auto_precision_skips_timing_where_bf16_is_emulated(monkeypatch):
+    """The CPU's flags are the boundary replaced here: this test must hold on machines with and without bf16."""
+    from anytraj.training import precision
+
+    def no_timing(*args):
+        raise AssertionError("bf16 was timed on a CPU without native bf16")
+
+    monkeypatch.setattr(precision, "cpu_has_native_bf16", lambda: False)
+    monkeypatch.setattr(precision, "measure_step_times", no_timing)
+    model, batch = _WithBatchNorm(), {"x": torch.randn(8, 4), "y": torch.randn(8, 2)}
+    assert resolve_precision("auto", model, batch, torch.device("cpu"), DistEnv()) == "fp32"
+
+
 # ----------------------------------------------------------------------------- DDP
 
 DDP_SCRIPT = """

@@ -50,7 +50,8 @@ def bench_policy(
 
     env_ms = _median_ms(env_step, repeats * 3)
     env.close()
-    peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+    peaks = {p: matmul_peak(dtypes[p]) for p in precisions}
     rows = [row for name in presets for row in _bench_preset(name, repeats, peaks, env_ms, precisions)]
     return {"rows": rows, "threads": torch.get_num_threads(), "task": task, "peaks": peaks}
 
@@ -132,8 +133,9 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
         f"(Meta-World {result['task']}). The policy runs incrementally, as `select_action` does: only the newest "
         "frame goes through its spatial encoder, the earlier frames' encodings are cached (the full recomputation of "
         "the window is shown beside it). Random weights (latency does not depend on training). Medians. "
-        f"Matmul peak measured in the same run (2048x2048): fp32 {result['peaks']['fp32'] / 1e9:.0f} GFLOP/s, "
-        f"bf16 {result['peaks']['bf16'] / 1e9:.0f} GFLOP/s; 'share' = the model's FLOP/s as a fraction of it.",
+        "Matmul peak measured in the same run (2048x2048): "
+        + ", ".join(f"{p} {v / 1e9:.0f} GFLOP/s" for p, v in result["peaks"].items())
+        + "; 'share' = the model's FLOP/s as a fraction of it.",
         "",
         "| preset | precision | frames | TT (ms) | TT share | policy step (ms) | policy share | policy, full window (ms) "
         "| TT + policy (ms) | env (ms) | total (ms) | steps/s |",

@@ -4,7 +4,8 @@ On this project's CPUs bf16 matmuls run ~5x faster (AMX), but small models are d
 element-wise ops and autocast's casts, where bf16 can be slower. So "auto" on CPU times a
 forward+backward of a real training batch in each precision (after a tiny warm-up pass, the
 fastest of TIMED_REPEATS interleaved passes) and keeps bf16 only when it is clearly faster:
-bf16 costs precision, so a gain inside timing noise is not worth it.
+bf16 costs precision, so a gain inside timing noise is not worth it. A CPU without native bf16
+(no AMX / AVX-512 BF16) gets fp32 without timing: bf16 is emulated there, ~10x slower.
 """
 
 from __future__ import annotations
@@ -92,6 +93,10 @@ def resolve_precision(
     if device.type == "cuda":
         return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
     if device.type != "cpu" or batch is None:
+        return "fp32"
+    if not cpu_has_native_bf16():  # emulated bf16 is ~10x slower: timing it would cost minutes to lose
+        if env.is_main:
+            logger.info("precision auto -> fp32 (this CPU has no native bf16)")
         return "fp32"
     times = measure_step_times(model, batch, device)
     if env.is_distributed:
