@@ -21,10 +21,10 @@ $(STAMP): pyproject.toml scripts/install_system_deps.sh
 	touch $(STAMP)
 
 demo: $(STAMP)
-	# The whole pipeline on mw3 at the demo scale (11 min measured on 2 cores): collect, annotate, train the
-	# track transformer, train + evaluate ATM and BC, report. Cached: a second run only re-prints.
+	# ATM vs BC on the four mw10 tasks where the committed comparison differs most, with the track
+	# transformer committed in docs/results/mw10 (pre-trained on mw10's action-free videos): collect,
+	# track predictions, train + evaluate both policies, report. Cached: a second run only re-prints.
 	$(BIN)/anytraj benchmark --preset demo --out runs/demo
-	$(BIN)/anytraj viz tracks runs/demo/data/mw3.h5 --episode 0 --view agentview --out runs/demo/tracks_agentview.mp4
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests

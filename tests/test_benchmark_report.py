@@ -9,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from anytraj.benchmark.report import format_table, success_chart_png, summarize, write_report
+from anytraj.benchmark.report import format_table, headline, success_chart_png, summarize, write_report
 from anytraj.viz.tracks import write_video
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -168,3 +168,18 @@ def test_partial_run_without_track_prediction_renders(results, tmp_path):
     assert "## Track prediction" not in md and "## Notes" not in md and "## Stage wall time" not in md
     assert "Track prediction" not in html_path.read_text()
     assert "atm_track4" not in summarize(partial)
+
+
+def test_headline_says_what_the_table_shows(results):
+    # atm 0.5625 vs bc 0.2 mean success; atm higher on both tasks; 40 episodes per task in all -> ±8 points
+    line = headline(results)
+    assert line.startswith(
+        "What the table shows: atm +36 points vs bc (higher on 2, lower on 0, equal on 0 of 2 tasks)"
+    )
+    assert "2 seeds, 40 episodes per task and method in all" in line and "±8 points" in line
+    assert "not measured" not in line
+    for method in results["methods"].values():
+        del method["seeds"]["1"]
+    assert "the spread over training seeds is not measured" in headline(results)
+    del results["methods"]["bc"]
+    assert headline(results) is None

@@ -32,10 +32,11 @@ class Method:
     # (kind, stage) pairs: where a needed upstream kind comes from when not from the stage of the same name
     upstream: tuple[tuple[str, str], ...] = ()
 
-    def upstream_stages(self, preset: str) -> dict[str, str]:
-        """kind -> stage name of every upstream stage this method's policy needs."""
+    def upstream_stages(self, preset: str, shared_overrides: dict[str, Any] | None = None) -> dict[str, str]:
+        """kind -> stage name of every upstream stage this method's policy needs (with the benchmark's
+        `shared_overrides` under its own)."""
         sources = dict(self.upstream)
-        needs = policy_needs(self.policy, preset, **dict(self.overrides))
+        needs = policy_needs(self.policy, preset, **{**(shared_overrides or {}), **dict(self.overrides)})
         return {kind: sources.get(kind, kind) for kind in needs.upstream}
 
 

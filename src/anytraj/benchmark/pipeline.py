@@ -28,9 +28,11 @@ Run folder:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import platform
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import date
@@ -43,6 +45,8 @@ from anytraj.benchmark.stages import StageRunner, fingerprint
 from anytraj.benchmark.store import MAX_STORED_CHECKPOINT_BYTES, ResultsStore
 from anytraj.config_io import dataclass_from_dict, write_json_atomic
 from anytraj.envs.factory import DEFAULT_ENV
+from anytraj.policies.upstream import StageBudget
+from anytraj.training.checkpoint import atomic_folder
 
 
 @dataclass
@@ -80,9 +84,15 @@ class BenchmarkConfig:
     tracks_warmup_epochs: float = 0.1
     # Query frames this far apart in the held-out track evaluation.
     track_eval_stride: int = 8
+    # A trained track transformer (checkpoint folder) used instead of training one, e.g. the committed
+    # docs/results/mw10/upstream/track_transformer/checkpoint. Its training videos are unknown here, so
+    # the held-out track evaluation is skipped; the ablations' own track transformers are still trained.
+    tracks_checkpoint: str | None = None
 
     # -- policies (ATM, BC and the ablation variants; one run per seed) --
     policy_preset: str = "small"
+    # Policy config fields for every method (a method's own overrides win), e.g. {"frame_history": 2}.
+    policy_overrides: dict[str, Any] = field(default_factory=dict)
     # 600 x 32 = ~2 passes over mw10's 100 labeled episodes: ~6 min per policy here (49 samples/s);
     # with two policies per seed and 15 min per 200-episode evaluation, a seed costs ~45 min.
     policy_max_steps: int = 600
@@ -137,12 +147,14 @@ class BenchmarkConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {},
     "demo": {
-        "suite": "mw3",
-        "episodes_per_task": 20,
-        "tracks_max_steps": 400,
-        "tracks_batch_size": 32,
-        "tracks_warmup_epochs": 0.0,
-        "policy_max_steps": 200,
+        # the four mw10 tasks on which the committed ATM and BC results differ most (docs/results/mw10)
+        "tasks": "door-open,window-open,window-close,drawer-close",
+        "episodes_per_task": 11,  # 10 labeled + 1 held out per task
+        # the track transformer pre-trained on mw10's action-free videos (70 min here), not retrained
+        "tracks_checkpoint": "docs/results/mw10/upstream/track_transformer/checkpoint",
+        # 2 frames of history instead of 5: a training sample costs ~linearly in frames
+        "policy_overrides": {"frame_history": 2},
+        "policy_max_steps": 300,
         "seeds": 1,
         "eval_episodes": 10,
         "videos": 1,
@@ -255,14 +267,20 @@ def plan_benchmark(
     store = store or ResultsStore(cfg.results or out)
     tasks = cfg.task_list()
     methods = methods_for(cfg)
-    dataset, data, split = _data_steps(cfg, out, tasks, progress)
+    stages = list(
+        dict.fromkeys(s for m in methods for s in m.upstream_stages(cfg.policy_preset, cfg.policy_overrides).values())
+    )
+    # The annotated dataset is every method's data step (so a method's fingerprints do not depend on which
+    # others run beside it); only a benchmark given its track transformer, with no other trained on
+    # tracks, skips the annotation.
+    trained_on_tracks = [s for s in stages if s in UPSTREAM_STAGES and not _given_tracks(cfg, s)]
+    with_tracks = not cfg.tracks_checkpoint or bool(trained_on_tracks)
+    dataset, data, split = _data_steps(cfg, out, tasks, progress, with_tracks=with_tracks)
     upstream: dict[str, Step] = {}
-    for method in methods:
-        for stage in method.upstream_stages(cfg.policy_preset).values():
-            if stage not in upstream:
-                upstream[stage] = _upstream_step(cfg, out, store, dataset, data, stage, progress)
+    for stage in stages:
+        upstream[stage] = _upstream_step(cfg, out, store, dataset, data, stage, progress)
     track_eval = None
-    if "track_transformer" in upstream:
+    if "track_transformer" in upstream and not _given_tracks(cfg, "track_transformer"):
         track_eval = _track_eval_step(cfg, out, store, dataset, upstream["track_transformer"], split)
     # The main methods over every seed first (a cut-short run still answers the main question), then the ablations
     main = len(cfg.methods)
@@ -280,22 +298,28 @@ def plan_benchmark(
 def run_benchmark(cfg: BenchmarkConfig, out: str | Path, command: str = "", progress: bool = True) -> dict:
     """Run (or resume) what the methods need; returns the results dict also written to results.json."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "benchmark.json", cfg.to_dict())
     store = ResultsStore(cfg.results or out)
     runner = StageRunner(out)
+    plan = plan_benchmark(cfg, out, store, progress, runner.log)  # a bad input fails here, before any output
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "benchmark.json", cfg.to_dict())
     graph = Graph(runner)
-    plan = plan_benchmark(cfg, out, store, progress, runner.log)
     if plan.track_eval is not None:
         graph.ensure(plan.track_eval)
     planned = {(m.name, seed): evaluation.fp for m, seed, _, evaluation, _ in plan.runs}
+    notes = []
+    if cfg.tracks_checkpoint:
+        notes.append(f"The track transformer was not trained in this run: it is `{cfg.tracks_checkpoint}` "
+                     "(tracks_checkpoint). Its held-out track error is not evaluated here: which videos it was "
+                     "trained on is not known to this run.")  # fmt: skip
     results: dict = {}
     for method, seed, train, evaluation, offline in plan.runs:
         graph.ensure(evaluation)
         graph.ensure(offline)
         _store_entry(cfg, out, store, method, seed, train, evaluation, offline, plan.data, command)
         # rewritten after every entry: a run cut short still has a report
-        results = write_results(cfg, out, runner, plan.methods, command, store, planned, plan.protocol)
+        results = write_results(cfg, out, runner, plan.methods, command, store, planned, plan.protocol, notes,
+                                upstream={name: step.fp for name, step in plan.upstream.items()})  # fmt: skip
     return results
 
 
@@ -306,11 +330,16 @@ def protocol_fingerprint(cfg: BenchmarkConfig, data: Step) -> str:
               "labeled_per_task": cfg.labeled_per_task, "policy_preset": cfg.policy_preset,
               "policy_max_steps": cfg.policy_max_steps, "policy_batch_size": cfg.policy_batch_size,
               "policy_lr": cfg.policy_lr}  # fmt: skip
+    if cfg.policy_overrides:  # only when set: the fingerprints of runs without them stay what they were
+        shared["policy_overrides"] = cfg.policy_overrides
     return fingerprint("protocol", shared, [])
 
 
-def _data_steps(cfg: BenchmarkConfig, out: Path, tasks: list[str], progress: bool) -> tuple[Path, Step, str]:
-    """(dataset path, the step that makes its tracks, the held-out split) - nothing runs here."""
+def _data_steps(
+    cfg: BenchmarkConfig, out: Path, tasks: list[str], progress: bool, with_tracks: bool = True
+) -> tuple[Path, Step, str]:
+    """(dataset path, the step that makes its tracks (or, without `with_tracks`, the dataset), the held-out
+    split) - nothing runs here."""
     from anytraj.data.tracks_sidecar import sidecar_path
     from anytraj.envs.collect import CollectConfig, collect, splits_for
     from anytraj.tracking.annotate import AnnotateConfig, annotate
@@ -338,13 +367,18 @@ def _data_steps(cfg: BenchmarkConfig, out: Path, tasks: list[str], progress: boo
                                     seed=cfg.collect_seed, env_name=cfg.env)  # fmt: skip
 
         def run_collect(resume: bool) -> None:
-            if not dataset.exists():  # else it was merged just before the interruption
+            # a dataset already there was merged just before an interruption, unless another config made it
+            if dataset.exists() and _recorded_collect_config(dataset) != dataclasses.asdict(collect_cfg):
+                dataset.unlink()  # the run folder's own output of an earlier config: made again
+            if not dataset.exists():
                 collect(dataset, collect_cfg, workers=cfg.workers, progress=progress)
 
         parts = dataset.with_name(dataset.name + ".parts")
         data = Step("collect", dataclasses.asdict(collect_cfg), [], [dataset, parts], run_collect)
         split = "valid" if splits_for(collect_cfg)["valid"] else "all"
 
+    if not with_tracks:
+        return dataset, data, split
     sidecar = sidecar_path(dataset)
     if cfg.dataset and sidecar.exists():
         recorded = _recorded_annotate_config(sidecar, dataset)
@@ -415,9 +449,71 @@ UPSTREAM_STAGES: dict[str, dict[str, Any]] = {
 def _upstream_step(
     cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, data: Step, name: str, progress: bool
 ) -> Step:
-    if name not in UPSTREAM_STAGES:
-        raise ValueError(f"no benchmark stage makes {name!r}; known upstream stages: {sorted(UPSTREAM_STAGES)}")
-    return _track_step(cfg, out, store, dataset, data, name, progress, **UPSTREAM_STAGES[name])
+    """The stage that makes upstream `name`: a track transformer (UPSTREAM_STAGES), else the stage a policy
+    folder registered for that kind (`anytraj.policies.upstream`)."""
+    from anytraj.policies.upstream import registered_upstream
+
+    if name in UPSTREAM_STAGES:
+        return _track_step(cfg, out, store, dataset, data, name, progress, **UPSTREAM_STAGES[name])
+    if name in registered_upstream():
+        return _registered_step(cfg, out, store, dataset, data, name, progress)
+    known = sorted([*UPSTREAM_STAGES, *registered_upstream()])
+    raise ValueError(f"no benchmark stage makes {name!r}; known upstream stages: {known}")
+
+
+def stage_budget(cfg: BenchmarkConfig) -> StageBudget:
+    """What this benchmark's scale gives a registered upstream stage (its config derives its length from it)."""
+    return StageBudget(labeled_per_task=cfg.labeled_per_task, policy_steps=cfg.policy_max_steps,
+                       policy_batch_size=cfg.policy_batch_size, policy_lr=cfg.policy_lr,
+                       pretrain_steps=cfg.tracks_max_steps, pretrain_epochs=cfg.tracks_epochs,
+                       pretrain_batch_size=cfg.tracks_batch_size, pretrain_lr=cfg.tracks_lr,
+                       pretrain_warmup_epochs=cfg.tracks_warmup_epochs)  # fmt: skip
+
+
+def _registered_step(
+    cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, data: Step, name: str, progress: bool
+) -> Step:
+    """A registered upstream stage: trained once (seed 0) into out/<name>, its checkpoint (when small) and
+    summary stored in the results folder's upstream/<name>/ and restored from there when the fingerprint matches."""
+    from anytraj.policies.upstream import UpstreamRun, upstream_stage
+
+    spec = upstream_stage(name)
+    run_dir = out / name
+    config = json.loads(json.dumps(spec.config(stage_budget(cfg))))  # as stored: tuples become lists
+    checkpoint = spec.checkpoint(run_dir)
+    files = {
+        "checkpoint": checkpoint,
+        "metrics.jsonl": run_dir / "metrics.jsonl",
+        "summary.json": run_dir / "summary.json",
+    }
+
+    def run(resume: bool) -> None:
+        summary = spec.run(UpstreamRun(dataset, run_dir, config, resume=resume, progress=progress))
+        write_json_atomic(run_dir / "summary.json", {"description": spec.description, "summary": summary})
+        stored = dict(files)
+        if (checkpoint / "model.safetensors").stat().st_size > MAX_STORED_CHECKPOINT_BYTES:
+            stored.pop("checkpoint")  # too big to commit: only its fingerprint and summary are kept
+        store.save_upstream(name, step.fp, stored, {"config": config, "date": date.today().isoformat(),
+                                                    "description": spec.description, "summary": summary})  # fmt: skip
+
+    def restore() -> bool:
+        folder = store.upstream(name, step.fp)
+        if folder is None or not (folder / "checkpoint" / "model.safetensors").exists():
+            return False
+        store.restore_upstream(name, files)
+        return True
+
+    step = Step(name, config, [data], [run_dir], run, restore)
+    return step
+
+
+def upstream_checkpoint(out: Path, stage: str) -> Path:
+    """The checkpoint a policy gets from upstream stage `stage` of run folder `out`."""
+    from anytraj.policies.upstream import registered_upstream, upstream_stage
+
+    if stage not in UPSTREAM_STAGES and stage in registered_upstream():
+        return upstream_stage(stage).checkpoint(out / stage)
+    return track_checkpoint(out / stage)
 
 
 def _track_step(
@@ -433,6 +529,8 @@ def _track_step(
     from anytraj.models.configuration_track_transformer import config_from_preset
     from anytraj.training.track_transformer import track_train_config, train_track_transformer
 
+    if not model_overrides and _given_tracks(cfg, name):
+        return _given_track_step(Path(cfg.tracks_checkpoint), out / name, name)
     run_dir = out / name
     train_cfg = track_train_config(run_dir, epochs=cfg.tracks_epochs, max_steps=cfg.tracks_max_steps,
                                    batch_size=cfg.tracks_batch_size, lr=cfg.tracks_lr,
@@ -460,6 +558,37 @@ def _track_step(
 
     step = Step(name, config, [data], [run_dir], run, restore)
     return step
+
+
+def _given_tracks(cfg: BenchmarkConfig, stage: str) -> bool:
+    """Whether stage `stage` takes the user's `tracks_checkpoint` instead of training."""
+    return bool(cfg.tracks_checkpoint) and stage == "track_transformer"
+
+
+def _given_track_step(source: Path, run_dir: Path, name: str) -> Step:
+    """The stage that copies a given track transformer into the run folder (as `best/`). Its fingerprint is
+    the checkpoint's content, not its path: the same weights fingerprint alike on every machine."""
+    from anytraj.training.checkpoint import WEIGHTS_FILE, read_config
+
+    weights = source / WEIGHTS_FILE
+    if not weights.is_file():
+        raise FileNotFoundError(
+            f"tracks_checkpoint {source}: expected a track transformer checkpoint folder (config.json + "
+            f"{WEIGHTS_FILE}); a relative path starts at the current folder ({Path.cwd()}). "
+            "`--set tracks_checkpoint=null` trains one instead"
+        )
+    model_type = read_config(source).get("model_type")
+    if model_type != "track_transformer":
+        raise ValueError(f"tracks_checkpoint {source}: holds a {model_type!r} model, expected a track_transformer")
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
+
+    def run(resume: bool) -> None:
+        target = run_dir / "best"
+        if not (target / WEIGHTS_FILE).exists():
+            with atomic_folder(target) as tmp:
+                shutil.copytree(source, tmp, dirs_exist_ok=True)
+
+    return Step(name, {"given": digest}, [], [run_dir], run)
 
 
 def track_checkpoint(run_dir: Path) -> Path:
@@ -504,19 +633,20 @@ def _policy_step(
     run_dir = out / "policies" / f"seed{seed}" / method.name
     train_cfg = policy_train_config(run_dir, max_steps=cfg.policy_max_steps, batch_size=cfg.policy_batch_size,
                                     lr=cfg.policy_lr, seed=seed, progress=progress)  # fmt: skip
-    sources = method.upstream_stages(cfg.policy_preset)  # kind -> stage
+    overrides = {**cfg.policy_overrides, **dict(method.overrides)}
+    sources = method.upstream_stages(cfg.policy_preset, cfg.policy_overrides)  # kind -> stage
     labeled = method.labeled_per_task or cfg.labeled_per_task
 
     def run(resume: bool) -> None:
         resume = resume and (run_dir / "resume" / "training_state.pt").exists()
-        checkpoints = {kind: track_checkpoint(out / stage) for kind, stage in sources.items()}
+        checkpoints = {kind: upstream_checkpoint(out, stage) for kind, stage in sources.items()}
         train_policy(method.policy, dataset, train_cfg, upstream=checkpoints, preset=cfg.policy_preset,
-                     labeled_per_task=labeled, overrides=dict(method.overrides), resume=resume)  # fmt: skip
+                     labeled_per_task=labeled, overrides=overrides, resume=resume)  # fmt: skip
 
     # the resolved model config: a changed preset default re-runs the stage like a changed flag
-    model = policy_config(method.policy, cfg.policy_preset, **dict(method.overrides))
+    model = policy_config(method.policy, cfg.policy_preset, **overrides)
     config = {"method": method.name, "policy": method.policy, "model": model.to_dict(),
-              "overrides": dict(method.overrides), "labeled_per_task": labeled, "upstream": sources,
+              "overrides": overrides, "labeled_per_task": labeled, "upstream": sources,
               "preset": cfg.policy_preset, "max_steps": cfg.policy_max_steps, "batch_size": cfg.policy_batch_size,
               "lr": cfg.policy_lr, "seed": seed}  # fmt: skip
     steps = [data] + [upstream[stage] for stage in sources.values()]
@@ -630,9 +760,12 @@ def write_results(
     planned: dict[tuple[str, int], str],
     protocol: str,
     notes: list[str] | None = None,
+    upstream: dict[str, str] | None = None,
 ) -> dict:
     """results.json + report from the results folder's entries: this run's methods where their entry
-    is the one this configuration makes, and other methods' entries made under the same protocol."""
+    is the one this configuration makes, and other methods' entries made under the same protocol.
+    `upstream` (stage -> fingerprint) names this run's upstream stages, whose stored summaries go under
+    "pretraining" (with those of stages the other shown methods were trained on)."""
     from anytraj.benchmark.report import write_report
 
     names = [m.name for m in methods]
@@ -683,6 +816,13 @@ def write_results(
         track_eval = store.upstream_dir("track_eval") / "track_eval.json"
     if track_eval.exists():
         results["track_prediction"] = json.loads(track_eval.read_text())["results"]
+    used = {
+        stage
+        for seeds in chosen.values()
+        for e in seeds.values()
+        for stage in e["train_config"].get("upstream", {}).values()
+    }
+    results["pretraining"] = _stage_summaries(store, dict(upstream or {}), used)
     write_json_atomic(store.root / "results.json", results)
     write_report(results, store.root)
     if store.root.resolve() != out.resolve():  # the run folder gets the same, video links pointing into the store
@@ -693,6 +833,18 @@ def write_results(
         write_json_atomic(out / "results.json", here)
         write_report(here, out)
     return results
+
+
+def _stage_summaries(store: ResultsStore, planned: dict[str, str], used: set[str]) -> dict[str, dict[str, Any]]:
+    """stage -> {"description", "summary"} of every stored upstream stage with a summary: those of this run
+    when their fingerprint is the planned one, and those the shown entries were trained on."""
+    found = {}
+    for stage in sorted(set(planned) | used):
+        info = store.upstream(stage, planned[stage]) if stage in planned else store.upstream_dir(stage)
+        entry = json.loads((info / "entry.json").read_text()) if info and (info / "entry.json").exists() else {}
+        if entry.get("summary") is not None:
+            found[stage] = {"description": entry.get("description", ""), "summary": entry["summary"]}
+    return found
 
 
 def software_versions() -> dict[str, str]:

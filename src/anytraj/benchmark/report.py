@@ -222,6 +222,27 @@ OFFLINE_TEXT = ("MSE of the policy's action at the newest frame of each window a
                 "on the predicted motion.")  # fmt: skip
 
 
+PRETRAINING_TEXT = "Upstream stages other than the track transformer, trained once (seed 0) and shared by every seed."
+
+
+def _value(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return MISSING if value is None else str(value)
+
+
+def _pretraining_tables(pretraining: dict[str, dict]) -> list[tuple[str, str, Table, str]]:
+    """(stage, description, its summary's metrics as a table, its note) per stage with metrics."""
+    tables = []
+    for stage, entry in pretraining.items():
+        summary = entry.get("summary") or {}
+        metrics = summary.get("metrics") or {}
+        if metrics:
+            rows = [[name, _value(value)] for name, value in metrics.items()]
+            tables.append((stage, entry.get("description", ""), (["quantity", "value"], rows), summary.get("note", "")))
+    return tables
+
+
 def _versions_table(versions: dict[str, str]) -> Table:
     return ["package", "version"], [[name, str(v)] for name, v in versions.items()]
 
@@ -238,6 +259,30 @@ def _comparison(summary: dict[str, dict]) -> str | None:
     else:
         where = " (seeds: " + ", ".join(f"{m} {s['seeds']}" for m, s in summary.items()) + ")"
     return "Mean success: " + ", ".join(parts) + where + "."
+
+
+def headline(results: dict) -> str | None:
+    """One line on what the success table shows: the first method against each other one, as the
+    difference of mean success, on how many tasks it is higher or lower, and how much evidence that is."""
+    summary = summarize(results)
+    if len(summary) < 2:
+        return None
+    (first, base), *others = summary.items()
+    parts = []
+    for name, other in others:
+        shared = sorted(set(base["tasks"]) & set(other["tasks"]))
+        diffs = [base["tasks"][t]["mean"] - other["tasks"][t]["mean"] for t in shared]
+        higher, lower = sum(d > 0 for d in diffs), sum(d < 0 for d in diffs)
+        parts.append(f"{first} {100 * (base['mean'] - other['mean']):+.0f} points vs {name} (higher on {higher}, "
+                     f"lower on {lower}, equal on {len(diffs) - higher - lower} of {len(diffs)} tasks)")  # fmt: skip
+    episodes = min(t["episodes"] for s in summary.values() for t in s["tasks"].values())
+    seeds = min(s["seeds"] for s in summary.values())
+    # a rate from n episodes has a binomial standard error of up to 50 / sqrt(n) points
+    evidence = (f"{seeds} seed{'s' if seeds != 1 else ''}, {episodes} episodes per task and method in all: a task's rate "
+                f"is known to about ±{50 / np.sqrt(episodes):.0f} points")  # fmt: skip
+    if seeds == 1:
+        evidence += ", the spread over training seeds is not measured"
+    return "What the table shows: " + "; ".join(parts) + f" ({evidence})."
 
 
 # ---------------------------------------------------------------------------------------------
@@ -309,6 +354,8 @@ def _markdown(results: dict, summary: dict[str, dict]) -> str:
     parts += _method_lines(results) + [""]
     if sentence := _comparison(summary):
         parts += [sentence, ""]
+    if line := headline(results):
+        parts += [line, ""]
     parts += ["![success](success.png)", ""]
     if results.get("track_prediction"):
         parts += ["## Track prediction", "", "Pixel errors of predicted tracks against the stay-still baseline.", ""]
@@ -316,6 +363,10 @@ def _markdown(results: dict, summary: dict[str, dict]) -> str:
     if results.get("offline_action_mse"):
         parts += ["## Held-out action error", "", OFFLINE_TEXT, ""]
         parts += [_md_table(_offline_table(results["offline_action_mse"])), ""]
+    if tables := _pretraining_tables(results.get("pretraining") or {}):
+        parts += ["## Pre-training stages", "", PRETRAINING_TEXT, ""]
+        for stage, description, table, note in tables:
+            parts += [f"**{stage}**: {description}", "", _md_table(table), ""] + ([note, ""] if note else [])
     if videos := _md_videos(results):
         parts += ["## Videos", ""] + videos + [""]
     if results.get("notes"):
@@ -451,6 +502,8 @@ def _html(results: dict, summary: dict[str, dict], chart: bytes, run_dir: Path, 
         parts += ["<ul>"] + [f"<li><b>{_esc(m)}</b>: {_esc(d)}</li>" for m, d in descriptions] + ["</ul>"]
     if sentence := _comparison(summary):
         parts.append(f"<p>{_esc(sentence)}</p>")
+    if line := headline(results):
+        parts.append(f"<p>{_esc(line)}</p>")
     parts.append(f'<img class="chart" alt="success" src="data:image/png;base64,{base64.b64encode(chart).decode()}">')
     if results.get("track_prediction"):
         parts += [
@@ -461,6 +514,11 @@ def _html(results: dict, summary: dict[str, dict], chart: bytes, run_dir: Path, 
     if results.get("offline_action_mse"):
         parts += ["<h2>Held-out action error</h2>", f"<p>{_esc(OFFLINE_TEXT)}</p>"]
         parts.append(_html_table(_offline_table(results["offline_action_mse"])))
+    if tables := _pretraining_tables(results.get("pretraining") or {}):
+        parts += ["<h2>Pre-training stages</h2>", f"<p>{_esc(PRETRAINING_TEXT)}</p>"]
+        for stage, description, table, note in tables:
+            parts += [f"<p><b>{_esc(stage)}</b>: {_esc(description)}</p>", _html_table(table)]
+            parts += [f"<p>{_esc(note)}</p>"] if note else []
     parts += _html_videos(results, run_dir, max_videos)
     if results.get("notes"):
         parts += ["<h2>Notes</h2>", "<ul>"] + [f"<li>{_esc(n)}</li>" for n in results["notes"]] + ["</ul>"]

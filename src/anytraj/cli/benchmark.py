@@ -10,7 +10,7 @@ from anytraj.cli.common import command_line, name_list, parse_params, positive_i
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
     from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
-    from anytraj.benchmark.report import format_table
+    from anytraj.benchmark.report import format_table, headline
 
     overrides = parse_params(args.set, "--set")
     tasks = name_list(args.tasks, "--tasks")
@@ -33,6 +33,9 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     results = run_benchmark(cfg, args.out, command=command_line(args.argv), progress=not args.quiet)
     if results and results["methods"]:
         print(format_table(results))
+        line = headline(results)
+        if line:
+            print(line)
     print(f"report: {(Path(args.out) / 'report.html').resolve()}")
     return 0
 

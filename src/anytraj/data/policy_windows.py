@@ -80,20 +80,28 @@ class PolicyWindowDataset(torch.utils.data.Dataset):
         cfg: PolicyWindowConfig,
         allow_action_free: bool = False,
         proprio_keys: tuple[str, ...] = PROPRIO_KEYS,
+        actions_override: dict[str, np.ndarray] | None = None,
     ) -> None:
         """`track_cache`: demo -> (T, V, K, horizon, 2) tracks of every frame, or None for a policy that
         reads none. `allow_action_free`: also take episodes whose stored actions are for analysis only
-        (offline scoring)."""
+        (offline scoring). `actions_override`: demo -> (T, A) actions in the env's range that replace the
+        episode's own (e.g. an inverse dynamics model's pseudo-labels); an action-free episode given here
+        trains on them, and its stored actions (if any) are never read."""
         self.path, self.views, self.cfg, self.epoch = Path(dataset), views, cfg, 0
         self.tracks = track_cache
+        override = actions_override or {}
         with Dataset(self.path) as ds:
             self.data = {}
             for demo in demos:
-                if not allow_action_free and not ds.attrs(demo)["has_actions"]:
+                if not allow_action_free and not ds.attrs(demo)["has_actions"] and demo not in override:
                     raise ValueError(f"{self.path} {demo}: action-free episode given to policy training")
                 ep = ds.episode(demo, keys=list(proprio_keys))
+                actions = override.get(demo, ep.actions)
+                if actions is None or len(actions) != ds.length(demo):
+                    found = "no actions" if actions is None else f"{len(actions)} actions"
+                    raise ValueError(f"{self.path} {demo}: {found} for its {ds.length(demo)} frames")
                 self.data[demo] = (
-                    action_norm.normalize(ep.actions),  # (T, A)
+                    action_norm.normalize(np.asarray(actions, dtype=np.float32)),  # (T, A)
                     proprio_norm.normalize(proprio_of(ep.obs, proprio_keys)),  # (T, P)
                     np.asarray(text_embeddings[ep.instruction], dtype=np.float32),
                 )

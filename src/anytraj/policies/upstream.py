@@ -1,0 +1,105 @@
+"""Upstream stages by kind: how the model a policy is built on gets trained (e.g. VPT's inverse
+dynamics model, R3M's pre-trained image encoder).
+
+A policy declares the kinds it needs (`PolicyNeeds.upstream`); the folder that defines a kind
+registers, next to its policy, how to make it:
+
+    register_upstream(UpstreamStage(
+        kind="inverse_dynamics",
+        description="inverse dynamics model on the labeled episodes, pseudo-labels the videos",
+        config=idm_stage_config,   # StageBudget -> the stage's config (JSON; its fingerprint)
+        run=train_idm_stage,       # UpstreamRun -> trains into run.run_dir; returns a summary dict
+        checkpoint=idm_checkpoint, # run_dir -> the checkpoint folder a policy gets under this kind
+    ))
+
+The benchmark turns each registered kind into one cached stage (trained once, seed 0): its
+fingerprint is the config's, its checkpoint is stored in a results folder's `upstream/<kind>/`
+when small and restored from there when the fingerprint matches, and the summary the run returns
+(a few held-out numbers) is stored beside it for the report. The budget comes from the
+benchmark's scale (`StageBudget`), so a tiny benchmark makes tiny stages.
+
+The track transformer (ATM's upstream kind) predates this registry and is made by the
+benchmark's own stage code (benchmark/pipeline.py), with the fingerprints of the committed results.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True)
+class StageBudget:
+    """What a benchmark's scale gives an upstream stage (filled from its BenchmarkConfig)."""
+
+    labeled_per_task: int  # action-labeled episodes per task (the policies' own)
+    policy_steps: int  # the policies' optimizer steps, batch and learning rate
+    policy_batch_size: int
+    policy_lr: float
+    pretrain_steps: int | None  # the track transformer's: steps (None = by epochs), epochs, batch, lr, warm-up
+    pretrain_epochs: int
+    pretrain_batch_size: int
+    pretrain_lr: float
+    pretrain_warmup_epochs: float
+
+
+@dataclass(frozen=True)
+class UpstreamRun:
+    """One run of a stage: train on `dataset` into `run_dir` with the stage's `config`."""
+
+    dataset: Path
+    run_dir: Path
+    config: dict[str, Any]
+    resume: bool = False
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class UpstreamStage:
+    kind: str
+    description: str
+    # budget -> the stage's full config (model, training, data choices); JSON-serializable: it is
+    # the stage's fingerprint, so everything that changes the result must be in it.
+    config: Callable[[StageBudget], dict[str, Any]]
+    # trains (or resumes) into run.run_dir; returns a summary for the report, e.g.
+    # {"metrics": {"held-out MSE": 0.1, ...}, "note": "..."}, or None.
+    run: Callable[[UpstreamRun], dict[str, Any] | None]
+    # run_dir -> the checkpoint folder passed to the policy's build_training under `kind`.
+    checkpoint: Callable[[Path], Path]
+
+
+_STAGES: dict[str, UpstreamStage] = {}
+
+
+def register_upstream(stage: UpstreamStage) -> UpstreamStage:
+    """Make `stage.kind` a stage the benchmark can train. Registering the same stage again is a no-op."""
+    known = _STAGES.get(stage.kind)
+    if known is not None and known != stage:
+        raise ValueError(f"upstream kind {stage.kind!r} is already registered ({known.description!r})")
+    _STAGES[stage.kind] = stage
+    return stage
+
+
+def registered_upstream() -> list[str]:
+    return sorted(_STAGES)
+
+
+def upstream_stage(kind: str) -> UpstreamStage:
+    if kind not in _STAGES:
+        raise ValueError(f"no upstream stage is registered for {kind!r}; registered: {registered_upstream()}")
+    return _STAGES[kind]
+
+
+def require_upstream(upstream: dict[str, Path], kind: str, policy: str) -> Path:
+    """The checkpoint of `kind` among a policy's upstream checkpoints, or an error that names what is missing."""
+    path = upstream.get(kind)
+    if path is None:
+        raise ValueError(
+            f"policy {policy!r} needs an upstream {kind!r} checkpoint (got {sorted(upstream) or 'none'}); "
+            f"`anytraj benchmark` trains it, or pass one with --upstream {kind}=PATH"
+        )
+    if not (Path(path) / "model.safetensors").exists():
+        raise FileNotFoundError(f"policy {policy!r}: the {kind!r} checkpoint {path} has no model.safetensors")
+    return Path(path)
