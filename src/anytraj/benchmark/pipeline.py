@@ -149,12 +149,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "demo": {
         # the four mw10 tasks on which the committed ATM and BC results differ most (docs/results/mw10)
         "tasks": "door-open,window-open,window-close,drawer-close",
-        "episodes_per_task": 11,  # 10 labeled + 1 held out per task
+        "episodes_per_task": 12,  # 10 labeled + 2 action-free per task, the last one held out
         # the track transformer pre-trained on mw10's action-free videos (70 min here), not retrained
         "tracks_checkpoint": "docs/results/mw10/upstream/track_transformer/checkpoint",
         # 2 frames of history instead of 5: a training sample costs ~linearly in frames
         "policy_overrides": {"frame_history": 2},
-        "policy_max_steps": 300,
+        "policy_max_steps": 250,
         "seeds": 1,
         "eval_episodes": 10,
         "videos": 1,
