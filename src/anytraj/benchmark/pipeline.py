@@ -142,8 +142,8 @@ class BenchmarkConfig:
 
 
 # Scales. "cpu" (the defaults) is what fits this 2-core machine for mw10; "demo" is `make demo`'s
-# whole pipeline on mw3 in ~15 minutes; "tiny" is the end-to-end test (seconds per stage, numbers
-# meaningless); "paper" is the paper's training lengths, for a GPU machine.
+# ATM vs BC on four tasks in ~10 minutes (README: "What the demo shows"); "tiny" is the end-to-end
+# test (seconds per stage, numbers meaningless); "paper" is the paper's training lengths, for a GPU.
 PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {},
     "demo": {

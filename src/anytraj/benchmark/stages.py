@@ -91,6 +91,8 @@ class StageRunner:
         )
         pending.unlink(missing_ok=True)
         self.records.append(StageRecord(name, fp, seconds, skipped=False))
+        minutes, secs = divmod(round(seconds), 60)
+        self.log(f"[{name}] done in {f'{minutes} min {secs} s' if minutes else f'{secs} s'}")
         return fp
 
     def is_done(self, name: str, fp: str) -> bool:

@@ -48,7 +48,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", type=Path, required=True, help="run folder (stages are cached and resumed there)")
     p.add_argument(
-        "--preset", default="cpu", help="scale: cpu (default, fits 2 cores), demo (mw3, ~15 min), tiny, paper"
+        "--preset", default="cpu", help="scale: cpu (default, fits 2 cores), demo (4 tasks, ~10 min), tiny, paper"
     )
     p.add_argument(
         "--methods",
