@@ -20,6 +20,15 @@ def _median_ms(fn, repeats: int) -> float:
     return 1e3 * median_latency(fn, repeats)
 
 
+def _cpu() -> str:
+    """The CPU model and whether it computes bf16 natively (it decides the inference precision)."""
+    from anytraj.training.precision import cpu_has_native_bf16
+
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else ""  # fmt: skip
+    return f"{model or 'unknown CPU'} ({'native' if cpu_has_native_bf16() else 'no native'} bf16)"
+
+
 def _flops(fn) -> float:
     """Floating-point operations of one call of `fn` (matmuls and convolutions, as torch counts them)."""
     with FlopCounterMode(display=False) as counter:
@@ -126,7 +135,7 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
         f"Date: {date.today().isoformat()}  ",
         f"Load average (1 min) when the report was written: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
         "(other jobs on the machine slow these numbers).  ",
-        f"Machine: {platform.machine()}, {result['threads']} torch threads, torch {torch.__version__}",
+        f"Machine: {platform.machine()}, {_cpu()}, {result['threads']} torch threads, torch {torch.__version__}",
         "",
         "One control step of an ATM policy = the track transformer on the newest frame of both views (one batch of 2, "
         "32 grid points each) + the policy + one env step with two 128 px cameras "
