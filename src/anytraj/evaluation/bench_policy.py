@@ -99,7 +99,7 @@ def _bench_preset(
     def policy_step() -> None:
         # what `ATMPolicy.select_action` runs: the newest frame through the spatial encoder, then the
         # temporal decoder over the window's cached encodings
-        policy.encode_frames(batch["images"][0, :1], frame_tracks, batch["text_emb"])
+        policy.encode_frames(batch["images"][0, :1], frame_tracks, policy.text_token(batch["text_emb"]))
         policy.decode_actions(encodings, batch["proprio"], window_tracks)
 
     flops = {"track_transformer": _flops(track_transformer), "policy_full": _flops(policy_full),

@@ -273,9 +273,9 @@ class TrackPolicy(nn.Module):
         images = batch["images"]
         B, T = images.shape[:2]
         tracks = self._policy_tracks(batch)  # (B, T, V, K, L, 2)
-        text = batch.get("text_emb")
-        frames = self.encode_frames(images.flatten(0, 1), tracks.flatten(0, 1),
-                                    None if text is None else text.repeat_interleave(T, dim=0))  # fmt: skip
+        # the instruction token is projected once per window, then repeated for its frames (row b*T + t)
+        text = self.text_token(batch["text_emb"]).repeat_interleave(T, dim=0) if self.config.bc_mode else None
+        frames = self.encode_frames(images.flatten(0, 1), tracks.flatten(0, 1), text)  # (B*T, Dt)
         proprio = batch["proprio"].to(images.dtype) if self.config.use_proprio else None
         return self.decode_actions(frames.view(B, T, -1), proprio, tracks)
 
@@ -289,9 +289,15 @@ class TrackPolicy(nn.Module):
             return images.new_zeros(B, T, V, c.num_points, c.track_length, 2)
         return self.encode_tracks(batch["tracks"][:, :, :, :, : c.track_length].to(images.dtype))
 
-    def encode_frames(self, images: torch.Tensor, tracks: torch.Tensor, text_emb: torch.Tensor | None) -> torch.Tensor:
+    def text_token(self, text_emb: torch.Tensor) -> torch.Tensor:
+        """(B, D_text) instruction embeddings -> (B, 1, Ds) the spatial encoder's text token (bc_mode)."""
+        return self.text_proj(text_emb).unsqueeze(1) + self.text_type
+
+    def encode_frames(
+        self, images: torch.Tensor, tracks: torch.Tensor, text_token: torch.Tensor | None
+    ) -> torch.Tensor:
         """The spatial encoder, one frame at a time: images (N, V, 3, S, S) in [0, 1], encoded tracks (N, V, K, L, 2),
-        text_emb (N, D_text) (bc_mode) -> (N, Dt) each frame's CLS output. Frames are independent: closed loop
+        text_token (N, 1, Ds) from `text_token` (bc_mode) -> (N, Dt) each frame's CLS output. Frames are independent: closed loop
         encodes only the newest one and keeps the rest (`ATMPolicy.select_action`)."""
         c = self.config
         N, V = images.shape[:2]
@@ -305,7 +311,7 @@ class TrackPolicy(nn.Module):
             x_trk = x_trk + self.view_embed + self.track_type  # (N, V, K, Ds)
             tokens.append(x_trk.reshape(N, V * K, -1))  # (N, V*K, Ds)
         if c.bc_mode:
-            tokens.append(self.text_proj(text_emb).unsqueeze(1) + self.text_type)  # (N, 1, Ds)
+            tokens.append(text_token)  # (N, 1, Ds)
         x = torch.cat(tokens, dim=1)  # (N, N_s, Ds)
         for block in self.spatial_blocks:
             x = block(x)

@@ -163,7 +163,9 @@ class ATMPolicy(TrackPolicy, Policy):
                     "tracks": torch.from_numpy(raw_tracks)[None, None],  # (1, 1, V, K, H_track, 2)
                 }
                 tracks = self._policy_tracks(frame)[:, 0]  # (1, V, K, L, 2)
-                text = torch.from_numpy(self._text)[None] if self.config.bc_mode else None  # (1, D_text)
+                text = (
+                    self.text_token(torch.from_numpy(self._text)[None]) if self.config.bc_mode else None
+                )  # (1, 1, Ds)
                 encoding = self.encode_frames(frame["images"][:, 0], tracks, text)  # (1, Dt)
                 self._history.append((encoding, torch.from_numpy(self.proprio(obs))[None], tracks))
                 window = [torch.stack(parts, dim=1) for parts in zip(*self._history, strict=True)]
