@@ -497,14 +497,20 @@ def _registered_step(
                                                     "description": spec.description, "summary": summary})  # fmt: skip
 
     def restore() -> bool:
-        folder = store.upstream(name, step.fp)
-        if folder is None or not (folder / "checkpoint" / "model.safetensors").exists():
-            return False
-        store.restore_upstream(name, files)
-        return True
+        return _restore_upstream_checkpoint(store, name, step.fp, files)
 
     step = Step(name, config, [data], [run_dir], run, restore)
     return step
+
+
+def _restore_upstream_checkpoint(store: ResultsStore, name: str, fp: str, files: dict[str, Path]) -> bool:
+    """Copy upstream stage `name`'s stored outputs to `files` when the results folder holds its checkpoint
+    under fingerprint `fp`; False when it does not (the stage then trains)."""
+    folder = store.upstream(name, fp)
+    if folder is None or not (folder / "checkpoint" / "model.safetensors").exists():
+        return False
+    store.restore_upstream(name, files)
+    return True
 
 
 def upstream_checkpoint(out: Path, stage: str) -> Path:
@@ -550,11 +556,7 @@ def _track_step(
         store.save_upstream(name, step.fp, stored, {"config": config, "date": date.today().isoformat()})
 
     def restore() -> bool:
-        folder = store.upstream(name, step.fp)
-        if folder is None or not (folder / "checkpoint" / "model.safetensors").exists():
-            return False
-        store.restore_upstream(name, files)
-        return True
+        return _restore_upstream_checkpoint(store, name, step.fp, files)
 
     step = Step(name, config, [data], [run_dir], run, restore)
     return step
