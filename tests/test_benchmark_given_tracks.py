@@ -23,6 +23,9 @@ def tiny_tt(tiny_dataset, tiny_tracks, tmp_path_factory):
 
 def test_a_given_track_transformer_is_used_instead_of_trained(tmp_path, tiny_tt):
     out = tmp_path / "run"
+    stale = out / "upstream" / "track_eval" / "track_eval.json"  # another track transformer's evaluation
+    stale.parent.mkdir(parents=True)
+    stale.write_text(json.dumps({"results": {"all": {"ade_px": 1.0}}}))
     cfg = benchmark_config("tiny", tracks_checkpoint=str(tiny_tt), image_size=64, seeds=1)
     results = run_benchmark(cfg, out, progress=False)
     stages = {p.stem for p in (out / "stages").glob("*.json")}

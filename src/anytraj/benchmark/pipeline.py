@@ -816,7 +816,7 @@ def write_results(
     track_eval = out / "track_eval.json"
     if not track_eval.exists() and (store.upstream_dir("track_eval") / "track_eval.json").exists():
         track_eval = store.upstream_dir("track_eval") / "track_eval.json"
-    if track_eval.exists():
+    if track_eval.exists() and not cfg.tracks_checkpoint:  # a given track transformer is not evaluated
         results["track_prediction"] = json.loads(track_eval.read_text())["results"]
     used = {
         stage
