@@ -50,3 +50,35 @@ def torch_threads_are_left_alone():
     before = torch.get_num_threads()
     yield
     assert torch.get_num_threads() == before, "the test left torch on another thread count"
+
+
+# Tiny model sizes for tests that need a trained track transformer and policies (seconds to train).
+TINY_TT = {"dim": 32, "depth": 1, "heads": 2}
+TINY_POLICY = {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32, "temporal_depth": 1,
+               "temporal_heads": 2, "head_hidden": 64, "frame_history": 3}  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def tiny_train_config():
+    """out, steps -> a fast fp32 TrainConfig without progress bars or TensorBoard."""
+    from anytraj.training.config import TrainConfig
+
+    def make(out, steps: int) -> TrainConfig:
+        return TrainConfig(out_dir=str(out), max_steps=steps, batch_size=8, lr=1e-3, warmup_steps=1,
+                           precision="fp32", progress=False, tensorboard=False, log_every=2)  # fmt: skip
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def tiny_policies(tiny_dataset, tiny_tracks, tiny_train_config, tmp_path_factory) -> dict:
+    """A tiny track transformer and the ATM and BC policies trained on it for 4 steps: their run folders."""
+    from anytraj.policies import train_policy
+    from anytraj.training.track_transformer import train_track_transformer
+
+    root = tmp_path_factory.mktemp("policy")
+    tt = train_track_transformer(tiny_dataset, tiny_train_config(root / "tt", 4), model_overrides=TINY_TT)
+    atm = train_policy("atm", tiny_dataset, tiny_train_config(root / "atm", 4),
+                       upstream={"track_transformer": tt.last_path}, labeled_per_task=1, overrides=TINY_POLICY)  # fmt: skip
+    bc = train_policy("bc", tiny_dataset, tiny_train_config(root / "bc", 4), labeled_per_task=1, overrides=TINY_POLICY)
+    return {"atm": atm.last_path, "bc": bc.last_path, "tt": tt.last_path}

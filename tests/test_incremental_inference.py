@@ -13,13 +13,7 @@ import torch
 
 from anytraj import load_policy
 from anytraj.envs import make
-from anytraj.policies import train_policy
-from anytraj.training.config import TrainConfig
-from anytraj.training.track_transformer import train_track_transformer
 
-TINY_TT = {"dim": 32, "depth": 1, "heads": 2}
-TINY_POLICY = {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32, "temporal_depth": 1,
-               "temporal_heads": 2, "head_hidden": 64, "frame_history": 3}  # fmt: skip
 STEPS = 8  # > frame_history: the window fills, then slides
 # Largest |incremental - full| allowed per action component (env units, actions in [-1, 1]). Measured
 # here: exactly 0 in both precisions (each frame goes through the same operations either way); a
@@ -28,19 +22,9 @@ STEPS = 8  # > frame_history: the window fills, then slides
 TOLERANCE = {"fp32": 1e-5, "bf16": 1e-2}
 
 
-def _cfg(out, steps: int) -> TrainConfig:
-    return TrainConfig(out_dir=str(out), max_steps=steps, batch_size=8, lr=1e-3, warmup_steps=1, precision="fp32",
-                       progress=False, tensorboard=False, log_every=2)  # fmt: skip
-
-
 @pytest.fixture(scope="module")
-def policies(tiny_dataset, tiny_tracks, tmp_path_factory):
-    root = tmp_path_factory.mktemp("incremental")
-    tt = train_track_transformer(tiny_dataset, _cfg(root / "tt", 4), model_overrides=TINY_TT)
-    atm = train_policy("atm", tiny_dataset, _cfg(root / "atm", 6), upstream={"track_transformer": tt.last_path},
-                       labeled_per_task=1, overrides=TINY_POLICY)  # fmt: skip
-    bc = train_policy("bc", tiny_dataset, _cfg(root / "bc", 6), labeled_per_task=1, overrides=TINY_POLICY)
-    return {"atm": atm.last_path, "bc": bc.last_path}
+def policies(tiny_policies):
+    return tiny_policies
 
 
 def _full_window_action(policy, window: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:

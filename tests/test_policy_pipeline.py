@@ -16,27 +16,11 @@ from anytraj.data.format import Dataset
 from anytraj.data.policy_windows import Normalizer, PolicyWindowConfig, PolicyWindowDataset
 from anytraj.envs import make
 from anytraj.policies import labeled_demos, train_policy
-from anytraj.training.config import TrainConfig
-from anytraj.training.track_transformer import train_track_transformer
-
-TINY_TT = {"dim": 32, "depth": 1, "heads": 2}
-TINY_POLICY = {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32, "temporal_depth": 1,
-               "temporal_heads": 2, "head_hidden": 64, "frame_history": 3}  # fmt: skip
-
-
-def _cfg(out, steps: int) -> TrainConfig:
-    return TrainConfig(out_dir=str(out), max_steps=steps, batch_size=8, lr=1e-3, warmup_steps=1, precision="fp32",
-                       progress=False, tensorboard=False, log_every=2)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
-def policies(tiny_dataset, tiny_tracks, tmp_path_factory):
-    root = tmp_path_factory.mktemp("policy")
-    tt = train_track_transformer(tiny_dataset, _cfg(root / "tt", 4), model_overrides=TINY_TT)
-    atm = train_policy("atm", tiny_dataset, _cfg(root / "atm", 4), upstream={"track_transformer": tt.last_path},
-                       labeled_per_task=1, overrides=TINY_POLICY)  # fmt: skip
-    bc = train_policy("bc", tiny_dataset, _cfg(root / "bc", 4), labeled_per_task=1, overrides=TINY_POLICY)
-    return {"atm": atm.last_path, "bc": bc.last_path, "tt": tt.last_path}
+def policies(tiny_policies):
+    return tiny_policies
 
 
 def test_run_folder_is_self_contained(policies):
@@ -94,9 +78,9 @@ def test_views_that_do_not_match_give_a_clear_error(policies):
         )
 
 
-def test_atm_needs_a_track_transformer(tiny_dataset, tmp_path):
+def test_atm_needs_a_track_transformer(tiny_dataset, tiny_train_config, tmp_path):
     with pytest.raises(ValueError, match="--tracks-ckpt"):
-        train_policy("atm", tiny_dataset, _cfg(tmp_path, 1), labeled_per_task=1)
+        train_policy("atm", tiny_dataset, tiny_train_config(tmp_path, 1), labeled_per_task=1)
 
 
 def test_random_shift_moves_images_and_cached_tracks_together(tiny_dataset):
