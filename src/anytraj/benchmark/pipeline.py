@@ -32,7 +32,6 @@ import hashlib
 import json
 import os
 import platform
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import date
@@ -46,7 +45,7 @@ from anytraj.benchmark.store import MAX_STORED_CHECKPOINT_BYTES, ResultsStore
 from anytraj.config_io import dataclass_from_dict, write_json_atomic
 from anytraj.envs.factory import DEFAULT_ENV
 from anytraj.policies.upstream import StageBudget
-from anytraj.training.checkpoint import atomic_folder
+from anytraj.training.checkpoint import copy_folder
 
 
 @dataclass
@@ -587,8 +586,7 @@ def _given_track_step(source: Path, run_dir: Path, name: str) -> Step:
     def run(resume: bool) -> None:
         target = run_dir / "best"
         if not (target / WEIGHTS_FILE).exists():
-            with atomic_folder(target) as tmp:
-                shutil.copytree(source, tmp, dirs_exist_ok=True)
+            copy_folder(source, target)
 
     return Step(name, {"given": digest}, [], [run_dir], run)
 

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from anytraj.config_io import write_json_atomic
-from anytraj.training.checkpoint import atomic_folder
+from anytraj.training.checkpoint import copy_folder
 
 # A policy checkpoint up to this size is stored with its entry (the small presets: ~4 MB).
 MAX_STORED_CHECKPOINT_BYTES = 8 * 2**20
@@ -33,12 +33,6 @@ def _read(path: Path) -> dict[str, Any] | None:
         return json.loads(path.read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return None
-
-
-def _copy_dir(source: Path, target: Path) -> None:
-    """Replace `target` by a copy of `source`, atomically (the checkpoints' own folder swap)."""
-    with atomic_folder(target) as tmp:
-        shutil.copytree(source, tmp, dirs_exist_ok=True)
 
 
 def _siblings_referenced(checkpoint: Path) -> list[str]:
@@ -102,10 +96,10 @@ class ResultsStore:
         weights = None if policy_dir is None else policy_dir / "model.safetensors"
         stored = weights is not None and weights.exists() and weights.stat().st_size <= MAX_STORED_CHECKPOINT_BYTES
         if stored:
-            _copy_dir(policy_dir, folder / "policy")
+            copy_folder(policy_dir, folder / "policy")
             # what the checkpoint references beside it (ATM: "../track_transformer"), so that it loads from here
             for name in _siblings_referenced(policy_dir):
-                _copy_dir(policy_dir.parent / name, folder / name)
+                copy_folder(policy_dir.parent / name, folder / name)
         else:
             shutil.rmtree(folder / "policy", ignore_errors=True)
         write_json_atomic(folder / "entry.json", {**info, "method": method, "seed": seed, "policy_stored": stored})
@@ -153,7 +147,7 @@ class ResultsStore:
         (folder / "entry.json").unlink(missing_ok=True)
         for name, source in files.items():
             if source.is_dir():
-                _copy_dir(source, folder / name)
+                copy_folder(source, folder / name)
             elif source.is_file():
                 shutil.copy2(source, folder / name)
         write_json_atomic(folder / "entry.json", {**info, "stage": stage, "fingerprint": fingerprint})
@@ -165,6 +159,6 @@ class ResultsStore:
             source = folder / name
             target.parent.mkdir(parents=True, exist_ok=True)
             if source.is_dir():
-                _copy_dir(source, target)
+                copy_folder(source, target)
             elif source.is_file():
                 shutil.copy2(source, target)

@@ -135,6 +135,12 @@ def atomic_folder(path: str | Path) -> Iterator[Path]:
         raise
 
 
+def copy_folder(source: str | Path, target: str | Path) -> None:
+    """Replace `target` by a copy of folder `source`, atomically (through `atomic_folder`)."""
+    with atomic_folder(target) as tmp:
+        shutil.copytree(source, tmp, dirs_exist_ok=True)
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

@@ -9,7 +9,6 @@ transformer under `track_transformer/`, so a policy folder never depends on runs
 
 from __future__ import annotations
 
-import shutil
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict
@@ -25,7 +24,7 @@ from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
 from anytraj.policies.atm.modeling_atm import TrackPolicy
 from anytraj.policies.atm.track_cache import build_track_cache, predict_grid_tracks
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
-from anytraj.training.checkpoint import atomic_folder
+from anytraj.training.checkpoint import copy_folder
 from anytraj.training.precision import inference_precision
 
 TRACK_MODEL_DIR = "track_transformer"
@@ -220,5 +219,4 @@ class ATMPolicy(TrackPolicy, Policy):
 def _copy_track_model(source: Path, target: Path) -> None:
     """The run folder's own copy of the track transformer, written once, atomically."""
     if not target.exists():
-        with atomic_folder(target) as tmp:
-            shutil.copytree(source, tmp, dirs_exist_ok=True)
+        copy_folder(source, target)
