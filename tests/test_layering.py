@@ -21,6 +21,7 @@ PACKAGE = SRC / "anytraj"
 LAYERS: dict[str, int] = {
     "config_io": 0,
     "workers": 0,
+    "client": 0,
     "data": 0,
     "envs": 1,
     "tracking": 1,
@@ -30,6 +31,8 @@ LAYERS: dict[str, int] = {
     "policies": 3,
     "evaluation": 4,
     "viz": 4,
+    "interop": 4,
+    "serving": 4,
     "benchmark": 5,
     "cli": 6,
 }

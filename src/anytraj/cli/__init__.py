@@ -3,14 +3,15 @@
 One module per command group, each adding its sub-commands with `add_parsers(sub)`:
 data.py (tasks, collect, info, annotate, import-videos, viz tracks), train.py (train-tracks,
 train-policy), evaluate.py (eval, eval-offline, eval-tracks, viz predict), benchmark.py
-(benchmark), bench.py (bench ...); common.py holds the flags they share.
+(benchmark), bench.py (bench ...), serve.py (serve), interop.py (export-lerobot,
+import-lerobot); common.py holds the flags they share.
 """
 
 from __future__ import annotations
 
 import sys
 
-from anytraj.cli import bench, benchmark, data, evaluate, train
+from anytraj.cli import bench, benchmark, data, evaluate, interop, serve, train
 from anytraj.cli.common import Parser
 
 
@@ -28,6 +29,7 @@ def build_parser() -> Parser:
     parser.add_argument("--version", action="version", version=f"anytraj {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     data.add_parsers(sub)
+    interop.add_parsers(sub)
     train.add_parsers(sub)
     evaluate.add_parsers(sub)
     benchmark.add_parsers(sub)
@@ -35,6 +37,7 @@ def build_parser() -> Parser:
     data.add_viz_parsers(viz)
     evaluate.add_viz_parsers(viz)
     bench.add_parsers(sub)
+    serve.add_parsers(sub)
     return parser
 
 

@@ -95,34 +95,8 @@ class ATMPolicy(TrackPolicy, Policy):
 
     # -- runtime -----------------------------------------------------------------------------
     def setup_runtime(self, meta: dict[str, Any], path: Path) -> None:
-        from anytraj.training.checkpoint import CONFIG_FILE, WEIGHTS_FILE, CheckpointError
-        from anytraj.training.track_transformer import load_track_transformer
-
         super().setup_runtime(meta, path)
-        where = Path(path) / CONFIG_FILE
-        entry = meta.get("track_transformer")
-        if not self.config.bc_mode and not entry:
-            raise CheckpointError(f"{where}: required field 'track_transformer' is missing (an ATM policy needs one)")
-        track_model = None
-        if entry:
-            if not isinstance(entry, str):
-                raise CheckpointError(f"{where}: field 'track_transformer' must be a relative path, got {entry!r}")
-            # Only ever inside the policy's own run folder (training puts its copy at ../track_transformer):
-            # a config.json must not make loading read a model from anywhere else. resolve() follows
-            # symlinks, so a link that leaves the run folder is refused too.
-            run_dir = Path(path).parent.resolve()
-            track_dir = (Path(path) / entry).resolve()
-            if run_dir not in track_dir.parents:
-                raise CheckpointError(
-                    f"{where}: field 'track_transformer' ({entry!r}) resolves to {track_dir}, outside the "
-                    f"policy's run folder {run_dir}; only a track transformer inside it is loaded"
-                )
-            if not (track_dir / WEIGHTS_FILE).exists():
-                raise FileNotFoundError(
-                    f"{path}: its track transformer {track_dir} is missing (the run folder should hold it)"
-                )
-            track_model, _ = load_track_transformer(track_dir)
-        self.runtime["track_model"] = track_model
+        self.runtime["track_model"] = load_run_track_transformer(meta, Path(path), required=not self.config.bc_mode)
 
     @property
     def track_model(self) -> torch.nn.Module | None:
@@ -214,6 +188,37 @@ class ATMPolicy(TrackPolicy, Policy):
                 # the window's newest frame is the one the closed loop acts on
                 sq_err[variant].append((pred[:, -1].float() - batch["actions"][:, -1]).pow(2).mean(-1).numpy())
         return {v: np.concatenate(chunks) for v, chunks in sq_err.items()}, [task_of[d] for d, _ in data.samples]
+
+
+def load_run_track_transformer(meta: dict[str, Any], path: Path, required: bool) -> torch.nn.Module | None:
+    """The frozen track transformer a policy checkpoint at `path` names in its config.json (field
+    "track_transformer", a path inside the policy's run folder), or None when it names none and
+    none is `required`. Shared by every policy that acts on predicted tracks (ATM, ATM-DP)."""
+    from anytraj.training.checkpoint import CONFIG_FILE, WEIGHTS_FILE, CheckpointError
+    from anytraj.training.track_transformer import load_track_transformer
+
+    where = path / CONFIG_FILE
+    entry = meta.get("track_transformer")
+    if required and not entry:
+        raise CheckpointError(f"{where}: required field 'track_transformer' is missing (an ATM policy needs one)")
+    if not entry:
+        return None
+    if not isinstance(entry, str):
+        raise CheckpointError(f"{where}: field 'track_transformer' must be a relative path, got {entry!r}")
+    # Only ever inside the policy's own run folder (training puts its copy at ../track_transformer):
+    # a config.json must not make loading read a model from anywhere else. resolve() follows
+    # symlinks, so a link that leaves the run folder is refused too.
+    run_dir = path.parent.resolve()
+    track_dir = (path / entry).resolve()
+    if run_dir not in track_dir.parents:
+        raise CheckpointError(
+            f"{where}: field 'track_transformer' ({entry!r}) resolves to {track_dir}, outside the "
+            f"policy's run folder {run_dir}; only a track transformer inside it is loaded"
+        )
+    if not (track_dir / WEIGHTS_FILE).exists():
+        raise FileNotFoundError(f"{path}: its track transformer {track_dir} is missing (the run folder should hold it)")
+    track_model, _ = load_track_transformer(track_dir)
+    return track_model
 
 
 def _copy_track_model(source: Path, target: Path) -> None:

@@ -1,0 +1,21 @@
+"""Serving a trained policy to a robot over a websocket (`anytraj serve`); the client is `anytraj.client`.
+
+from anytraj.serving import PolicyServer, serve_in_thread
+"""
+
+from anytraj.serving.observation import ArraySpec, ObservationError, ObservationSpec
+from anytraj.serving.server import PolicyServer, RequestError, ServerThread, policy_metadata, serve_in_thread
+from anytraj.serving.session import PolicySession, episode_copy
+
+__all__ = [
+    "ArraySpec",
+    "ObservationError",
+    "ObservationSpec",
+    "PolicyServer",
+    "PolicySession",
+    "RequestError",
+    "ServerThread",
+    "episode_copy",
+    "policy_metadata",
+    "serve_in_thread",
+]
