@@ -62,7 +62,9 @@ def bench_policy(
     dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
     peaks = {p: matmul_peak(dtypes[p]) for p in precisions}
     rows = [row for name in presets for row in _bench_preset(name, repeats, peaks, env_ms, precisions)]
-    return {"rows": rows, "threads": torch.get_num_threads(), "task": task, "peaks": peaks}
+    tt_ms = {(r["preset"], r["precision"]): r["track_transformer_ms"] for r in rows}
+    diffusion = [row for name in presets for row in _bench_diffusion(name, repeats, precisions, tt_ms, env_ms)]
+    return {"rows": rows, "diffusion": diffusion, "threads": torch.get_num_threads(), "task": task, "peaks": peaks}
 
 
 def _bench_preset(
@@ -99,7 +101,7 @@ def _bench_preset(
     def policy_step() -> None:
         # what `ATMPolicy.select_action` runs: the newest frame through the spatial encoder, then the
         # temporal decoder over the window's cached encodings
-        policy.encode_frames(batch["images"][0, :1], frame_tracks, policy.text_token(batch["text_emb"]))
+        policy.encode_frames(batch["images"][0, :1], frame_tracks, None)  # ATM: no text token (BC has one)
         policy.decode_actions(encodings, batch["proprio"], window_tracks)
 
     flops = {"track_transformer": _flops(track_transformer), "policy_full": _flops(policy_full),
@@ -124,6 +126,59 @@ def _bench_preset(
                      "policy_peak_share": flops["policy_incremental"] / (step_ms / 1e3) / peak,
                      "flops": flops, "tt_params": tt.num_parameters(), "policy_params": policy.num_parameters(),
                      "frames": F})  # fmt: skip
+    return rows
+
+
+def _bench_diffusion(
+    name: str, repeats: int, precisions: tuple[str, ...], tt_ms: dict[tuple[str, str], float], env_ms: float
+) -> list[dict]:
+    """Diffusion Policy and ATM-DP at preset `name` (random weights): the per-frame encoding, one
+    inference (DDIM over a chunk), and the cost per control step with `action_steps` actions per inference."""
+    return [row for method in ("dp", "atm_dp") for row in _bench_diffusion_method(method, name, repeats, precisions,
+                                                                                   tt_ms, env_ms)]  # fmt: skip
+
+
+def _bench_diffusion_method(
+    method: str, name: str, repeats: int, precisions: tuple[str, ...], tt_ms: dict[tuple[str, str], float],
+    env_ms: float,
+) -> list[dict]:  # fmt: skip
+    from anytraj.policies import make_policy
+
+    policy = make_policy(method, name).eval()
+    net, cfg = policy.acting_net, policy.config
+    V, S = cfg.num_views, cfg.image_size
+    images = torch.rand(1, V, 3, S, S)
+    tracks = torch.rand(1, V, cfg.num_points, cfg.track_length, 2)
+    text = torch.randn(1, cfg.text_dim) if cfg.bc_mode else None
+    frames = torch.randn(1, cfg.frame_history, cfg.temporal_dim)  # the window's cached frame encodings
+    proprio = torch.randn(1, cfg.frame_history, cfg.proprio_dim)
+
+    def encode() -> None:
+        net.encode_frames(images, tracks, text)
+
+    def infer() -> None:
+        policy.sample_chunk(net.condition(frames, proprio, tracks))
+
+    flops = {"encode": _flops(encode), "inference": _flops(infer)}
+    rows = []
+    for precision in precisions:
+        bf16 = precision == "bf16"
+
+        def timed(fn, bf16: bool = bf16) -> float:
+            def run() -> None:
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    fn()
+
+            return _median_ms(run, repeats)
+
+        encode_ms, infer_ms = timed(encode), timed(infer)
+        track_ms = 0.0 if cfg.bc_mode else tt_ms[(name, precision)]  # ATM-DP: the TT on every frame
+        per_step = track_ms + encode_ms + infer_ms / cfg.action_steps
+        rows.append({"preset": name, "precision": precision, "method": method, "track_transformer_ms": track_ms,
+                     "encode_ms": encode_ms, "inference_ms": infer_ms, "action_steps": cfg.action_steps,
+                     "inference_steps": cfg.inference_steps, "step_ms": per_step, "env_ms": env_ms,
+                     "total_ms": per_step + env_ms, "flops": flops,
+                     "params": sum(p.numel() for p in policy.net.parameters())})  # fmt: skip
     return rows
 
 
@@ -168,6 +223,29 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
                 f"{f['track_transformer'] / 1e9:.3f} | {f['policy_incremental'] / 1e9:.3f} | {f['policy_full'] / 1e9:.3f} |"
             )
     lines += ["", "A BC policy skips the track transformer column.", ""]
+    if result.get("diffusion"):
+        first = result["diffusion"][0]
+        lines += [
+            "## Diffusion Policy and ATM-DP",
+            "",
+            f"One inference = {first['inference_steps']} DDIM steps of the 1-D U-Net over a chunk of actions, of which "
+            f"{first['action_steps']} are executed: the inference runs every {first['action_steps']} control steps. "
+            "Every frame is still encoded as it arrives (ATM-DP: after the track transformer), so a control step "
+            "costs TT + encoding + inference / actions per inference (amortized); the step that runs the inference "
+            "costs TT + encoding + inference.",
+            "",
+            "| preset | precision | method | params | TT (ms) | frame encoding (ms) | one inference (ms) "
+            "| per step, amortized (ms) | inference step (ms) | + env (ms) | steps/s |",
+            "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for r in result["diffusion"]:
+            worst = r["track_transformer_ms"] + r["encode_ms"] + r["inference_ms"]
+            lines.append(
+                f"| {r['preset']} | {r['precision']} | {r['method']} | {r['params'] / 1e6:.2f} M | "
+                f"{r['track_transformer_ms']:.1f} | {r['encode_ms']:.1f} | {r['inference_ms']:.1f} | "
+                f"{r['step_ms']:.1f} | {worst:.1f} | {r['total_ms']:.1f} | {1e3 / r['total_ms']:.1f} |"
+            )
+        lines.append("")
     text = "\n".join(lines)
     write_text_atomic(out, text)
     return text
