@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Debian packages for headless MuJoCo rendering (EGL, with OSMesa as a fallback) and ffmpeg
-# for videos. Installs only what is missing, so repeated `make` runs cost nothing.
+# Debian packages for headless MuJoCo rendering (EGL, with OSMesa as a fallback), ffmpeg for
+# videos, and chromium, in which tests/test_report_browser.py opens the benchmark's report.html
+# (headless, over the DevTools protocol; the first time ~30 s, a ~110 MB download, ~390 MB on
+# disk). Installs only what is missing, so repeated `make` runs cost nothing.
 set -euo pipefail
-PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 ffmpeg)
+PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 ffmpeg chromium)
 missing=()
 for pkg in "${PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")
