@@ -441,7 +441,8 @@ def test_libero_style_file_opens(tmp_path: Path) -> None:
     summary = summarize(path)
     assert summary["format_version"] is None
     assert summary["tasks"] == {"": {"episodes": 2, "labeled": 1, "action_free": 1, "success": 2, "mean_length": 5.5}}
-    assert "external robomimic/LIBERO" in format_summary(summary)
+    assert summary["libero_as_published"]
+    assert "LIBERO as published (to train on it: anytraj import-libero)" in format_summary(summary)
 
 
 def test_external_instruction_fallbacks(tmp_path: Path) -> None:
@@ -449,9 +450,9 @@ def test_external_instruction_fallbacks(tmp_path: Path) -> None:
     write_libero_style(in_env_args, {"problem_info": {"language_instruction": "open it"}}, None)
     as_words = tmp_path / "b.hdf5"
     write_libero_style(as_words, {}, {"language_instruction": ["close", "the", "drawer"]})
-    nothing = tmp_path / "c.hdf5"
+    nothing = tmp_path / "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5"  # as the reference code: the file name
     write_libero_style(nothing, {}, None)
-    for path, expected in [(in_env_args, "open it"), (as_words, "close the drawer"), (nothing, "")]:
+    for path, expected in [(in_env_args, "open it"), (as_words, "close the drawer"), (nothing, "turn on the stove")]:
         with Dataset(path) as ds:
             assert ds.episode("demo_1").instruction == expected
 

@@ -424,6 +424,23 @@ def _instruction_from(info: Any) -> str:
     return str(text).strip().strip('"')
 
 
+_SCENE_PREFIX = re.compile(r"^(?:[A-Z0-9]+_)*SCENE\d+_")
+
+
+def libero_task_from_filename(path: str | os.PathLike) -> tuple[str, str]:
+    """(task, instruction) from a LIBERO file name `<task>_demo.hdf5`: the instruction is the task
+    without LIBERO-90/10's scene prefix (e.g. `KITCHEN_SCENE3_`), underscores as spaces."""
+    task = Path(path).stem.removesuffix("_demo")
+    return task, _SCENE_PREFIX.sub("", task).replace("_", " ").strip()
+
+
+def libero_import_hint(path: str | os.PathLike) -> str:
+    """Why a LIBERO file as published cannot be trained on directly, and the command that converts it."""
+    return (f"{path} is a LIBERO file as published (no splits or labels, frames upside down, each observation "
+            f"one step after its state): convert it with `anytraj import-libero {Path(path).parent} --out "
+            "DATASET.h5` first")  # fmt: skip
+
+
 def _disjoint_pairs(splits: Mapping[str, object]) -> list[tuple[str, str]]:
     """The pairs of DISJOINT_SPLITS present in `splits`, also under a common prefix ("20_percent_train")."""
     pairs = []
@@ -513,10 +530,16 @@ class Dataset:
             found = type(self.env_args).__name__
             _fail(str(self.path), f"data: attr 'env_args': expected a JSON object, found a JSON {found}")
 
-        # External (LIBERO) files keep the instruction once per file, not per demo.
+        # External (LIBERO) files keep the instruction once per file, not per demo; without one, the
+        # file name says it (as the reference code falls back).
         self._default_instruction = _instruction_from(self.env_args.get("problem_info", {}))
         if not self._default_instruction and "problem_info" in attrs:
             self._default_instruction = _instruction_from(_py(attrs["problem_info"]))
+        if not self._default_instruction and not self.native:
+            self._default_instruction = libero_task_from_filename(self.path)[1]
+        # A LIBERO file as published: frames upside down, observations one step after their state, no
+        # splits. It opens (info, annotate), but training needs `anytraj import-libero` (interop/libero.py).
+        self.libero_as_published = not self.native and ("macros_image_convention" in attrs or "problem_info" in attrs)
 
         self.demo_names: list[str] = sorted(self._data.keys(), key=_demo_sort_key)
         self._names = set(self.demo_names)
@@ -818,6 +841,7 @@ def summarize(path: str | os.PathLike) -> dict:
             "action_min": np.min(lo, axis=0).tolist() if lo else None,
             "action_max": np.max(hi, axis=0).tolist() if hi else None,
             "splits": {s: len(ds.mask(s)) for s in ds.splits()},
+            "libero_as_published": ds.libero_as_published,
         }
 
 
@@ -834,6 +858,8 @@ def format_summary(summary: dict) -> str:
     s = summary
     version = s["format_version"]
     fmt = f"anytraj {version}" if version is not None else "external robomimic/LIBERO"
+    if s.get("libero_as_published"):
+        fmt = "LIBERO as published (to train on it: anytraj import-libero)"
     length = s["length"]
     lines = [
         f"dataset   {s['path']}",

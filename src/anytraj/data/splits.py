@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from anytraj.data.format import Dataset
+from anytraj.data.format import Dataset, libero_import_hint
 
 
 def split_demos(ds: Dataset, split: str) -> list[str]:
@@ -12,6 +12,8 @@ def split_demos(ds: Dataset, split: str) -> list[str]:
     if split == "all":
         return list(ds.demo_names)
     if split not in ds.splits():
+        if ds.libero_as_published:
+            raise ValueError(libero_import_hint(ds.path))
         raise ValueError(f"{ds.path}: no split {split!r}; it has {ds.splits()} (or use 'all')")
     return ds.mask(split)
 

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from anytraj.data.format import Dataset
+from anytraj.data.format import Dataset, libero_import_hint
 from anytraj.data.policy_windows import Normalizer, proprio_of
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.text.encoder import TextEncoderConfig, embed_instructions
@@ -137,6 +137,8 @@ def policy_train_config(out_dir: str | Path, **values: Any) -> TrainConfig:
 
 def labeled_demos(ds: Dataset, labeled_per_task: int | None) -> list[str]:
     """The first `labeled_per_task` action-labeled episodes of every task, in dataset order."""
+    if ds.libero_as_published:  # every demo would count as labeled, on upside-down frames
+        raise ValueError(libero_import_hint(ds.path))
     if "labeled" in ds.splits():
         labeled = ds.mask("labeled")
     else:
