@@ -15,6 +15,7 @@ COMMANDS = [
     ["tasks"], ["collect"], ["info"], ["annotate"], ["import-videos"], ["train-tracks"], ["train-policy"],
     ["eval"], ["eval-offline"], ["eval-tracks"], ["benchmark"], ["viz"], ["viz", "tracks"], ["viz", "predict"],
     ["bench"], ["bench", "collect"], ["bench", "tracking"], ["bench", "tracks"], ["bench", "policy"],
+    ["export-lerobot"], ["import-lerobot"], ["import-libero"], ["serve"],
 ]  # fmt: skip
 
 

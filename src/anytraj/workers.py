@@ -15,19 +15,31 @@ ends itself within about `POLL_SECONDS`:
 Both checks run before the caller's initializer, and the parent may already have died while the
 worker was starting, so the parent pid is passed in and compared once right after the prctl.
 
+`map_unordered(fn, jobs, workers=..., backend=...)` runs `fn(*job)` for every job and yields the
+results as they finish, on one of two backends:
+
+- "local": in this process (workers=1) or on a `worker_pool(workers)`;
+- "ray": one Ray task per job (ray is imported only then), at most `workers` in flight, on a Ray
+  instance started for the call (`workers` CPUs, shut down at the end, its processes killed by
+  the kernel if this process dies) or on the cluster at `ray_address` / `RAY_ADDRESS` (outstanding
+  tasks cancelled when the iteration ends early: Ctrl-C, an error, `close()`).
+
 Layer 0: imports nothing from anytraj, so any layer may use it.
 """
 
 from __future__ import annotations
 
 import ctypes
+import importlib.util
+import itertools
+import logging
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from typing import Any
 
@@ -35,7 +47,21 @@ POLL_SECONDS = 0.5  # how often a worker checks that its parent is alive (the po
 PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
 ORPHAN_EXIT_CODE = 70  # what a worker exits with when it finds its parent gone
 
-__all__ = ["POLL_SECONDS", "init_worker", "worker_pool"]
+BACKENDS = ("local", "ray")
+RAY_VERSION = "2.60.0"  # the version pyproject.toml pins (named in the error when ray is missing)
+# What Ray workers get in their environment (a cluster's workers do not inherit this process's):
+# these defaults, then the driver's own value of every FORWARDED_ENV variable and ANYTRAJ_* one,
+# then one OpenMP (torch) thread per task, as each task holds one CPU.
+RAY_WORKER_ENV_DEFAULTS = {"MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
+FORWARDED_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
+RAY_WAIT_SECONDS = 1.0  # ray.wait timeout: how soon Ctrl-C is noticed while every task runs
+
+__all__ = ["BACKENDS", "POLL_SECONDS", "BackendUnavailableError", "check_backend", "init_worker", "map_unordered",
+           "ray_worker_env", "worker_pool"]  # fmt: skip
+
+
+class BackendUnavailableError(ImportError, ValueError):
+    """The backend's package is not installed (a ValueError too, so the CLI prints it as one line)."""
 
 
 def _set_parent_death_signal() -> bool:
@@ -96,3 +122,146 @@ def worker_pool(
         initializer=init_worker,
         initargs=(os.getpid(), on_main_thread, initializer, tuple(initargs)),
     )
+
+
+# -- backends ------------------------------------------------------------------------------
+
+
+def check_backend(backend: str, workers: int = 1, ray_address: str | None = None) -> None:
+    """Refuse an unknown backend, a worker count below 1, an address without Ray, or Ray when it is not
+    installed; called before anything is written."""
+    if backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"--workers must be an integer >= 1, got {workers!r}")
+    if ray_address is not None and backend != "ray":
+        raise ValueError(f"--ray-address {ray_address!r} needs --backend ray")
+    if backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise BackendUnavailableError(
+            f"--backend ray needs Ray, which is not installed here: pip install 'ray=={RAY_VERSION}' "
+            "(on this machine and on every node of the cluster)"
+        )
+
+
+def map_unordered(
+    fn: Callable[..., Any],
+    jobs: Iterable[tuple[Any, ...]],
+    *,
+    workers: int = 1,
+    backend: str = "local",
+    initializer: Callable[..., Any] | None = None,
+    initargs: tuple[Any, ...] = (),
+    ray_address: str | None = None,
+) -> Iterator[Any]:
+    """`fn(*job)` for every job, yielded in the order they finish; the first error a job raises is
+    raised here. `fn` and `initializer` must be module-level functions (pickled by name) and the jobs
+    picklable. `initializer(*initargs)` runs once in each worker process before its first job (not in
+    this process when backend="local" and workers=1: there the caller sets what it needs).
+
+    The workers (processes, Ray tasks) end when the iteration does: exhausted, broken off (`close()`,
+    or the generator collected) or interrupted. Results do not depend on the backend or the worker
+    count as long as each job's result depends only on its arguments."""
+    check_backend(backend, workers, ray_address)
+    jobs = [tuple(job) for job in jobs]
+    if backend == "ray":
+        return _ray_map(fn, jobs, workers, initializer, tuple(initargs), ray_address)
+    if workers <= 1:
+        return (fn(*job) for job in jobs)
+    return _pool_map(fn, jobs, workers, initializer, tuple(initargs))
+
+
+def _pool_map(fn, jobs, workers, initializer, initargs) -> Iterator[Any]:
+    pool = worker_pool(workers, initializer, initargs)  # made and fed on the consumer's thread
+    try:
+        futures = [pool.submit(fn, *job) for job in jobs]
+        for future in as_completed(futures):
+            yield future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # after an error: drop the jobs not started
+
+
+def ray_worker_env() -> dict[str, str]:
+    """The environment variables every Ray task of this package runs with (see RAY_WORKER_ENV_DEFAULTS)."""
+    env = dict(RAY_WORKER_ENV_DEFAULTS)
+    env.update({k: v for k, v in os.environ.items() if k in FORWARDED_ENV or k.startswith("ANYTRAJ_")})
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+_INITIALIZED: set = set()  # in a Ray worker process: the (initializer, initargs) already run there
+
+
+def _ray_task(fn, job, initializer, initargs):
+    """One job in a Ray worker process, which may run many: the initializer first, once per process."""
+    if initializer is not None and (initializer, initargs) not in _INITIALIZED:
+        initializer(*initargs)
+        _INITIALIZED.add((initializer, initargs))
+    return fn(*job)
+
+
+def _ray_init(ray, address: str | None, workers: int) -> bool:
+    """Connect to the cluster at `address` or RAY_ADDRESS; without either, start a local instance of
+    `workers` CPUs (address "local": never a `ray start` instance found on this machine). True when
+    it started a local instance."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no usage reports (nor a network needed)
+    options = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
+    if address is None and not os.environ.get("RAY_ADDRESS"):
+        # A new local instance turns on token auth (its token in ~/.ray) and says so on every start: not here.
+        notice = logging.getLogger("ray._private.authentication.authentication_token_setup")
+        level = notice.level
+        notice.setLevel(logging.ERROR)
+        try:
+            ray.init(address="local", num_cpus=workers, **options)
+        finally:
+            notice.setLevel(level)
+        return True
+    try:
+        ray.init(address=address, **options)
+    except ConnectionError as error:
+        where = f"--ray-address {address}" if address is not None else f"RAY_ADDRESS={os.environ['RAY_ADDRESS']}"
+        raise ValueError(f"{where}: {error}") from error
+    return False
+
+
+def _ray_map(fn, jobs, workers, initializer, initargs, address) -> Iterator[Any]:
+    if not jobs:  # nothing left to do (a resumed run): no cluster to start
+        return
+    import ray
+
+    started = not ray.is_initialized()  # else the caller's session: used, left running
+    local, sigterm = False, None
+    if started:
+        if threading.current_thread() is threading.main_thread():
+            sigterm = signal.getsignal(signal.SIGTERM)  # ray.init installs its own handler
+        local = _ray_init(ray, address, workers)
+    task = ray.remote(_ray_task).options(num_cpus=1, runtime_env={"env_vars": ray_worker_env()})
+    todo = iter(jobs)
+    pending: list = []
+
+    def submit(count: int) -> None:
+        pending.extend(task.remote(fn, job, initializer, initargs) for job in itertools.islice(todo, count))
+
+    try:
+        submit(workers)
+        while pending:
+            ready, _ = ray.wait(pending, num_returns=1, timeout=RAY_WAIT_SECONDS)
+            for ref in ready:
+                pending.remove(ref)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayTaskError as error:  # the job's own exception, as a local run raises it
+                    if isinstance(error.cause, Exception):
+                        raise error.cause from error
+                    raise
+                submit(1)
+                yield result
+    finally:
+        if not local:
+            for ref in pending:  # on a cluster: end the tasks now, not when Ray notices the driver is gone
+                ray.cancel(ref, force=True)
+        if started:
+            # A local instance: every process of it ends (no cancel first: cancelling tasks that a Ctrl-C
+            # already interrupted can abort the driver in Ray 2.60); a cluster: this driver disconnects.
+            ray.shutdown()
+            if sigterm is not None:
+                signal.signal(signal.SIGTERM, sigterm)

@@ -176,6 +176,31 @@ def add_task_args(p: argparse.ArgumentParser, default_suite: str | None, default
     p.add_argument("--tasks", default=None, help="comma-separated task names (see `anytraj tasks`); overrides --suite")
 
 
+def add_backend_args(p: argparse.ArgumentParser, unit: str) -> None:
+    """`--workers N`, `--backend local|ray`, `--ray-address ADDR` (see `anytraj.workers.map_unordered`)."""
+    from anytraj.workers import BACKENDS
+
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        help=f"how many {unit} at a time: local processes, or Ray tasks in flight",
+    )
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="local",
+        help="local: processes on this machine; ray: one Ray task per episode, on a Ray instance of --workers "
+        "CPUs started for the command, or on the cluster at --ray-address (default: %(default)s)",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="with --backend ray: the cluster to run on ('auto': the one `ray start` runs on this machine; "
+        "host:port; default: $RAY_ADDRESS, else a new local instance)",
+    )
+
+
 def parse_params(items: list[str] | None, flag: str = "--param") -> dict[str, Any]:
     """`--param win_size=21 --param strategy=chain` -> {"win_size": 21, "strategy": "chain"} (values as JSON, else text)."""
     params = {}

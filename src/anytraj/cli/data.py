@@ -8,6 +8,7 @@ import re
 from pathlib import Path
 
 from anytraj.cli.common import (
+    add_backend_args,
     add_task_args,
     fraction,
     name_list,
@@ -56,7 +57,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         env_name=args.env,
     )
-    report = collect(args.out, cfg, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite)
+    report = collect(args.out, cfg, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite,
+                     backend=args.backend, ray_address=args.ray_address)  # fmt: skip
     print(
         f"collected {report.episodes} episodes into {report.out} "
         f"({report.resumed_units} resumed from an earlier run); "
@@ -95,9 +97,8 @@ def cmd_annotate(args: argparse.Namespace) -> int:
         sampling=sampling,
         seed=args.seed,
     )
-    out = annotate(
-        args.dataset, cfg, out=args.out, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite
-    )
+    out = annotate(args.dataset, cfg, out=args.out, workers=args.workers, progress=not args.quiet,
+                   overwrite=args.overwrite, backend=args.backend, ray_address=args.ray_address)  # fmt: skip
     print(f"tracks written to {out}")
     return 0
 
@@ -153,7 +154,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--image-size", type=positive_int, default=128)
     p.add_argument("--max-steps", type=positive_int, default=500, help="episode horizon (Meta-World: 500)")
     p.add_argument("--out", type=Path, required=True, help="output HDF5 file, e.g. data/mw10.h5")
-    p.add_argument("--workers", type=positive_int, default=1, help="processes rolling out episodes")
+    add_backend_args(p, "episodes to roll out")
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -183,7 +184,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--noise-std", type=non_negative_float, default=0.02, help="resampling noise, normalized units")
     p.add_argument("--out", type=Path, default=None, help="sidecar path (default: DATASET with .tracks.h5)")
-    p.add_argument("--workers", type=positive_int, default=1)
+    add_backend_args(p, "episodes to track")
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", action="store_true")

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from anytraj.cli.common import (
+    add_backend_args,
     add_task_args,
     command_line,
     name_list,
@@ -35,9 +36,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         tasks = task_list(args, env_name)
     cfg = EvalConfig(tasks=tasks, episodes=args.episodes, seed=args.seed, horizon=args.horizon, videos=args.videos)
     out = args.out or Path(args.checkpoint) / f"eval_seed{args.seed}.json"
-    result = evaluate(
-        args.checkpoint, cfg, workers=args.workers, video_dir=out.with_suffix("") if args.videos else None
-    )
+    result = evaluate(args.checkpoint, cfg, workers=args.workers, video_dir=out.with_suffix("") if args.videos else None,
+                      backend=args.backend, ray_address=args.ray_address)  # fmt: skip
     print(
         f"{result['method']} policy {args.checkpoint}: {cfg.episodes} episodes per task, horizon {cfg.horizon}, seed {cfg.seed}"
     )
@@ -98,7 +98,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=positive_int, default=20, help="episodes per task")
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--horizon", type=positive_int, default=200, help="steps per episode before it counts as a failure")
-    p.add_argument("--workers", type=positive_int, default=1)
+    add_backend_args(p, "episodes to roll out")
     p.add_argument(
         "--videos",
         type=non_negative_int,

@@ -2,7 +2,7 @@
 
 Work is cut into one unit per (task, episode index). Each unit's seed depends only on the
 global seed, the task and the index (never on the worker that runs it), so the dataset is the
-same whatever `workers` is. Finished units are written atomically to `<out>.parts/`; an
+same whatever `workers` and the backend (local processes, Ray tasks) are. Finished units are written atomically to `<out>.parts/`; an
 interrupted run resumes from there, and the parts are merged into `<out>` at the end by
 copying their compressed chunks (no recompression).
 """
@@ -13,7 +13,6 @@ import json
 import os
 import shutil
 import time
-from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -24,7 +23,7 @@ from tqdm.auto import tqdm
 from anytraj.data.format import Dataset, DatasetWriter, Episode
 from anytraj.envs.base import SimulatorStateEnv
 from anytraj.envs.factory import DEFAULT_ENV, env_spec, make
-from anytraj.workers import worker_pool
+from anytraj.workers import check_backend, map_unordered
 
 COLLECT_STREAM = 0  # seed streams: collection and evaluation never share an episode seed
 EVAL_STREAM = 1
@@ -222,8 +221,11 @@ def collect(
     workers: int = 1,
     progress: bool = True,
     overwrite: bool = False,
+    backend: str = "local",
+    ray_address: str | None = None,
 ) -> CollectReport:
-    """Collect `cfg.episodes_per_task` successful expert episodes per task into `out`.
+    """Collect `cfg.episodes_per_task` successful expert episodes per task into `out`, on `workers`
+    local processes or Ray tasks (`backend`, see `anytraj.workers.map_unordered`): the same file either way.
 
     With `overwrite`, an existing `out` is replaced only once the new file is complete."""
     out = Path(out)
@@ -231,12 +233,13 @@ def collect(
         raise TypeError(f"cfg must be a CollectConfig, got {type(cfg).__name__}")
     if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    check_backend(backend, workers, ray_address)
     if out.is_dir():
         raise FileExistsError(f"--out {out} is a folder; give the dataset's file name, e.g. {out / 'data.h5'}")
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; remove it, pass --overwrite or choose another --out")
     out.parent.mkdir(parents=True, exist_ok=True)
-    parts = _parts_dir(out)
+    parts = _parts_dir(out).resolve()  # absolute: a Ray worker's working folder is not this one
     _check_resume_config(parts, cfg)
 
     units = [(task, ep) for task in cfg.tasks for ep in range(cfg.episodes_per_task)]
@@ -264,15 +267,10 @@ def collect(
             steps_per_s=f"{report.env_steps / (time.perf_counter() - start):.0f}",
         )
 
-    if workers <= 1:
-        for task, ep in todo:
-            record(_collect_unit(cfg_dict, task, ep, str(parts / _part_name(task, ep))))
-    else:
-        # Spawned workers (each opens its own EGL context) that end with this process, however it ends.
-        with worker_pool(workers) as pool:
-            futures = [pool.submit(_collect_unit, cfg_dict, t, e, str(parts / _part_name(t, e))) for t, e in todo]
-            for future in as_completed(futures):
-                record(future.result())
+    # In this process, on spawned workers (each opens its own EGL context) or as Ray tasks; none outlives this one.
+    jobs = [(cfg_dict, t, e, str(parts / _part_name(t, e))) for t, e in todo]
+    for result in map_unordered(_collect_unit, jobs, workers=workers, backend=backend, ray_address=ray_address):
+        record(result)
     bar.close()
     report.seconds = time.perf_counter() - start
     _merge_parts(out, parts, units, cfg)

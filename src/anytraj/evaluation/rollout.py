@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from tqdm.auto import tqdm
 
 from anytraj.config_io import write_json_atomic
 from anytraj.envs.collect import EVAL_STREAM, episode_seed
-from anytraj.workers import worker_pool
+from anytraj.workers import check_backend, map_unordered
 
 DEFAULT_HORIZON = 200
 
@@ -51,12 +50,20 @@ _POLICIES: dict = {}
 _ENVS: dict = {}
 
 
+def _checkpoint_stamp(path: str) -> tuple[int, ...]:
+    """Changes when the checkpoint at `path` is saved again: a Ray worker outlives one evaluation, and
+    must not roll out a policy it cached before the folder was rewritten."""
+    files = [Path(path) / name for name in ("config.json", "model.safetensors")]  # what load_policy reads
+    return tuple(f.stat().st_mtime_ns if f.exists() else -1 for f in files)
+
+
 def _policy(path: str):
     from anytraj.policies import load_policy
 
-    if path not in _POLICIES:
-        _POLICIES[path] = load_policy(path)
-    return _POLICIES[path]
+    stamp = _checkpoint_stamp(path)
+    if _POLICIES.get(path, (None,))[0] != stamp:
+        _POLICIES[path] = (stamp, load_policy(path))
+    return _POLICIES[path][1]
 
 
 def _init_worker() -> None:
@@ -116,7 +123,7 @@ def _eval_unit(policy_path: str, task: str, episode: int, cfg_dict: dict, video_
 
     cfg = EvalConfig(**cfg_dict)
     policy = _policy(policy_path)
-    key = (task, policy_path)
+    key = (task, policy_path, _POLICIES[policy_path][0])
     if key not in _ENVS:
         # The env the policy's dataset was collected in (its image size, cameras), only the policy's views
         env_args = policy.meta["env"]
@@ -146,42 +153,40 @@ def evaluate(
     workers: int = 1,
     video_dir: str | Path | None = None,
     progress: bool = True,
+    backend: str = "local",
+    ray_address: str | None = None,
 ) -> dict:
-    """Roll out every task `cfg.episodes` times; per-task and mean success as a JSON-ready dict."""
+    """Roll out every task `cfg.episodes` times, on `workers` local processes or Ray tasks (`backend`, see
+    `anytraj.workers.map_unordered`; the same results either way); per-task and mean success as a JSON-ready dict."""
     from anytraj.policies import load_policy
     from anytraj.training.rng import torch_threads
 
+    check_backend(backend, workers, ray_address)
     policy_path = str(Path(policy_path).resolve())
     # Loaded afresh (a run folder may hold a newly trained policy under the same path): fails early on a
     # broken checkpoint, in this process, and replaces what an earlier evaluation cached here.
-    _POLICIES[policy_path] = load_policy(policy_path)
+    _POLICIES[policy_path] = (_checkpoint_stamp(policy_path), load_policy(policy_path))
     for key in [k for k in _ENVS if k[1] == policy_path]:
         _ENVS.pop(key).close()
-    meta = _POLICIES[policy_path].meta
+    meta = _POLICIES[policy_path][1].meta
     trained_views = meta["views"]
     units = [(t, e) for t in cfg.tasks for e in range(cfg.episodes)]
     cfg_dict = asdict(cfg)
-    vdir = str(video_dir) if video_dir and cfg.videos > 0 else None
+    vdir = str(Path(video_dir).resolve()) if video_dir and cfg.videos > 0 else None  # absolute: for Ray workers
     if vdir:
         os.makedirs(vdir, exist_ok=True)
     results = []
     bar = tqdm(total=len(units), desc="eval", unit="ep", disable=not progress)
     start = time.perf_counter()
-    if workers <= 1:
-        # In this process, as in a worker: one torch thread (the same numbers either way), restored after.
-        with torch_threads(1):
-            for t, e in units:
-                results.append(_eval_unit(policy_path, t, e, cfg_dict, vdir))
-                bar.update(1)
-                bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
-    else:
-        # Spawned workers that end with this process, however it ends; one torch thread each.
-        with worker_pool(workers, initializer=_init_worker) as pool:
-            futures = [pool.submit(_eval_unit, policy_path, t, e, cfg_dict, vdir) for t, e in units]
-            for future in as_completed(futures):
-                results.append(future.result())
-                bar.update(1)
-                bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
+    # In this process, on spawned workers or as Ray tasks (none outlives this one), with one torch thread
+    # in each (the same numbers everywhere); this process's own thread count is restored after.
+    jobs = [(policy_path, t, e, cfg_dict, vdir) for t, e in units]
+    with torch_threads(1):
+        for result in map_unordered(_eval_unit, jobs, workers=workers, backend=backend, initializer=_init_worker,
+                                    ray_address=ray_address):  # fmt: skip
+            results.append(result)
+            bar.update(1)
+            bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
     bar.close()
     results.sort(key=lambda r: (cfg.tasks.index(r["task"]), r["episode"]))
     tasks = {}

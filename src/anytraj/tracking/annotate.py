@@ -14,7 +14,6 @@ import json
 import math
 import os
 import shutil
-from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,7 @@ from anytraj.data.tracks_sidecar import FINGERPRINT_ATTR, sidecar_path
 from anytraj.tracking.base import TrackContext
 from anytraj.tracking.registry import make_tracker
 from anytraj.tracking.sampling import SamplingConfig, sample_and_track
-from anytraj.workers import worker_pool
+from anytraj.workers import check_backend, map_unordered
 
 
 @dataclass
@@ -89,13 +88,17 @@ def annotate(
     workers: int = 1,
     progress: bool = True,
     overwrite: bool = False,
+    backend: str = "local",
+    ray_address: str | None = None,
 ) -> Path:
-    """Track every episode and view of `dataset`; returns the sidecar path.
+    """Track every episode and view of `dataset`, on `workers` local processes or Ray tasks (`backend`,
+    see `anytraj.workers.map_unordered`; the same tracks either way); returns the sidecar path.
 
     Every argument, the dataset and the tracker are checked before anything is written."""
     dataset = Path(dataset)
     out = Path(out) if out else sidecar_path(dataset)
     check_annotate_args(cfg, workers)
+    check_backend(backend, workers, ray_address)
     if out.resolve() == dataset.resolve():
         raise ValueError(f"--out {out} is the source dataset itself; the sidecar must be another file")
     if out.exists() and not overwrite:
@@ -119,7 +122,7 @@ def annotate(
     cfg = AnnotateConfig(cfg.tracker, cfg.tracker_params, views, cfg.sampling, cfg.seed)
     cfg_json = json.dumps(asdict(cfg), sort_keys=True)
 
-    parts = out.with_name(out.name + ".parts")
+    parts = out.with_name(out.name + ".parts").resolve()  # absolute, as the dataset: for Ray workers
     stamp = parts / "config.json"
     if stamp.exists() and stamp.read_text() != cfg_json:
         if any(parts.glob("demo_*.h5")):
@@ -138,16 +141,10 @@ def annotate(
         unit="ep",
         disable=not progress,
     )
-    if workers <= 1:
-        for demo in todo:
-            _annotate_episode(str(dataset), demo, cfg_json, str(parts / f"{demo}.h5"))
-            bar.update(1)
-    else:
-        with worker_pool(workers) as pool:  # spawned workers that end with this process, however it ends
-            futures = [pool.submit(_annotate_episode, str(dataset), d, cfg_json, str(parts / f"{d}.h5")) for d in todo]
-            for future in as_completed(futures):
-                future.result()
-                bar.update(1)
+    # In this process, on spawned workers or as Ray tasks; none outlives this one, however it ends.
+    jobs = [(str(dataset.resolve()), d, cfg_json, str(parts / f"{d}.h5")) for d in todo]
+    for _ in map_unordered(_annotate_episode, jobs, workers=workers, backend=backend, ray_address=ray_address):
+        bar.update(1)
     bar.close()
     _merge(out, parts, demos, dataset, cfg, fingerprint)
     shutil.rmtree(parts)

@@ -1,0 +1,206 @@
+"""`--backend ray` gives what the local backend gives: the same dataset, tracks and eval results.
+
+One Ray instance (2 CPUs, its files under the module's tmp folder) serves the in-process runs of
+`anytraj collect / annotate / eval` (CLI `main()`), compared byte for byte with the session's
+local runs (tests/conftest.py). One run in a subprocess starts its own instance, as the command
+does without --ray-address, and is interrupted like Ctrl-C in a terminal: every Ray process it
+started ends with it, and the rerun resumes from its part files to the same dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import logging
+import operator
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from anytraj.cli import main
+from anytraj.workers import BackendUnavailableError, check_backend, map_unordered, ray_worker_env
+
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network here
+ray = pytest.importorskip("ray")
+
+# The tiny_config of tests/conftest.py, as command-line options.
+TINY_COLLECT = ["--tasks", "reach,button-press-topdown", "--episodes-per-task", "2", "--labeled-per-task", "1",
+                "--image-size", "64", "--seed", "0", "--quiet"]  # fmt: skip
+RAY = ["--backend", "ray", "--workers", "2"]
+
+
+@pytest.fixture(scope="module")
+def ray_session(tmp_path_factory):
+    """A fresh local instance ("local": never one `ray start` left on this machine), shut down after."""
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
+             logging_level=logging.WARNING, object_store_memory=80 * 2**20,
+             _temp_dir=str(tmp_path_factory.mktemp("ray")))  # fmt: skip
+    yield
+    ray.shutdown()
+
+
+def _h5_digest(path: str | Path) -> dict[str, tuple]:
+    """Every group's and dataset's attributes, and every dataset's dtype, shape and bytes (hashed)."""
+    out: dict[str, tuple] = {}
+
+    def attrs(obj) -> tuple:
+        return tuple(sorted((k, np.asarray(v).tobytes()) for k, v in obj.attrs.items()))
+
+    def visit(name: str, obj) -> None:
+        if isinstance(obj, h5py.Dataset):
+            data = hashlib.sha256(np.ascontiguousarray(obj[()]).tobytes()).hexdigest()
+            out[name] = (str(obj.dtype), obj.shape, data, attrs(obj))
+        else:
+            out[name] = ("group", attrs(obj))
+
+    with h5py.File(path, "r") as f:
+        out["/"] = ("group", attrs(f))
+        f.visititems(visit)
+    return out
+
+
+# ----------------------------------------------------------------------------- same results
+
+
+def test_annotate_on_ray_writes_the_local_sidecar(ray_session, tiny_dataset, tiny_tracks, tmp_path):
+    out = tmp_path / "ray.tracks.h5"
+    args = ["annotate", tiny_dataset, "--grid-size", "8", "--num-points", "48", "--quiet", *RAY, "--out", str(out)]
+    assert main(args) == 0
+    assert _h5_digest(out) == _h5_digest(tiny_tracks)
+
+
+def test_eval_on_ray_gives_the_local_results_and_videos(ray_session, tiny_policies, tmp_path):
+    """ATM (track transformer + policy): the predicted tracks drawn in the videos are the same too."""
+    results = {}
+    for name, backend in (("local", ["--workers", "1"]), ("ray", RAY)):
+        out = tmp_path / name / "eval.json"
+        args = ["eval", str(tiny_policies["atm"]), "--tasks", "reach", "--episodes", "2", "--horizon", "6",
+                "--videos", "1", "--out", str(out), *backend]  # fmt: skip
+        assert main(args) == 0
+        results[name] = json.loads(out.read_text())
+    videos = {}
+    for name, result in results.items():
+        result.pop("seconds")
+        for episode in result["episodes"]:
+            episode.pop("seconds")
+            if episode["video"]:
+                path = Path(episode.pop("video"))
+                assert path.parent == tmp_path / name / "eval"
+                videos.setdefault(name, {})[path.name] = path.read_bytes()
+            else:
+                episode.pop("video")
+    assert results["ray"] == results["local"]
+    assert list(videos["local"]) == ["reach_ep00_fail.mp4"]
+    assert videos["ray"] == videos["local"]
+
+
+def test_a_job_error_is_raised_as_itself_and_workers_get_the_env(ray_session, monkeypatch):
+    with pytest.raises(ZeroDivisionError):
+        list(map_unordered(operator.truediv, [(1, 1), (1, 0)], workers=2, backend="ray"))
+    monkeypatch.setenv("ANYTRAJ_INFERENCE_PRECISION", "fp32")
+    names = ["MUJOCO_GL", "HF_HUB_OFFLINE", "OMP_NUM_THREADS", "ANYTRAJ_INFERENCE_PRECISION"]
+    seen = sorted(map_unordered(os.getenv, [(n,) for n in names], workers=2, backend="ray"))
+    assert seen == sorted([os.environ["MUJOCO_GL"], os.environ["HF_HUB_OFFLINE"], "1", "fp32"])
+    assert ray_worker_env()["ANYTRAJ_INFERENCE_PRECISION"] == "fp32"
+
+
+def test_bad_backend_options_fail_before_anything_is_written(tmp_path, monkeypatch, capsys):
+    with pytest.raises(ValueError, match="--backend"):
+        check_backend("dask")
+    with pytest.raises(ValueError, match="needs --backend ray"):
+        check_backend("local", 2, ray_address="auto")
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
+    out = tmp_path / "data.h5"
+    assert main(["collect", *TINY_COLLECT, *RAY, "--out", str(out)]) == 2
+    assert "pip install 'ray==" in capsys.readouterr().err
+    with pytest.raises(BackendUnavailableError) as error:
+        check_backend("ray")
+    assert isinstance(error.value, ImportError)
+    assert not list(tmp_path.iterdir())
+
+
+# ----------------------------------------------------------------------------- collect: Ctrl-C and resume
+
+
+def _stat(pid: int) -> tuple[str, int] | None:
+    """(state letter, ppid) of a process, None when it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    return fields[0], int(fields[1])
+
+
+def _descendants(root: int) -> set[int]:
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and (stat := _stat(int(entry.name))) is not None:
+            children.setdefault(stat[1], []).append(int(entry.name))
+    found, todo = set(), [root]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.add(child)
+            todo.append(child)
+    return found
+
+
+def _alive(pid: int) -> bool:
+    stat = _stat(pid)
+    return stat is not None and stat[0] not in ("Z", "X")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
+    ray_session, tiny_dataset, tmp_path, tmp_path_factory, capsys
+):
+    """The first run starts its own Ray instance and is interrupted once it wrote a part; the rerun
+    (in this process, on the module's instance) finishes it."""
+    out, parts = tmp_path / "data.h5", tmp_path / "data.h5.parts"
+    args = ["collect", *TINY_COLLECT, *RAY, "--out", str(out)]
+    env = {**os.environ, "RAY_TMPDIR": str(tmp_path_factory.mktemp("ray_cli"))}
+    proc = subprocess.Popen([sys.executable, "-m", "anytraj.cli", *args], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)  # fmt: skip
+    started: set[int] = set()  # the driver's Ray processes: head, raylet, agents, workers
+    try:
+        deadline = time.monotonic() + 120
+        while not list(parts.glob("*.h5")):
+            assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+            assert time.monotonic() < deadline, "no part file after 120 s"
+            started |= _descendants(proc.pid)
+            time.sleep(0.1)
+        started |= _descendants(proc.pid)
+        assert len(started) >= 4, started
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole foreground group
+        assert proc.wait(timeout=60) == 130, proc.stderr.read().decode()[-3000:]
+        assert "run the same command again to resume" in proc.stderr.read().decode()
+        deadline = time.monotonic() + 15
+        while [p for p in started if _alive(p)] and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [p for p in started if _alive(p)], "Ray processes outlived the interrupted command"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        for pid in started:  # never leave one behind, even when an assertion failed
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        proc.stderr.close()
+    assert not out.exists()
+
+    capsys.readouterr()
+    assert main(args) == 0  # resumes, here on the module's Ray instance
+    done = int(capsys.readouterr().out.split("(")[1].split()[0])
+    assert 1 <= done <= 4, "the rerun resumed nothing"
+    assert _h5_digest(out) == _h5_digest(tiny_dataset)
+    assert not parts.exists()
+    assert ray.is_initialized()  # the caller's session is used, not shut down
