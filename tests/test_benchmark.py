@@ -199,12 +199,22 @@ def test_the_committed_mw10_results_are_current_and_extendable(tmp_path):
     cfg = dataclass_from_dict(BenchmarkConfig, {**recorded["config"], "results": str(root)}, check_types=False)
     store = ResultsStore(root)
     plan = plan_benchmark(cfg, tmp_path / "run", store, progress=False)
-    assert [(m.name, s) for m, s, *_ in plan.runs] == [("atm", 0), ("bc", 0), ("atm", 1), ("bc", 1)]
+    runs = [(m.name, s) for m, s, *_ in plan.runs]
+    assert {("atm", 0), ("bc", 0), ("atm", 1), ("bc", 1)} <= set(runs)
+    current = 0
     for method, seed, _, evaluation, offline in plan.runs:
         entry = store.matching(method.name, seed, evaluation.fp)
-        assert entry is not None and entry["offline_fingerprint"] == offline.fp, (method.name, seed)
+        if method.name in ("atm", "bc"):  # the comparison every later method joins
+            assert entry is not None, (method.name, seed)
+        if entry is not None:
+            assert entry["offline_fingerprint"] == offline.fp, (method.name, seed)
+            current += 1
+    assert current == len(store.entries())  # no stored entry is stale (a method still running has none yet)
     assert store.upstream("track_transformer", plan.upstream["track_transformer"].fp) is not None
     assert store.upstream("track_eval", plan.track_eval.fp) is not None
+    for kind, step in plan.upstream.items():  # every other stored pre-training stage is today's too
+        if store.upstream_dir(kind).exists():
+            assert store.upstream(kind, step.fp) is not None, kind
     # ... and a new method's entries would join this report: they share its protocol
     assert all(e["protocol_fingerprint"] == plan.protocol for e in store.entries())
     # the results written before entries existed still render with today's report code
