@@ -17,7 +17,10 @@ $(STAMP): pyproject.toml scripts/install_system_deps.sh
 	$(BIN)/pip install -q --upgrade pip >/dev/null
 	# The CPU wheel of torch on this machine's disk; installed first so no dependency pulls CUDA.
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e ".[dev]"
+	$(BIN)/pip install -q -e ".[dev,robosuite]"
+	# robosuite (envs/robosuite) without its dependencies, which would add opencv-python beside the
+	# headless OpenCV; the ones it needs are the `robosuite` extra of pyproject.toml.
+	$(BIN)/pip install -q --no-deps robosuite==1.4.1
 	touch $(STAMP)
 
 demo: $(STAMP)

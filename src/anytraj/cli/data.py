@@ -38,11 +38,13 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from anytraj.envs import available_envs
+    from anytraj.envs import available_envs, env_spec
     from anytraj.envs.collect import CollectConfig, collect
 
     if args.env not in available_envs():
         raise ValueError(f"--env {args.env!r}: unknown simulator; expected one of {available_envs()}")
+    if args.suite is None and args.tasks is None:  # the chosen simulator's own default suite
+        args.suite = env_spec(args.env).default_suite
     if args.labeled_per_task > args.episodes_per_task:
         raise ValueError(
             f"--labeled-per-task {args.labeled_per_task} exceeds --episodes-per-task {args.episodes_per_task}"
@@ -137,7 +139,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--env", default=DEFAULT_ENV, help=f"simulator: one of {', '.join(available_envs())} (default: %(default)s)"
     )
-    add_task_args(p, default_suite=env_spec(DEFAULT_ENV).default_suite)
+    defaults = ", ".join(f"{env}: {env_spec(env).default_suite}" for env in available_envs())
+    add_task_args(p, default_suite=None, default_help=f"the simulator's own, {defaults}")
     p.add_argument("--episodes-per-task", type=positive_int, default=60)
     p.add_argument(
         "--labeled-per-task",

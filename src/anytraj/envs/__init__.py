@@ -6,8 +6,8 @@ registers every built-in one (cheaply: simulator packages load when an env is bu
 
 from __future__ import annotations
 
-# `metaworld` registers itself with the factory on import (see its __init__).
-from anytraj.envs import metaworld  # noqa: F401
+# Each simulator folder registers itself with the factory on import (see its __init__).
+from anytraj.envs import metaworld, robosuite  # noqa: F401
 from anytraj.envs.base import Obs, RobotEnv, SimulatorStateEnv
 from anytraj.envs.factory import (
     DEFAULT_ENV,

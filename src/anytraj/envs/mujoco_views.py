@@ -46,11 +46,17 @@ class MujocoViews:
         height: int,
         width: int,
         rotate_180: frozenset[str] = frozenset(),
+        hidden_geom_groups: tuple[int, ...] = (),
     ) -> None:
         self.model, self.data = model, data
         self.cameras = dict(cameras)
         self.height, self.width = height, width
         self.rotate_180 = rotate_180  # camera names whose image MuJoCo renders upside-down
+        # Geom groups left out of every render (robosuite: group 0, its collision meshes).
+        self.hidden_geom_groups = tuple(hidden_geom_groups)
+        self._option = mujoco.MjvOption()
+        for group in self.hidden_geom_groups:
+            self._option.geomgroup[group] = 0
         known = {model.camera(i).name for i in range(model.ncam)}
         for view, cam in self.cameras.items():
             if cam not in known:
@@ -71,7 +77,7 @@ class MujocoViews:
     # -- rendering -----------------------------------------------------------------------
     def _render_with(self, renderer: mujoco.Renderer, view: str) -> np.ndarray:
         cam = self.cameras[view]
-        renderer.update_scene(self.data, camera=cam)
+        renderer.update_scene(self.data, camera=cam, scene_option=self._option)
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         image = renderer.render()
