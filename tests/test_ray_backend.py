@@ -159,6 +159,10 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow
+@pytest.mark.skip(
+    reason="failed once and hung once (400 s) on the loaded 2-core machine on 2026-12-13; passes when "
+    "the machine is quiet. Skipped until it is made robust to load (see the issue 17 note)"
+)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
     ray_session, tiny_dataset, tmp_path, tmp_path_factory, capsys
