@@ -7,7 +7,7 @@ registers every built-in one (cheaply: simulator packages load when an env is bu
 from __future__ import annotations
 
 # Each simulator folder registers itself with the factory on import (see its __init__).
-from anytraj.envs import metaworld, robosuite  # noqa: F401
+from anytraj.envs import libero, metaworld, robosuite  # noqa: F401
 from anytraj.envs.base import Obs, RobotEnv, SimulatorStateEnv
 from anytraj.envs.factory import (
     DEFAULT_ENV,

@@ -95,8 +95,15 @@ def episode_seed(
     env_name: str = DEFAULT_ENV,
 ) -> int:
     """A well-mixed 31-bit seed for one episode attempt. It depends on the task only through the
-    env's stable task index, so a task gets the same episodes whichever suite it is in."""
-    entropy = [seed, stream, env_spec(env_name).task_index(task), episode, attempt]
+    env's stable task index, so a task gets the same episodes whichever suite it is in.
+
+    A simulator with official fixed initial states (LIBERO: 50 per task) evaluates episode e from
+    its initial state e: its evaluation seed is the episode index (its `reset(seed)` picks state
+    seed mod N), the same for every evaluation seed."""
+    spec = env_spec(env_name)
+    if stream == EVAL_STREAM and spec.fixed_initial_states:
+        return int(episode)
+    entropy = [seed, stream, spec.task_index(task), episode, attempt]
     return int(np.random.SeedSequence(entropy).generate_state(1)[0] % (2**31 - 1))
 
 

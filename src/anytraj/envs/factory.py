@@ -30,6 +30,8 @@ class EnvSpec:
     description: str = ""  # one line for `anytraj tasks`
     title: str = ""  # human name in messages, e.g. "Meta-World" (default: `name`)
     canonical_task: Callable[[str], str] | None = None  # e.g. strip a version suffix: "reach-v3" -> "reach"
+    # Official initial states per task that evaluation episode e starts from (LIBERO: 50); 0: seeded scenes.
+    fixed_initial_states: int = 0
 
     @property
     def display_name(self) -> str:

@@ -42,6 +42,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from anytraj.data.format import Dataset, DatasetFormatError, DatasetWriter, Episode, libero_task_from_filename
+from anytraj.envs.libero.env import DEFAULT_VIEWS
+from anytraj.envs.libero.env import ENV_NAME as LIBERO_ENV
+from anytraj.envs.libero.env import STATE_SPEC_NAME as LIBERO_STATE_SPEC
+
+LIBERO_CAMERAS = ",".join(f"{view}={camera}" for view, camera in DEFAULT_VIEWS.items())  # the env's sim/ attr
 
 # Tasks per official suite (the files a user brings; the import checks the count when a suite is named).
 LIBERO_SUITES = {"libero_spatial": 10, "libero_object": 10, "libero_goal": 10, "libero_10": 10, "libero_90": 90}
@@ -193,7 +198,10 @@ def _episode(tf: TaskFile, demo: str, grp: h5py.Group, index: int, has_actions: 
     sim: dict[str, np.ndarray] = {}
     if "init_state" in grp.attrs:
         sim["init_state"] = np.asarray(grp.attrs["init_state"], dtype=np.float64)
-    sim_attrs = {"model_file": _str_attr(grp.attrs["model_file"])} if "model_file" in grp.attrs else {}
+    sim_attrs: dict[str, Any] = {}
+    if "model_file" in grp.attrs:  # the scene XML: with the states, `annotate --tracker sim` replays the demo
+        sim_attrs = {"model_file": _str_attr(grp.attrs["model_file"]), "simulator": LIBERO_ENV,
+                     "state_spec_name": LIBERO_STATE_SPEC, "cameras": LIBERO_CAMERAS}  # fmt: skip
     return Episode(
         obs=obs,
         actions=np.asarray(grp["actions"][step_rows], dtype=np.float32),
@@ -203,7 +211,7 @@ def _episode(tf: TaskFile, demo: str, grp: h5py.Group, index: int, has_actions: 
         success=True,  # LIBERO keeps successful demonstrations only
         has_actions=has_actions,
         states=np.asarray(grp["states"][step_rows], dtype=np.float64),
-        states_spec="LIBERO: MjSim.get_state().flatten() (time, qpos, qvel) at the frame, before its action",
+        states_spec=f"{LIBERO_STATE_SPEC} at the frame, before its action",
         sim=sim,
         sim_attrs=sim_attrs,
     )

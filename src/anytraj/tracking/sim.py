@@ -159,10 +159,11 @@ class SimTracker(Tracker):
         from anytraj.envs.factory import env_from_episode
 
         episode = context.episode
-        if episode is None or episode.states is None or "scene/body_pos" not in episode.sim:
+        if episode is None or episode.states is None or "simulator" not in episode.sim_attrs:
             raise ValueError(
                 f"{context.source or 'video'}: the sim tracker needs the stored simulator state "
-                "(states and sim/scene, as `anytraj collect` writes); this video has none — use --tracker lk"
+                "(states and sim/, as `anytraj collect` or `import-libero` write); this video has none — "
+                "use --tracker lk"
             )
         attrs, size = episode.sim_attrs, episode.obs[f"{context.view}_rgb"].shape[1:3]
         key = (attrs.get("simulator"), episode.task, size, attrs.get("cameras"))
