@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from anytraj.cli import main
 from anytraj.data.format import Dataset
 from anytraj.data.tracks_sidecar import TrackSidecar
 from anytraj.envs import env_from_episode, env_spec, make, resolve_tasks
@@ -181,6 +182,20 @@ def test_annotate_sim_gives_tracks_for_every_imported_demo(imported, tmp_path):
             for view in ("agentview", "eye_in_hand"):
                 points, vis = tracks.tracks(demo, view)
                 assert points.shape == (ds.length(demo), 16, 2) and np.isfinite(points).all() and vis.any()
+
+
+def test_the_tiny_benchmark_runs_end_to_end_on_imported_libero_data(imported, tmp_path, capsys):
+    """`anytraj benchmark --dataset` on import-libero's output: the env comes from the dataset, tracks from
+    the stored states (sim), ATM and BC train and are evaluated from LIBERO's initial states 0.."""
+    out = tmp_path / "bench"
+    args = ["benchmark", "--preset", "tiny", "--tasks", TASK, "--dataset", str(imported), "--out", str(out),
+            "--methods", "atm,bc", "--seeds", "1", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert sorted(results["methods"]) == ["atm", "bc"] and results["config"]["env"] == "libero"
+    evaluation = json.loads((out / "evals" / "seed0" / "atm.json").read_text())
+    assert [e["seed"] for e in evaluation["episodes"]] == [0]  # episode 0 from official initial state 0
+    assert "| open_the_middle_drawer_of_the_cabinet |" in capsys.readouterr().out
 
 
 # -- a LIBERO demonstration file, written as LIBERO's scripts/create_dataset.py writes one --------------

@@ -26,6 +26,12 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         "ablations": name_list(args.ablations, "--ablations"),
     }
     overrides.update({k: v for k, v in flags.items() if v is not None})
+    if args.dataset and not args.env:  # a given dataset names its simulator (e.g. import-libero's "libero")
+        from anytraj.data.format import Dataset
+        from anytraj.envs import env_name_of
+
+        with Dataset(args.dataset) as ds:
+            overrides["env"] = env_name_of(ds.env_args)
     if args.suite and not args.tasks:
         overrides["tasks"] = None  # a suite on the command line replaces the preset's task list
     cfg = benchmark_config(args.preset, **overrides)
@@ -67,7 +73,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--env",
         default=None,
-        help=f"simulator: one of {', '.join(available_envs())} (default: the preset's, {DEFAULT_ENV})",
+        help=f"simulator: one of {', '.join(available_envs())} (default: the one --dataset was recorded in, else the preset's, {DEFAULT_ENV})",
     )
     p.add_argument("--suite", default=None, help="a suite of the env, e.g. mw3, mw10 or mt50 (default: the preset's)")
     p.add_argument("--tasks", default=None, help="comma-separated tasks instead of a suite")

@@ -84,6 +84,7 @@ class TaskFile:
     image_convention: str
     demos: list[str]  # in file order (demo_0, demo_1, ...)
     data_attrs: dict[str, Any]
+    image_size: tuple[int, int]  # (H, W) of the first demonstration's frames
 
 
 def is_libero_file(attrs: Any) -> bool:
@@ -151,9 +152,10 @@ def check_task_file(path: Path, cfg: LiberoImportConfig) -> TaskFile:
             raise DatasetFormatError(f"{where}: data holds no demonstrations")
         for demo in demos:
             _check_demo(where, demo, f["data"][demo], cfg.alignment)
+        size = tuple(int(n) for n in f["data"][demos[0]]["obs/agentview_rgb"].shape[1:3])
     task, fallback = libero_task_from_filename(path)
     plain = {k: _str_attr(v) if isinstance(v, bytes | str) else v for k, v in attrs.items()}
-    return TaskFile(path, task, _instruction(attrs, fallback), convention, demos, plain)
+    return TaskFile(path, task, _instruction(attrs, fallback), convention, demos, plain, size)
 
 
 def _check_demo(where: str, demo: str, grp: h5py.Group, alignment: str) -> None:
@@ -243,8 +245,12 @@ def import_libero(
     short = {tf.task: len(tf.demos) for tf in files if len(tf.demos) < cfg.labeled_per_task}
     if short:
         raise ValueError(f"{source}: fewer than labeled_per_task={cfg.labeled_per_task} demonstrations in {short}")
+    height, width = files[0].image_size
     env_args = {
-        "env_name": "libero",
+        "env_name": LIBERO_ENV,
+        "type": LIBERO_ENV,
+        # what `anytraj.envs.make("libero", task, **env_kwargs)` needs to evaluate policies trained on this
+        "env_kwargs": {"image_size": height if height == width else [height, width], "views": dict(DEFAULT_VIEWS)},
         "suite": cfg.suite,
         "tasks": tasks,
         "image_convention": "upright",
