@@ -1,0 +1,521 @@
+"""UniPi and UniPi-Replan: the video diffusion model (shapes, v-prediction loss, DDIM sampling, EMA), its
+upstream stages and their held-out check, the goal-conditioned dataset, plan following, and both policies
+in the tiny benchmark."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from anytraj.benchmark.pipeline import benchmark_config, plan_benchmark, run_benchmark, stage_budget
+from anytraj.data.format import Dataset
+from anytraj.data.policy_windows import Normalizer, PolicyWindowConfig
+from anytraj.data.splits import held_out_videos, training_videos
+from anytraj.envs.collect import CollectConfig, collect
+from anytraj.policies import load_policy, policy_config, train_policy
+from anytraj.policies.factory import policy_spec, training_data
+from anytraj.policies.unipi import video_model
+from anytraj.policies.unipi.configuration_unipi import VideoModelConfig, video_model_config
+from anytraj.policies.unipi.modeling_unipi import VideoDiffusionModel, ema_decay, resize_frames
+from anytraj.policies.unipi.policy import GoalWindowDataset, UniPiPolicy, sample_goal
+from anytraj.policies.upstream import UpstreamRun
+from anytraj.training.config import TrainConfig
+
+TASKS = ["reach", "button-press-topdown"]
+TINY_POLICY = {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32, "temporal_depth": 1,
+               "temporal_heads": 2, "head_hidden": 64, "frame_history": 2, "dropout": 0.0}  # fmt: skip
+
+
+def _train_cfg(out: Path, steps: int, batch: int = 4) -> TrainConfig:
+    return TrainConfig(out_dir=str(out), max_steps=steps, batch_size=batch, lr=1e-3, warmup_steps=0, precision="fp32",
+                       progress=False, tensorboard=False, log_every=1)  # fmt: skip
+
+
+def _batch(config: VideoModelConfig, B: int = 4, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    s, N = config.image_size, config.num_frames
+    return {"cond": torch.rand(B, 3, s, s, generator=g), "frames": torch.rand(B, N, 3, s, s, generator=g),
+            "text_emb": torch.randn(B, config.text_dim, generator=g)}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def videos(tmp_path_factory) -> str:
+    """2 tasks x 4 episodes at 64 px: per task 1 labeled, 2 action-free training videos, 1 held out (valid)."""
+    path = tmp_path_factory.mktemp("videos") / "videos.h5"
+    collect(path, CollectConfig(tasks=TASKS, episodes_per_task=4, labeled_per_task=1, image_size=64, seed=0),
+            workers=1, progress=False)  # fmt: skip
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def tiny_stage_preset():
+    """The benchmark's video-model stages at the tiny preset (16 px, 62 k parameters) instead of "small"."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(video_model, "STAGE_PRESET", "tiny")
+        yield
+
+
+@pytest.fixture(scope="module")
+def stages(videos, tiny_stage_preset, tmp_path_factory) -> dict[str, tuple[Path, dict]]:
+    """Both video-model stages as the benchmark runs them (tiny budget), at the tiny preset: kind -> (checkpoint, summary)."""
+    out = {}
+    for kind in (video_model.PLAN_KIND, video_model.REPLAN_KIND):
+        run_dir = tmp_path_factory.mktemp(kind)
+        config = video_model.stage_config(kind, stage_budget(benchmark_config("tiny", labeled_per_task=1)))
+        assert config["preset"] == "tiny"
+        summary = video_model.run_stage(UpstreamRun(Path(videos), run_dir, config, progress=False))
+        out[kind] = (video_model.stage_checkpoint(run_dir), summary)
+    return out
+
+
+@pytest.fixture(scope="module")
+def policies(videos, stages, tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("unipi")
+    upstream = {kind: checkpoint for kind, (checkpoint, _) in stages.items()}
+    return {name: train_policy(name, videos, _train_cfg(root / name, 3), upstream=upstream, labeled_per_task=1,
+                               overrides=TINY_POLICY).last_path for name in ("unipi", "unipi_replan")}  # fmt: skip
+
+
+# -- the video model ------------------------------------------------------------------------------------
+
+
+def test_the_video_model_stacks_the_frames_and_reads_its_condition_frame_text_and_step():
+    torch.manual_seed(0)
+    config = video_model_config("tiny", "plan")
+    model = VideoDiffusionModel(config).eval()
+    unet = model.net.unet
+    assert unet.config.in_channels == 3 + 3 * 7 and unet.config.out_channels == 3 * 7
+    assert unet.config.class_embed_type == "identity"  # the instruction is added to the timestep embedding
+    batch = _batch(config, B=2)
+    x = torch.cat([batch["cond"] * 2 - 1, batch["frames"].flatten(1, 2) * 2 - 1], dim=1)
+    steps, text = torch.tensor([10, 60]), batch["text_emb"]
+    with torch.no_grad():
+        # GroupNorm and a zero-initialized output conv: perturb the last layer to see every input's effect
+        torch.nn.init.normal_(unet.conv_out.weight, std=0.1)
+        out = model.net(x, steps, text)
+        assert out.shape == (2, 21, 16, 16)
+        assert not torch.allclose(model.net(x, steps, text + 1.0), out)  # the instruction
+        assert not torch.allclose(model.net(x, steps + 5, text), out)  # the diffusion step
+        moved = x.clone()
+        moved[:, :3] += 0.5  # the condition frame
+        assert not torch.allclose(model.net(moved, steps, text), out)
+        # samples are independent of their batch (GroupNorm, no batch statistics)
+        torch.testing.assert_close(model.net(x[:1], steps[:1], text[:1]), out[:1], atol=1e-5, rtol=1e-4)
+    replan = VideoDiffusionModel(video_model_config("tiny", "replan"))
+    assert replan.net.unet.config.in_channels == 6 and replan.config.frame_stride == 8
+    small = video_model_config("small", "plan")
+    assert small.image_size == 32 and small.block_out_channels == (32, 64, 64) and small.train_timesteps == 100
+    assert small.beta_schedule == "squaredcos_cap_v2" and small.text_drop_prob == 0.1
+    with pytest.raises(ValueError, match="not multiples of norm_groups"):
+        VideoModelConfig(width=12)
+    with pytest.raises(ValueError, match="must be divisible by 2"):
+        VideoModelConfig(image_size=30)
+
+
+def test_the_loss_is_min_snr_weighted_v_prediction_and_decreases_on_a_tiny_batch():
+    torch.manual_seed(0)
+    config = video_model_config("tiny", "plan", text_drop_prob=0.0)
+    model = VideoDiffusionModel(config)
+    # smooth frames that drift to the right: something a UNet can learn in a few steps
+    g = torch.Generator().manual_seed(0)
+    cond = torch.nn.functional.interpolate(torch.rand(4, 3, 4, 4, generator=g), size=16, mode="bilinear")
+    batch = {"cond": cond, "frames": torch.stack([torch.roll(cond, k, dims=-1) for k in range(1, 8)], dim=1),
+             "text_emb": torch.randn(4, 384, generator=g)}  # fmt: skip
+    # the target is v = sqrt(abar) eps - sqrt(1 - abar) x0 (diffusers' get_velocity), weight min(SNR, 5) / (SNR + 1)
+    x0, noise, steps = torch.randn(2, 21, 16, 16), torch.randn(2, 21, 16, 16), torch.tensor([3, 90])
+    abar = model.train_scheduler.alphas_cumprod[steps].view(-1, 1, 1, 1)
+    expected = abar.sqrt() * noise - (1 - abar).sqrt() * x0
+    torch.testing.assert_close(model.train_scheduler.get_velocity(x0, noise, steps), expected)
+    assert model.alphas_cumprod[0] > 0.99 and model.alphas_cumprod[-1] < 1e-3  # the cosine schedule's ends
+
+    def fixed_loss() -> float:  # the same noise and steps every time
+        with torch.no_grad():
+            return model.loss_terms(batch, generator=torch.Generator().manual_seed(1))["loss"].item()
+
+    before = fixed_loss()
+    optimizer = torch.optim.Adam(model.net.parameters(), lr=3e-3)
+    model.train()
+    for _ in range(25):
+        loss, metrics = model(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        assert set(metrics) == {"loss", "v_mse"}
+    assert fixed_loss() < 0.85 * before
+
+
+def test_ddim_sampling_is_shaped_seeded_and_runs_the_configured_steps():
+    torch.manual_seed(0)
+    config = video_model_config("tiny", "plan", sample_steps=3)
+    model = VideoDiffusionModel(config).eval()
+    torch.nn.init.normal_(model.ema.unet.conv_out.weight, std=0.1)
+    batch = _batch(config, B=2)
+    calls = []
+    handle = model.ema.register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
+    out = model.sample(batch["cond"], batch["text_emb"], generator=torch.Generator().manual_seed(0))
+    assert out.shape == (2, 7, 3, 16, 16) and out.min() >= 0.0 and out.max() <= 1.0
+    assert calls == [2, 2, 2]  # three DDIM steps, one pass each without guidance
+    again = model.sample(batch["cond"], batch["text_emb"], generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(again, out, rtol=0, atol=0)
+    other = model.sample(batch["cond"], batch["text_emb"], generator=torch.Generator().manual_seed(1))
+    assert not torch.allclose(other, out)
+    calls.clear()
+    guided = model.sample(batch["cond"], batch["text_emb"], steps=5, guidance_scale=3.0,
+                          generator=torch.Generator().manual_seed(0))  # fmt: skip
+    assert calls == [4] * 5 and guided.shape == out.shape  # the null-text pass rides in the same batch
+    handle.remove()
+    # a 64 px condition frame is area-resized to the model's 16 px
+    big = torch.rand(1, 3, 64, 64)
+    torch.testing.assert_close(resize_frames(big, 16), big.view(1, 3, 16, 4, 16, 4).mean(dim=(3, 5)))
+    assert model.sample(big, batch["text_emb"][:1]).shape == (1, 7, 3, 16, 16)
+
+
+def test_the_ema_follows_diffusers_decay_and_the_export_samples_with_it():
+    from diffusers.training_utils import EMAModel
+
+    config = video_model_config("tiny", "replan")
+    reference = EMAModel([torch.nn.Parameter(torch.zeros(1))], power=0.75, inv_gamma=1.0, decay=0.999,
+                         min_decay=0.0, use_ema_warmup=True)  # fmt: skip
+    for step in (0, 1, 5, 100, 10**6):
+        assert math.isclose(ema_decay(step, config), reference.get_decay(step + 1), rel_tol=1e-12, abs_tol=1e-15)
+    torch.manual_seed(0)
+    model = VideoDiffusionModel(config)
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.5)
+    batch = _batch(config)
+    model.train()
+    for _ in range(3):
+        loss, _ = model(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert int(model.ema_step) == 3 and all(not p.requires_grad for p in model.ema.parameters())
+    live = dict(model.net.named_parameters())
+    assert any(not torch.equal(p, live[n]) for n, p in model.ema.named_parameters())
+    sampler = model.sampler()
+    assert sampler.ema is None and not sampler.config.use_ema
+    for name, p in sampler.net.named_parameters():
+        torch.testing.assert_close(p, dict(model.ema.named_parameters())[name], rtol=0, atol=0)
+    generator = torch.Generator
+    torch.testing.assert_close(sampler.sample(batch["cond"], batch["text_emb"], generator=generator().manual_seed(0)),
+                               model.sample(batch["cond"], batch["text_emb"], generator=generator().manual_seed(0)))  # fmt: skip
+
+
+def test_clips_are_spaced_to_the_episode_end_or_by_the_stride(videos):
+    np.testing.assert_array_equal(video_model.clip_indices(50, 0, 7, None), [7, 14, 21, 28, 35, 42, 49])
+    np.testing.assert_array_equal(video_model.clip_indices(40, 10, 7, None), [14, 18, 22, 26, 30, 34, 39])
+    np.testing.assert_array_equal(video_model.clip_indices(50, 45, 3, 8), [49, 49, 49])
+    np.testing.assert_array_equal(video_model.clip_indices(50, 8, 1, 8), [16])
+    with Dataset(videos) as ds:
+        demos = training_videos(ds)
+        assert not set(demos) & set(held_out_videos(ds))
+        texts = {str(ds.attrs(d)["instruction"]) for d in demos}
+        ep = ds.episode(demos[0], keys=["agentview_rgb"])
+    config = video_model_config("tiny", "plan", random_start=False)
+    data = video_model.VideoClipDataset(Path(videos), demos, config, {t: np.zeros(384, np.float32) for t in texts})
+    assert len(data) == len(demos)
+    item = data[0]
+    assert item["cond"].shape == (3, 16, 16) and item["frames"].shape == (7, 3, 16, 16)
+    frames = torch.from_numpy(ep.obs["agentview_rgb"]).permute(0, 3, 1, 2).float() / 255  # (T, 3, 64, 64)
+    small = (resize_frames(frames, 16) * 255).round() / 255  # area-resized, kept as uint8
+    torch.testing.assert_close(item["frames"], small[video_model.clip_indices(ep.length, 0, 7, None)])
+    torch.testing.assert_close(item["cond"], small[0])
+    data.config = video_model_config("tiny", "plan")  # random start: drawn anew from (seed, epoch, index)
+    conds = []
+    for epoch in range(4):
+        data.set_epoch(epoch)
+        conds.append(data[0]["cond"])
+        torch.testing.assert_close(data[0]["cond"], conds[-1])
+    assert any(not torch.equal(conds[0], c) for c in conds[1:])
+
+
+def test_the_stages_train_on_training_videos_and_check_held_out_plans(videos, stages):
+    with Dataset(videos) as ds:
+        n_train, held_out = len(training_videos(ds)), held_out_videos(ds)
+        lengths = [ds.length(d) for d in held_out]
+    for kind, (checkpoint, summary) in stages.items():
+        metrics = summary["metrics"]
+        assert metrics["training videos"] == n_train and metrics["resolution (px)"] == 16
+        clips = len(held_out) if kind == "video_model" else sum(len(range(0, T - 1, 8)) for T in lengths)
+        assert metrics["held-out clips"] == clips and summary["details"]["videos"] == len(held_out)
+        for key in ("held-out generation MSE", "held-out MSE, copying the condition frame"):
+            assert 0.0 < metrics[key] < 1.0
+        per_frame = summary["details"]["copy_mse_per_frame"]
+        assert len(per_frame) == (7 if kind == "video_model" else 1)
+        # the exported checkpoint holds the EMA weights only, and the strips of generated next to real frames
+        model, meta = video_model.load_video_model(checkpoint)
+        assert model.ema is None and "EMA" in meta["weights"] and meta["dataset"]["videos"] == n_train
+        assert (checkpoint / "model.safetensors").stat().st_size < 8 * 2**20
+        from PIL import Image
+
+        with Image.open(checkpoint / video_model.STRIP_PNG) as png:
+            width, height = png.size
+        if kind == "video_model":  # per held-out video: generated row above real row, 1 + 7 tiles of 2 x 16 px
+            assert (width, height) == (8 * (32 + 2), 2 * len(held_out) * (32 + 2))
+        assert (checkpoint / video_model.STRIP_MP4).stat().st_size > 0
+        assert "copying the condition frame" in summary["note"]
+
+
+def test_the_check_compares_against_copying_the_condition_frame(videos):
+    """A model that returns its condition frame scores exactly the copy baseline."""
+    with Dataset(videos) as ds:
+        held_out = held_out_videos(ds)
+        texts = {str(ds.attrs(d)["instruction"]): np.zeros(384, np.float32) for d in held_out}
+    model = VideoDiffusionModel(video_model_config("tiny", "plan"))
+    model.sample = lambda cond, text, generator=None: cond[:, None].expand(-1, 7, -1, -1, -1)
+    check = video_model.generation_check(model, videos, held_out, texts)
+    assert math.isclose(check["generated_mse"], check["copy_mse"], rel_tol=1e-6)
+    assert check["copy_mse_per_frame"][-1] > check["copy_mse_per_frame"][0]  # the scene changes over the episode
+
+
+# -- the goal-conditioned policy ------------------------------------------------------------------------
+
+
+def test_goals_are_drawn_within_t_max_and_the_next_frame_a_tenth_of_the_time():
+    rng = np.random.default_rng(0)
+    offsets = np.array([sample_goal(100, 1000, rng, 16, 0.1) - 100 for _ in range(20_000)])
+    assert offsets.min() == 1 and offsets.max() == 16
+    assert abs((offsets == 1).mean() - (0.1 + 0.9 / 16)) < 0.01  # the 10 % next frame + its share of the uniform
+    assert abs((offsets == 9).mean() - 0.9 / 16) < 0.01
+    assert all(sample_goal(47, 50, rng, 16, 0.1) <= 49 for _ in range(100))  # clamped to the last frame
+    assert sample_goal(49, 50, rng, 16, 0.1) == 49
+
+
+def test_the_goal_dataset_labels_done_where_the_goal_is_reached(videos, stages):
+    with Dataset(videos) as ds:
+        demo = ds.mask("labeled")[0]
+        ep = ds.episode(demo)
+        views = ds.views()
+    norm, proprio = Normalizer(np.zeros(4, np.float32), np.ones(4, np.float32)), Normalizer.fit(np.zeros((2, 8)))
+    data = GoalWindowDataset(videos, [demo], views, None, {ep.instruction: np.zeros(384, np.float32)}, norm, proprio,
+                             PolicyWindowConfig(frame_history=3, augment=False), goal_view="agentview", goal_size=16,
+                             t_max=4, next_frame_prob=0.5)  # fmt: skip
+    frames = resize_frames(torch.from_numpy(ep.obs["agentview_rgb"]).permute(0, 3, 1, 2).float() / 255, 16)
+    frames = (frames * 255).round() / 255  # kept as uint8
+    nexts = 0
+    for t in range(ep.length):
+        item = data[t]
+        goal = int(item["goal_step"])
+        assert t < goal <= min(t + 4, ep.length - 1) or goal == t == ep.length - 1
+        nexts += goal == t + 1
+        torch.testing.assert_close(item["goal"], frames[goal])
+        window = np.maximum(np.arange(t - 2, t + 1), 0)
+        np.testing.assert_array_equal(item["done"].numpy(), (goal <= window + 1).astype(np.float32))
+        assert item["images"].shape == (3, 2, 3, 64, 64)
+    assert nexts > ep.length * 0.5  # p = 0.5 + 0.5 / 4
+    first = [int(data[t]["goal_step"]) for t in range(ep.length)]
+    assert first == [int(data[t]["goal_step"]) for t in range(ep.length)]  # drawn from (seed, epoch, index)
+    data.set_epoch(1)
+    assert first != [int(data[t]["goal_step"]) for t in range(ep.length)]
+
+
+def test_the_policy_follows_the_plan_and_moves_on_when_done(policies, videos):
+    policy = load_policy(policies["unipi"])
+    assert isinstance(policy, UniPiPolicy) and not policy.config.replan and policy.config.goal_size == 16
+    with Dataset(videos) as ds:
+        ep = ds.episode(ds.mask("labeled")[0])
+    proposals, encoded = [], []
+    propose, encode, decode = policy.propose, policy.net.encode, policy.net.decode
+    policy.propose = lambda obs: proposals.append(policy.step) or propose(obs)
+    policy.net.encode = lambda images, goal: encoded.append(len(images)) or encode(images, goal)
+    done_at = {2, 3, 6}  # the decoder says "done" at these steps
+    steps = iter(range(100))
+
+    def fake_decode(frames, proprio):
+        out = decode(frames, proprio).clone()
+        out[0, -1, -1] = 1.0 if next(steps) in done_at else 0.0
+        return out
+
+    policy.net.decode = fake_decode
+    policy.reset(ep.instruction)
+    indices, goals = [], []
+    for t in range(10):
+        action = policy.select_action({k: v[t] for k, v in ep.obs.items()})
+        assert action.shape == (4,) and np.isfinite(action).all()
+        indices.append(int(policy.extras()["goal_index"]))
+        goals.append(policy.goal)
+    assert proposals == [0]  # one plan per episode, from its first frame
+    assert indices == [0, 0, 1, 2, 2, 2, 3, 3, 3, 3]  # the goal followed next: i + 1 after each done
+    assert torch.equal(goals[3], policy.plan[2]) and policy.extras()["plan"].shape == (7, 16, 16, 3)
+    # the window (2 frames) is re-encoded when the goal changes, otherwise only the newest frame is encoded
+    assert encoded == [1, 1, 1, 2, 2, 1, 1, 2, 1, 1]
+    # the last plan frame stays the goal however often done is predicted
+    policy.reset(ep.instruction)
+    policy.net.decode = lambda frames, proprio: torch.cat([decode(frames, proprio)[..., :-1],
+                                                           torch.ones(1, frames.shape[1], 1)], dim=-1)  # fmt: skip
+    for t in range(12):
+        policy.select_action({k: v[t] for k, v in ep.obs.items()})
+    assert policy.goal_index == 6 and len(proposals) == 2
+
+
+def test_unipi_replan_predicts_the_frame_h_ahead_every_h_steps(policies, videos):
+    policy = load_policy(policies["unipi_replan"])
+    assert policy.config.replan and policy.config.replan_every == 8 and policy.video_model.config.num_frames == 1
+    with Dataset(videos) as ds:
+        ep = ds.episode(ds.mask("labeled")[0])
+    proposals = []
+    propose = policy.propose
+    policy.propose = lambda obs: proposals.append(policy.step) or propose(obs)
+    policy.reset(ep.instruction)
+    first = [policy.select_action({k: v[t] for k, v in ep.obs.items()}) for t in range(18)]
+    assert proposals == [0, 8, 16] and policy.plan.shape == (1, 3, 16, 16)
+    policy.reset(ep.instruction)  # the sampling noise is reseeded: the same episode again gives the same actions
+    np.testing.assert_array_equal(np.stack([policy.select_action({k: v[t] for k, v in ep.obs.items()})
+                                            for t in range(18)]), np.stack(first))  # fmt: skip
+
+
+def test_policies_reload_in_a_fresh_process_and_act_the_same(policies):
+    from anytraj.envs import make
+
+    def rollout(path: Path) -> np.ndarray:
+        policy = load_policy(path)
+        env = make("metaworld", "reach", image_size=64)
+        policy.reset(env.instruction)
+        obs, _ = env.reset(seed=3)
+        actions = []
+        for _ in range(3):
+            actions.append(policy.select_action(obs))
+            obs, *_ = env.step(actions[-1])
+        env.close()
+        return np.stack(actions)
+
+    expected = {}
+    for name, path in policies.items():
+        assert load_policy(path).policy_type == name and (path.parent / "video_model" / "model.safetensors").exists()
+        expected[name] = rollout(path)
+    paths = {name: str(path) for name, path in policies.items()}
+    script = (
+        "import json, numpy as np, anytraj; from anytraj.envs import make\n"
+        "out = {}\n"
+        f"for name, path in {paths!r}.items():\n"
+        "    p = anytraj.load_policy(path); env = make('metaworld', 'reach', image_size=64)\n"
+        "    p.reset(env.instruction); obs, _ = env.reset(seed=3); out[name] = []\n"
+        "    for _ in range(3):\n"
+        "        out[name].append(p.select_action(obs).tolist()); obs, *_ = env.step(np.array(out[name][-1], np.float32))\n"
+        "print(json.dumps(out))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    fresh = json.loads(proc.stdout.strip().splitlines()[-1])
+    for name, actions in expected.items():
+        np.testing.assert_allclose(np.array(fresh[name]), actions, atol=1e-6)
+
+
+def test_the_policy_overfits_a_tiny_batch_and_checks_what_it_is_given(videos, stages, tmp_path):
+    spec = policy_spec("unipi")
+    fields = {**spec.presets["small"], **spec.fixed, **TINY_POLICY}
+    needs = UniPiPolicy.needs(UniPiPolicy.config_class.from_dict(fields))
+    assert needs.upstream == ("video_model",)
+    data = training_data(videos, needs, tmp_path, labeled_per_task=1, progress=False)
+    shapes = UniPiPolicy.shape_overrides(data)
+    upstream = {kind: checkpoint for kind, (checkpoint, _) in stages.items()}
+    with torch.random.fork_rng():
+        policy, train_set, extra = UniPiPolicy.build_training(
+            lambda **d: UniPiPolicy.config_class.from_dict({**shapes, **d, **fields}), data, upstream
+        )
+    assert extra["video_model"] == "../video_model" and policy.config.goal_view == "agentview"
+    # BC's network family: BC's widths, one more view (the goal) and one more output (done)
+    inner = policy.net.policy.config
+    assert inner.num_views == len(data.views) + 1 and inner.action_dim == 4 + 1 and not inner.bc_mode
+    train_set.cfg.augment = False
+    batch = torch.utils.data.default_collate([train_set[i] for i in range(4)])
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    policy.train()
+    first = None
+    for _ in range(100):
+        loss, metrics = policy(batch)
+        first = first if first is not None else loss.item()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert loss.item() < first / 5 and set(metrics) == {"loss", "action_mse", "done_mse", "done_acc"}
+    with pytest.raises(ValueError, match=r"'goal' must be \(4, 3, 16, 16\)"):
+        policy({**batch, "goal": torch.zeros(4, 3, 32, 32)})
+    # the wrong kind of video model, a missing one, and a config that contradicts the video model are refused
+    wrong = {"video_model": upstream["video_model_replan"]}
+    with pytest.raises(ValueError, match="needs a plan model"):
+        UniPiPolicy.build_training(lambda **d: UniPiPolicy.config_class.from_dict({**shapes, **d, **fields}), data,
+                                   wrong)  # fmt: skip
+    with pytest.raises(ValueError, match="needs an upstream 'video_model_replan' checkpoint"):
+        train_policy("unipi_replan", videos, _train_cfg(tmp_path / "x", 1), labeled_per_task=1, overrides=TINY_POLICY)
+    with pytest.raises(ValueError, match="goal_size 32 differs from the video model's 16"):
+        UniPiPolicy.build_training(lambda **d: UniPiPolicy.config_class.from_dict({**shapes, **d, **fields,
+                                                                                   "goal_size": 32}), data, upstream)  # fmt: skip
+    with pytest.raises(ValueError, match="no tracks"):
+        policy_config("unipi", "small", late_fusion=True)
+
+
+def test_offline_errors_replay_with_generated_and_with_true_frames(policies, videos):
+    policy = load_policy(policies["unipi_replan"])
+    with Dataset(videos) as ds:
+        demos = held_out_videos(ds)
+        frames = sum(ds.length(d) for d in demos)
+    errors, tasks = policy.offline_errors(Path(videos), demos)
+    assert set(errors) == {"mse", "mse_true_frames"} and len(tasks) == frames
+    assert all(len(e) == frames and np.isfinite(e).all() for e in errors.values())
+    assert not np.allclose(errors["mse"], errors["mse_true_frames"])
+
+
+# -- the benchmark --------------------------------------------------------------------------------------
+
+
+def test_stage_fingerprints_follow_the_pretraining_budget(tmp_path, monkeypatch):
+    monkeypatch.setattr(video_model, "STAGE_PRESET", "small")  # what the benchmark trains (whatever ran before)
+
+    def fps(out: str, **overrides) -> dict[str, str]:
+        plan = plan_benchmark(benchmark_config("tiny", methods=["unipi", "unipi_replan"], **overrides), tmp_path / out,
+                              progress=False)  # fmt: skip
+        return {name: step.fp for name, step in plan.upstream.items()}
+
+    base = fps("a")
+    assert set(base) == {"video_model", "video_model_replan"} and fps("b") == base
+    assert fps("c", policy_max_steps=3) == base
+    assert all(fps("d", tracks_max_steps=3)[k] != base[k] for k in base)
+    cpu = video_model.stage_config("video_model", stage_budget(benchmark_config("cpu")))
+    assert cpu["train"]["max_steps"] == video_model.MAX_STEPS and cpu["train"]["batch_size"] == video_model.MAX_BATCH
+    assert cpu["preset"] == "small" and cpu["model"]["image_size"] == 32 and cpu["kind"] == "plan"
+
+
+@pytest.mark.slow
+def test_tiny_benchmark_runs_unipi_and_unipi_replan(videos, tiny_stage_preset, tmp_path):
+    store = tmp_path / "results"
+    cfg = benchmark_config("tiny", methods=["unipi", "unipi_replan"], seeds=1, dataset=videos, labeled_per_task=1,
+                           results=str(store), policy_overrides={"frame_history": 2})  # fmt: skip
+    results = run_benchmark(cfg, tmp_path / "run", progress=False)
+    assert list(results["methods"]) == ["unipi", "unipi_replan"]
+    for method in results["methods"].values():
+        assert set(method["seeds"]["0"]["tasks"]) == set(TASKS)
+    pre = results["pretraining"]
+    assert set(pre) == {"video_model", "video_model_replan"}
+    assert "held-out generation MSE" in pre["video_model"]["summary"]["metrics"]
+    for kind in pre:
+        stored = store / "upstream" / kind / "checkpoint"
+        assert (stored / "model.safetensors").exists() and (stored / video_model.STRIP_MP4).exists()
+    offline = results["offline_action_mse"]["unipi"]["0"]["errors"]["all"]
+    assert offline["frames"] > 0 and np.isfinite(offline["mse"])
+    for name in ("unipi", "unipi_replan"):
+        assert type(load_policy(tmp_path / "run" / "policies" / "seed0" / name / "last")) is UniPiPolicy
+    assert "held-out generation MSE" in (store / "report.md").read_text()
+
+
+def test_the_computation_table_compares_atm_unipi_and_unipi_replan(tmp_path, monkeypatch):
+    from anytraj.evaluation import bench_unipi as module
+    from anytraj.evaluation.bench_unipi import PAPER_V100, bench_unipi, write_unipi_report
+
+    monkeypatch.setattr(module, "matmul_peak", lambda dtype: 1e11)  # the 2048 x 2048 peak takes seconds
+    result = bench_unipi(tt_presets=("small",), video_presets=("tiny",), repeats=1, episode_steps=20)
+    rows = {r["method"]: r for r in result["rows"]}
+    assert list(rows) == ["atm", "unipi", "unipi_replan"]
+    assert rows["unipi"]["per_episode"] == 1 and rows["unipi_replan"]["per_episode"] == 3  # ceil(20 / 8)
+    assert rows["atm"]["per_episode"] == 20 and all(r["flops"] > 0 and r["ms"] > 0 for r in rows.values())
+    # a plan denoises 7 stacked frames in the same number of UNet passes as Replan's one frame
+    assert rows["unipi"]["flops"] > rows["unipi_replan"]["flops"]
+    text = write_unipi_report(result, tmp_path / "unipi.md", command="anytraj bench unipi")
+    assert (tmp_path / "unipi.md").read_text() == text
+    assert f"{PAPER_V100['unipi'][0]} TFLOPs, {PAPER_V100['unipi'][1]} s" in text and "UniPi-Replan" in text
