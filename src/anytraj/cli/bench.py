@@ -1,4 +1,4 @@
-"""Measurement commands: bench collect | tracking | tracks | policy (reports under docs/benchmarks/)."""
+"""Measurement commands: bench collect | tracking | tracks | policy | unipi (reports under docs/benchmarks/)."""
 
 from __future__ import annotations
 
@@ -53,6 +53,20 @@ def cmd_bench_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_unipi(args: argparse.Namespace) -> int:
+    from anytraj.evaluation.bench_unipi import bench_unipi, write_unipi_report
+    from anytraj.training.precision import cpu_has_native_bf16
+
+    precisions = tuple(args.precisions.split(",")) if args.precisions else (
+        ("fp32", "bf16") if cpu_has_native_bf16() else ("fp32",))  # fmt: skip
+    bad = sorted(set(precisions) - {"fp32", "bf16"})
+    if bad:
+        raise SystemExit(f"anytraj bench unipi: --precisions takes fp32 and/or bf16, got {bad}")
+    result = bench_unipi(repeats=args.repeats, precisions=precisions)
+    print(write_unipi_report(result, args.out, command=command_line(args.argv)))
+    return 0
+
+
 def add_parsers(sub: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="measure throughput and latency").add_subparsers(
         dest="bench", required=True, metavar="BENCH"
@@ -88,3 +102,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/policy.md"))
     p.set_defaults(func=cmd_bench_policy)
+
+    p = bench.add_parser(
+        "unipi", help="FLOPs and latency per generation: ATM's track transformer vs UniPi vs UniPi-Replan"
+    )
+    p.add_argument("--repeats", type=positive_int, default=5)
+    p.add_argument(
+        "--precisions", default=None, help="fp32,bf16 (default: bf16 too only where the CPU computes it natively)"
+    )
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/unipi.md"))
+    p.set_defaults(func=cmd_bench_unipi)

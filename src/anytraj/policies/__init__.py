@@ -7,7 +7,7 @@ training) plus one `register_policy` call in its `__init__.py`, imported below.
 """
 
 # The project's own policies (registration on import).
-from anytraj.policies import atm, dp, r3m, vpt  # noqa: F401
+from anytraj.policies import atm, dp, r3m, unipi, vpt  # noqa: F401
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.policies.factory import (
     DEFAULT_POLICY,
