@@ -109,6 +109,10 @@ class VideoModelConfig:
         bad = [self.width * m for m in self.channel_mult if (self.width * m) % self.norm_groups]
         if bad:
             raise ValueError(f"level widths {bad} are not multiples of norm_groups {self.norm_groups}")
+        lowest = self.width * self.channel_mult[-1]
+        if self.attention and lowest % self.attention_head_dim:
+            raise ValueError(f"the lowest level's width {lowest} is not a multiple of attention_head_dim "
+                             f"{self.attention_head_dim} (the heads would not cover its channels)")  # fmt: skip
         if self.frame_stride is not None and self.frame_stride <= 0:
             raise ValueError(f"frame_stride must be > 0 or None, got {self.frame_stride}")
         if not 0.0 <= self.text_drop_prob < 1.0 or self.min_snr_gamma < 0 or self.guidance_scale < 0:
