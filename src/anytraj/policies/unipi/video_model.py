@@ -47,7 +47,7 @@ STRIP_PNG, STRIP_MP4 = "held_out_plans.png", "held_out_plans.mp4"
 MAX_STEPS = 1000
 # At most this many training samples per step (the track transformer's batch otherwise).
 MAX_BATCH = 32
-# The video model preset of the benchmark's stages (tests swap in "tiny").
+# The video model preset of the benchmark's stages (at every benchmark scale: the scale sets the budget).
 STAGE_PRESET = "small"
 
 
@@ -381,8 +381,12 @@ def run_stage(run: UpstreamRun) -> dict[str, Any]:
                 "held-out generation MSE, last frame": check["generated_mse_per_frame"][-1],
                 "held-out MSE, copying, last frame": check["copy_mse_per_frame"][-1],
                 "held-out clips": check["clips"]}  # fmt: skip
+    # The results folder keeps the checkpoint under upstream/<stage>/checkpoint/ (the stage runs in out/<stage>/),
+    # beside the report: links relative to the report.
+    stored = f"upstream/{run.run_dir.name}/checkpoint"
     note = (f"In-domain video diffusion at {c.image_size} px, predicting {what}. MSE of pixels in [0, 1] against the "
             f"true frames (EMA weights, DDIM {c.sample_steps} steps, guidance {c.guidance_scale}), next to copying "
-            f"the condition frame. Generated next to real frames: checkpoint/{STRIP_PNG}, checkpoint/{STRIP_MP4}.")  # fmt: skip
+            f"the condition frame. Generated next to real frames: [{STRIP_PNG}]({stored}/{STRIP_PNG}), "
+            f"[{STRIP_MP4}]({stored}/{STRIP_MP4}).")  # fmt: skip
     details = {k: v for k, v in check.items() if k != "arrays"} | {"strips": [p.name for p in strips]}
     return {"metrics": metrics, "note": note, "details": details}
