@@ -263,14 +263,16 @@ class UniPiPolicy(Policy):
 
     def extras(self) -> dict[str, np.ndarray]:
         """{"plan": (N, s, s, 3) uint8 the latest generated frames, "goal": (s, s, 3) uint8 the sub-goal followed
-        next, "goal_index": () the plan frame it is (unipi)}; empty before the first step."""
+        next, "goal_index": () the plan frame it is (unipi), "done": () the done output of the last step};
+        empty before the first step."""
         if self.plan is None:
             return {}
 
         def image(x: torch.Tensor) -> np.ndarray:
             return (x.float().clamp(0, 1) * 255).round().to(torch.uint8).movedim(-3, -1).numpy()
 
-        return {"plan": image(self.plan), "goal": image(self.goal), "goal_index": np.asarray(self.goal_index)}
+        return {"plan": image(self.plan), "goal": image(self.goal), "goal_index": np.asarray(self.goal_index),
+                "done": np.asarray(self.last_done, dtype=np.float32)}  # fmt: skip
 
     # -- offline diagnostics -----------------------------------------------------------------
     def offline_errors(
