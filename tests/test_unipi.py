@@ -1,13 +1,13 @@
-"""UniPi and UniPi-Replan: the video diffusion model (shapes, v-prediction loss, DDIM sampling, EMA), its
-upstream stages and their held-out check, the goal-conditioned dataset, plan following, and both policies
-in the tiny benchmark."""
+"""UniPi and UniPi-Replan: the video diffusion model (shapes, min-SNR v-prediction loss, DDIM sampling, EMA,
+seeded training), its upstream stages and their held-out check, the goal-conditioned dataset, plan following
+and replanning against a recomputation from scratch, and both policies in the tiny benchmark.
+
+The plug-in contract (training, reloading in a fresh process, overfitting a batch) runs for both names in
+tests/test_policy_plugins.py."""
 
 from __future__ import annotations
 
-import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -33,9 +33,9 @@ TINY_POLICY = {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "tempo
                "temporal_heads": 2, "head_hidden": 64, "frame_history": 2, "dropout": 0.0}  # fmt: skip
 
 
-def _train_cfg(out: Path, steps: int, batch: int = 4) -> TrainConfig:
+def _train_cfg(out: Path, steps: int, batch: int = 4, seed: int = 0) -> TrainConfig:
     return TrainConfig(out_dir=str(out), max_steps=steps, batch_size=batch, lr=1e-3, warmup_steps=0, precision="fp32",
-                       progress=False, tensorboard=False, log_every=1)  # fmt: skip
+                       progress=False, tensorboard=False, log_every=1, seed=seed)  # fmt: skip
 
 
 def _batch(config: VideoModelConfig, B: int = 4, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -43,6 +43,12 @@ def _batch(config: VideoModelConfig, B: int = 4, seed: int = 0) -> dict[str, tor
     s, N = config.image_size, config.num_frames
     return {"cond": torch.rand(B, 3, s, s, generator=g), "frames": torch.rand(B, N, 3, s, s, generator=g),
             "text_emb": torch.randn(B, config.text_dim, generator=g)}  # fmt: skip
+
+
+def _small(frames: np.ndarray, size: int) -> torch.Tensor:
+    """(T, H, W, 3) uint8 -> (T, 3, size, size) in [0, 1], area-resized and rounded to uint8 as the models see them."""
+    x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255
+    return (resize_frames(x, size) * 255).round() / 255
 
 
 @pytest.fixture(scope="module")
@@ -55,21 +61,13 @@ def videos(tmp_path_factory) -> str:
 
 
 @pytest.fixture(scope="module")
-def tiny_stage_preset():
-    """The benchmark's video-model stages at the tiny preset (16 px, 62 k parameters) instead of "small"."""
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(video_model, "STAGE_PRESET", "tiny")
-        yield
-
-
-@pytest.fixture(scope="module")
-def stages(videos, tiny_stage_preset, tmp_path_factory) -> dict[str, tuple[Path, dict]]:
-    """Both video-model stages as the benchmark runs them (tiny budget), at the tiny preset: kind -> (checkpoint, summary)."""
+def stages(videos, tmp_path_factory) -> dict[str, tuple[Path, dict]]:
+    """Both video-model stages exactly as the tiny benchmark runs them (its 2-step budget, the stage's own
+    "small" preset at 32 px): kind -> (checkpoint, summary)."""
     out = {}
     for kind in (video_model.PLAN_KIND, video_model.REPLAN_KIND):
-        run_dir = tmp_path_factory.mktemp(kind)
+        run_dir = tmp_path_factory.mktemp("run") / kind  # the benchmark's layout: out/<stage>/
         config = video_model.stage_config(kind, stage_budget(benchmark_config("tiny", labeled_per_task=1)))
-        assert config["preset"] == "tiny"
         summary = video_model.run_stage(UpstreamRun(Path(videos), run_dir, config, progress=False))
         out[kind] = (video_model.stage_checkpoint(run_dir), summary)
     return out
@@ -117,23 +115,56 @@ def test_the_video_model_stacks_the_frames_and_reads_its_condition_frame_text_an
         VideoModelConfig(width=12)
     with pytest.raises(ValueError, match="must be divisible by 2"):
         VideoModelConfig(image_size=30)
+    with pytest.raises(ValueError, match="not a multiple of attention_head_dim"):
+        VideoModelConfig(attention_head_dim=48)
 
 
-def test_the_loss_is_min_snr_weighted_v_prediction_and_decreases_on_a_tiny_batch():
+def test_the_schedule_is_cosine_and_the_loss_is_min_snr_weighted_v_prediction():
     torch.manual_seed(0)
-    config = video_model_config("tiny", "plan", text_drop_prob=0.0)
+    config = video_model_config("tiny", "plan", text_drop_prob=0.5)
     model = VideoDiffusionModel(config)
+    # the squaredcos_cap_v2 schedule (Nichol & Dhariwal): abar(t) = f(t) / f(0), f(t) = cos((t / T + 0.008) / 1.008
+    # * pi / 2)^2, through betas capped at 0.999
+    f = [math.cos((t / 100 + 0.008) / 1.008 * math.pi / 2) ** 2 for t in range(101)]
+    betas = torch.tensor([min(1 - f[t + 1] / f[t], 0.999) for t in range(100)], dtype=torch.float64)
+    torch.testing.assert_close(model.alphas_cumprod, torch.cumprod(1 - betas, 0).float())
+    with torch.no_grad():  # every input matters: a non-zero output layer and null embedding
+        torch.nn.init.normal_(model.net.unet.conv_out.weight, std=0.1)
+        model.null_text.normal_()
+    batch = _batch(config, B=8)
+    terms = model.loss_terms(batch, generator=torch.Generator().manual_seed(1))
+    # the same draws in the same order by hand: noise, steps, which instructions are replaced by the null one
+    g = torch.Generator().manual_seed(1)
+    x0 = batch["frames"].flatten(1, 2) * 2 - 1  # (B, 3N, s, s) in [-1, 1]
+    noise = torch.randn(x0.shape, generator=g)
+    steps = torch.randint(0, 100, (8,), generator=g)
+    drop = torch.rand(8, generator=g) < 0.5
+    assert drop.any() and not drop.all()
+    abar = model.alphas_cumprod[steps].view(-1, 1, 1, 1)
+    noisy = abar.sqrt() * x0 + (1 - abar).sqrt() * noise
+    v = abar.sqrt() * noise - (1 - abar).sqrt() * x0  # the v-prediction target
+    text = torch.where(drop[:, None], model.null_text.expand(8, -1), batch["text_emb"])
+    with torch.no_grad():
+        pred = model.net(torch.cat([batch["cond"] * 2 - 1, noisy], dim=1), steps, text)
+    mse = (pred - v).pow(2).mean(dim=(1, 2, 3))  # (B,)
+    snr = abar.flatten() / (1 - abar.flatten())
+    torch.testing.assert_close(terms["loss"].detach(), (snr.clamp(max=5.0) / (snr + 1) * mse).mean())
+    torch.testing.assert_close(terms["v_mse"].detach(), mse.mean())
+    assert torch.equal(terms["steps"], steps)
+    unweighted = VideoDiffusionModel(video_model_config("tiny", "plan", min_snr_gamma=0.0))
+    with torch.no_grad():
+        terms = unweighted.loss_terms(batch, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(terms["loss"], terms["v_mse"])
+
+
+def test_a_few_steps_lower_the_loss_on_frames_that_drift():
+    torch.manual_seed(0)
+    model = VideoDiffusionModel(video_model_config("tiny", "plan", text_drop_prob=0.0))
     # smooth frames that drift to the right: something a UNet can learn in a few steps
     g = torch.Generator().manual_seed(0)
     cond = torch.nn.functional.interpolate(torch.rand(4, 3, 4, 4, generator=g), size=16, mode="bilinear")
     batch = {"cond": cond, "frames": torch.stack([torch.roll(cond, k, dims=-1) for k in range(1, 8)], dim=1),
              "text_emb": torch.randn(4, 384, generator=g)}  # fmt: skip
-    # the target is v = sqrt(abar) eps - sqrt(1 - abar) x0 (diffusers' get_velocity), weight min(SNR, 5) / (SNR + 1)
-    x0, noise, steps = torch.randn(2, 21, 16, 16), torch.randn(2, 21, 16, 16), torch.tensor([3, 90])
-    abar = model.train_scheduler.alphas_cumprod[steps].view(-1, 1, 1, 1)
-    expected = abar.sqrt() * noise - (1 - abar).sqrt() * x0
-    torch.testing.assert_close(model.train_scheduler.get_velocity(x0, noise, steps), expected)
-    assert model.alphas_cumprod[0] > 0.99 and model.alphas_cumprod[-1] < 1e-3  # the cosine schedule's ends
 
     def fixed_loss() -> float:  # the same noise and steps every time
         with torch.no_grad():
@@ -207,6 +238,21 @@ def test_the_ema_follows_diffusers_decay_and_the_export_samples_with_it():
                                model.sample(batch["cond"], batch["text_emb"], generator=generator().manual_seed(0)))  # fmt: skip
 
 
+def test_training_is_seeded(videos, tmp_path):
+    """The same seed trains the same weights (initialization, clip starts, noise, steps, text dropout); another
+    seed does not."""
+
+    def trained(name: str, seed: int) -> dict[str, torch.Tensor]:
+        result = video_model.train_video_model(videos, _train_cfg(tmp_path / name, 2, seed=seed), "replan", "tiny")
+        model, _ = video_model.load_video_model(result.last_path)
+        return model.state_dict()
+
+    first, again, other = trained("a", 0), trained("b", 0), trained("c", 1)
+    assert first.keys() == again.keys()
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    assert any(not torch.equal(first[k], other[k]) for k in first)
+
+
 def test_clips_are_spaced_to_the_episode_end_or_by_the_stride(videos):
     np.testing.assert_array_equal(video_model.clip_indices(50, 0, 7, None), [7, 14, 21, 28, 35, 42, 49])
     np.testing.assert_array_equal(video_model.clip_indices(40, 10, 7, None), [14, 18, 22, 26, 30, 34, 39])
@@ -241,7 +287,7 @@ def test_the_stages_train_on_training_videos_and_check_held_out_plans(videos, st
         lengths = [ds.length(d) for d in held_out]
     for kind, (checkpoint, summary) in stages.items():
         metrics = summary["metrics"]
-        assert metrics["training videos"] == n_train and metrics["resolution (px)"] == 16
+        assert metrics["training videos"] == n_train and metrics["resolution (px)"] == 32
         clips = len(held_out) if kind == "video_model" else sum(len(range(0, T - 1, 8)) for T in lengths)
         assert metrics["held-out clips"] == clips and summary["details"]["videos"] == len(held_out)
         for key in ("held-out generation MSE", "held-out MSE, copying the condition frame"):
@@ -256,21 +302,39 @@ def test_the_stages_train_on_training_videos_and_check_held_out_plans(videos, st
 
         with Image.open(checkpoint / video_model.STRIP_PNG) as png:
             width, height = png.size
-        if kind == "video_model":  # per held-out video: generated row above real row, 1 + 7 tiles of 2 x 16 px
-            assert (width, height) == (8 * (32 + 2), 2 * len(held_out) * (32 + 2))
+        if kind == "video_model":  # per held-out video: generated row above real row, 1 + 7 tiles of 2 x 32 px
+            assert (width, height) == (8 * (64 + 2), 2 * len(held_out) * (64 + 2))
         assert (checkpoint / video_model.STRIP_MP4).stat().st_size > 0
         assert "copying the condition frame" in summary["note"]
+        # the report (at the results folder's root) links the strips where the results folder stores them
+        assert f"(upstream/{kind}/checkpoint/{video_model.STRIP_MP4})" in summary["note"]
 
 
-def test_the_check_compares_against_copying_the_condition_frame(videos):
-    """A model that returns its condition frame scores exactly the copy baseline."""
+def test_the_check_scores_the_generated_and_the_copied_frame_against_the_true_ones(videos, stages):
+    model, _ = video_model.load_video_model(stages[video_model.PLAN_KIND][0])
     with Dataset(videos) as ds:
         held_out = held_out_videos(ds)
-        texts = {str(ds.attrs(d)["instruction"]): np.zeros(384, np.float32) for d in held_out}
-    model = VideoDiffusionModel(video_model_config("tiny", "plan"))
-    model.sample = lambda cond, text, generator=None: cond[:, None].expand(-1, 7, -1, -1, -1)
-    check = video_model.generation_check(model, videos, held_out, texts)
-    assert math.isclose(check["generated_mse"], check["copy_mse"], rel_tol=1e-6)
+        episodes = {d: ds.episode(d, keys=["agentview_rgb"]) for d in held_out}
+    texts = {ep.instruction: np.full(384, i, np.float32) for i, ep in enumerate(episodes.values())}
+    check = video_model.generation_check(model, videos, held_out, texts, seed=3)
+    clips = check["arrays"]
+    assert [c.demo for c in clips] == held_out and check["clips"] == len(held_out)
+    for clip in clips:  # the plan from frame 0: the condition frame and the 7 frames spaced to the episode's end
+        ep = episodes[clip.demo]
+        frames = _small(ep.obs["agentview_rgb"], 32)
+        torch.testing.assert_close(clip.cond, frames[0])
+        torch.testing.assert_close(clip.true, frames[video_model.clip_indices(ep.length, 0, 7, None)])
+    # the generations are the model's own from the check's seed, in one batch
+    cond = torch.stack([c.cond for c in clips])
+    text = torch.from_numpy(np.stack([texts[episodes[c.demo].instruction] for c in clips]))
+    generated = model.sample(cond, text, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(torch.stack([c.generated for c in clips]), generated)
+    true = torch.stack([c.true for c in clips])  # (n, 7, 3, s, s)
+    per_frame = {"generated": (generated - true).pow(2).mean(dim=(0, 2, 3, 4)),
+                 "copy": (cond[:, None] - true).pow(2).mean(dim=(0, 2, 3, 4))}  # fmt: skip
+    for name, errors in per_frame.items():
+        np.testing.assert_allclose(check[f"{name}_mse_per_frame"], errors.numpy(), rtol=1e-5)
+        assert math.isclose(check[f"{name}_mse"], float(errors.mean()), rel_tol=1e-5)
     assert check["copy_mse_per_frame"][-1] > check["copy_mse_per_frame"][0]  # the scene changes over the episode
 
 
@@ -287,7 +351,7 @@ def test_goals_are_drawn_within_t_max_and_the_next_frame_a_tenth_of_the_time():
     assert sample_goal(49, 50, rng, 16, 0.1) == 49
 
 
-def test_the_goal_dataset_labels_done_where_the_goal_is_reached(videos, stages):
+def test_the_goal_dataset_labels_done_where_the_goal_is_reached(videos):
     with Dataset(videos) as ds:
         demo = ds.mask("labeled")[0]
         ep = ds.episode(demo)
@@ -296,8 +360,7 @@ def test_the_goal_dataset_labels_done_where_the_goal_is_reached(videos, stages):
     data = GoalWindowDataset(videos, [demo], views, None, {ep.instruction: np.zeros(384, np.float32)}, norm, proprio,
                              PolicyWindowConfig(frame_history=3, augment=False), goal_view="agentview", goal_size=16,
                              t_max=4, next_frame_prob=0.5)  # fmt: skip
-    frames = resize_frames(torch.from_numpy(ep.obs["agentview_rgb"]).permute(0, 3, 1, 2).float() / 255, 16)
-    frames = (frames * 255).round() / 255  # kept as uint8
+    frames = _small(ep.obs["agentview_rgb"], 16)
     nexts = 0
     for t in range(ep.length):
         item = data[t]
@@ -315,96 +378,106 @@ def test_the_goal_dataset_labels_done_where_the_goal_is_reached(videos, stages):
     assert first != [int(data[t]["goal_step"]) for t in range(ep.length)]
 
 
-def test_the_policy_follows_the_plan_and_moves_on_when_done(policies, videos):
-    policy = load_policy(policies["unipi"])
-    assert isinstance(policy, UniPiPolicy) and not policy.config.replan and policy.config.goal_size == 16
+def _set_done(policy: UniPiPolicy, value: float) -> None:
+    """Make the network's done output `value` for every input: its row of the last layer zeroed, its bias set (the
+    action outputs are untouched)."""
+    head, A = policy.net.policy.action_head[-1], policy.config.action_dim
+    with torch.no_grad():
+        head.weight[A] = 0.0
+        head.bias[A] = value
+
+
+def _recompute(policy: UniPiPolicy, window: list[dict[str, np.ndarray]], goal: torch.Tensor) -> tuple:
+    """The network run from scratch on the raw observations of `window` with `goal`: (every frame's encoding
+    (T, Dt), the newest action in the env's range)."""
+    images = [np.stack([obs[f"{v}_rgb"] for v in policy.views]).transpose(0, 3, 1, 2) / 255.0 for obs in window]
+    images = torch.from_numpy(np.stack(images).astype(np.float32))  # (T, V, 3, H, W)
+    proprio = torch.from_numpy(np.stack([policy.proprio(obs) for obs in window]))[None]  # (1, T, P)
+    with torch.no_grad():
+        encodings = policy.net.encode(images, goal.expand(len(window), -1, -1, -1))  # (T, Dt)
+        out = policy.net.decode(encodings[None], proprio if policy.config.use_proprio else None)[0, -1]  # (A + 1,)
+    action = np.clip(policy.action_norm.unnormalize(out[: policy.config.action_dim].numpy()), -1.0, 1.0)
+    return encodings, action
+
+
+def _cache_error(policy: UniPiPolicy, window: list[dict[str, np.ndarray]], goal: torch.Tensor,
+                 action: np.ndarray) -> float:  # fmt: skip
+    """Largest gap between what the policy kept and acted on and the recomputation with `goal` (a frame encoded
+    with an earlier goal differs by ~0.1 here)."""
+    encodings, expected = _recompute(policy, window, goal)
+    kept = torch.cat(list(policy._encodings))  # (T, Dt) the window's encodings the policy decoded
+    return max(float((kept - encodings).abs().max()), float(np.abs(action - expected).max()))
+
+
+def _episode(videos: str) -> tuple[str, list[dict[str, np.ndarray]]]:
     with Dataset(videos) as ds:
         ep = ds.episode(ds.mask("labeled")[0])
-    proposals, encoded = [], []
-    propose, encode, decode = policy.propose, policy.net.encode, policy.net.decode
-    policy.propose = lambda obs: proposals.append(policy.step) or propose(obs)
-    policy.net.encode = lambda images, goal: encoded.append(len(images)) or encode(images, goal)
-    done_at = {2, 3, 6}  # the decoder says "done" at these steps
-    steps = iter(range(100))
+    return ep.instruction, [{k: v[t] for k, v in ep.obs.items()} for t in range(ep.length)]
 
-    def fake_decode(frames, proprio):
-        out = decode(frames, proprio).clone()
-        out[0, -1, -1] = 1.0 if next(steps) in done_at else 0.0
-        return out
 
-    policy.net.decode = fake_decode
-    policy.reset(ep.instruction)
-    indices, goals = [], []
+def test_unipi_plans_once_and_moves_to_the_next_sub_goal_when_done(policies, videos):
+    policy = load_policy(policies["unipi"])
+    policy.precision = "fp32"  # the recomputation below runs in fp32
+    assert isinstance(policy, UniPiPolicy) and not policy.config.replan and policy.config.goal_size == 32
+    instruction, steps = _episode(videos)
+    F = policy.config.frame_history
+    # the plan is the video model's from the first frame, with the noise of the policy's sample seed
+    expected_plan = policy.video_model.sample(
+        torch.from_numpy(steps[0]["agentview_rgb"]).permute(2, 0, 1)[None].float() / 255,
+        torch.from_numpy(policy.embed(instruction))[None],
+        generator=torch.Generator().manual_seed(policy.config.sample_seed),
+    )[0]  # fmt: skip
+    done_at = {2, 3, 6}
+    policy.reset(instruction)
+    indices, worst = [], 0.0
     for t in range(10):
-        action = policy.select_action({k: v[t] for k, v in ep.obs.items()})
+        _set_done(policy, 1.0 if t in done_at else 0.0)
+        goal = policy.goal  # what this step follows (None before the first step: the plan's first frame)
+        action = policy.select_action(steps[t])
+        if t == 0:
+            plan, goal = policy.plan, policy.plan[0]
+            torch.testing.assert_close(plan, expected_plan)
+        assert policy.plan is plan  # one plan per episode, open loop
         assert action.shape == (4,) and np.isfinite(action).all()
+        # the window's frames encoded once each, again when the goal changes: the same as recomputing them all
+        worst = max(worst, _cache_error(policy, steps[max(0, t - F + 1) : t + 1], goal, action))
         indices.append(int(policy.extras()["goal_index"]))
-        goals.append(policy.goal)
-    assert proposals == [0]  # one plan per episode, from its first frame
-    assert indices == [0, 0, 1, 2, 2, 2, 3, 3, 3, 3]  # the goal followed next: i + 1 after each done
-    assert torch.equal(goals[3], policy.plan[2]) and policy.extras()["plan"].shape == (7, 16, 16, 3)
-    # the window (2 frames) is re-encoded when the goal changes, otherwise only the newest frame is encoded
-    assert encoded == [1, 1, 1, 2, 2, 1, 1, 2, 1, 1]
-    # the last plan frame stays the goal however often done is predicted
-    policy.reset(ep.instruction)
-    policy.net.decode = lambda frames, proprio: torch.cat([decode(frames, proprio)[..., :-1],
-                                                           torch.ones(1, frames.shape[1], 1)], dim=-1)  # fmt: skip
+        assert float(policy.extras()["done"]) == (1.0 if t in done_at else 0.0)
+    assert indices == [0, 0, 1, 2, 2, 2, 3, 3, 3, 3]  # the sub-goal followed next: i + 1 after each done
+    assert worst < 1e-5
+    assert torch.equal(policy.goal, plan[3]) and policy.extras()["plan"].shape == (7, 32, 32, 3)
+    # done at every step: the plan is walked through to its last frame, which stays the goal; a new episode
+    # plans again, from the same frame with the same noise: the same plan
+    _set_done(policy, 1.0)
+    policy.reset(instruction)
     for t in range(12):
-        policy.select_action({k: v[t] for k, v in ep.obs.items()})
-    assert policy.goal_index == 6 and len(proposals) == 2
+        policy.select_action(steps[t])
+    assert policy.goal_index == 6 and torch.equal(policy.goal, policy.plan[6])
+    assert policy.plan is not plan and torch.equal(policy.plan, plan)
 
 
 def test_unipi_replan_predicts_the_frame_h_ahead_every_h_steps(policies, videos):
     policy = load_policy(policies["unipi_replan"])
+    policy.precision = "fp32"
     assert policy.config.replan and policy.config.replan_every == 8 and policy.video_model.config.num_frames == 1
-    with Dataset(videos) as ds:
-        ep = ds.episode(ds.mask("labeled")[0])
-    proposals = []
-    propose = policy.propose
-    policy.propose = lambda obs: proposals.append(policy.step) or propose(obs)
-    policy.reset(ep.instruction)
-    first = [policy.select_action({k: v[t] for k, v in ep.obs.items()}) for t in range(18)]
-    assert proposals == [0, 8, 16] and policy.plan.shape == (1, 3, 16, 16)
-    policy.reset(ep.instruction)  # the sampling noise is reseeded: the same episode again gives the same actions
-    np.testing.assert_array_equal(np.stack([policy.select_action({k: v[t] for k, v in ep.obs.items()})
-                                            for t in range(18)]), np.stack(first))  # fmt: skip
-
-
-def test_policies_reload_in_a_fresh_process_and_act_the_same(policies):
-    from anytraj.envs import make
-
-    def rollout(path: Path) -> np.ndarray:
-        policy = load_policy(path)
-        env = make("metaworld", "reach", image_size=64)
-        policy.reset(env.instruction)
-        obs, _ = env.reset(seed=3)
-        actions = []
-        for _ in range(3):
-            actions.append(policy.select_action(obs))
-            obs, *_ = env.step(actions[-1])
-        env.close()
-        return np.stack(actions)
-
-    expected = {}
-    for name, path in policies.items():
-        assert load_policy(path).policy_type == name and (path.parent / "video_model" / "model.safetensors").exists()
-        expected[name] = rollout(path)
-    paths = {name: str(path) for name, path in policies.items()}
-    script = (
-        "import json, numpy as np, anytraj; from anytraj.envs import make\n"
-        "out = {}\n"
-        f"for name, path in {paths!r}.items():\n"
-        "    p = anytraj.load_policy(path); env = make('metaworld', 'reach', image_size=64)\n"
-        "    p.reset(env.instruction); obs, _ = env.reset(seed=3); out[name] = []\n"
-        "    for _ in range(3):\n"
-        "        out[name].append(p.select_action(obs).tolist()); obs, *_ = env.step(np.array(out[name][-1], np.float32))\n"
-        "print(json.dumps(out))\n"
-    )
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    fresh = json.loads(proc.stdout.strip().splitlines()[-1])
-    for name, actions in expected.items():
-        np.testing.assert_allclose(np.array(fresh[name]), actions, atol=1e-6)
+    instruction, steps = _episode(videos)
+    F = policy.config.frame_history
+    _set_done(policy, 1.0)  # done does not move a replanning policy's goal
+    generator = torch.Generator().manual_seed(policy.config.sample_seed)
+    text = torch.from_numpy(policy.embed(instruction))[None]
+    policy.reset(instruction)
+    plans, actions, worst = [], [], 0.0
+    for t in range(18):
+        actions.append(policy.select_action(steps[t]))
+        if t % 8 == 0:  # from the current frame, the policy's noise stream continued
+            frame = torch.from_numpy(steps[t]["agentview_rgb"]).permute(2, 0, 1)[None].float() / 255
+            torch.testing.assert_close(policy.plan, policy.video_model.sample(frame, text, generator=generator)[0])
+            plans.append(policy.plan)
+        assert policy.plan is plans[-1] and torch.equal(policy.goal, policy.plan[0])
+        worst = max(worst, _cache_error(policy, steps[max(0, t - F + 1) : t + 1], policy.goal, actions[-1]))
+    assert len(plans) == 3 and policy.plan.shape == (1, 3, 32, 32) and worst < 1e-5
+    policy.reset(instruction)  # the sampling noise is reseeded: the same episode again gives the same actions
+    np.testing.assert_array_equal(np.stack([policy.select_action(steps[t]) for t in range(18)]), np.stack(actions))
 
 
 def test_the_policy_overfits_a_tiny_batch_and_checks_what_it_is_given(videos, stages, tmp_path):
@@ -435,8 +508,8 @@ def test_the_policy_overfits_a_tiny_batch_and_checks_what_it_is_given(videos, st
         loss.backward()
         optimizer.step()
     assert loss.item() < first / 5 and set(metrics) == {"loss", "action_mse", "done_mse", "done_acc"}
-    with pytest.raises(ValueError, match=r"'goal' must be \(4, 3, 16, 16\)"):
-        policy({**batch, "goal": torch.zeros(4, 3, 32, 32)})
+    with pytest.raises(ValueError, match=r"'goal' must be \(4, 3, 32, 32\)"):
+        policy({**batch, "goal": torch.zeros(4, 3, 16, 16)})
     # the wrong kind of video model, a missing one, and a config that contradicts the video model are refused
     wrong = {"video_model": upstream["video_model_replan"]}
     with pytest.raises(ValueError, match="needs a plan model"):
@@ -444,9 +517,9 @@ def test_the_policy_overfits_a_tiny_batch_and_checks_what_it_is_given(videos, st
                                    wrong)  # fmt: skip
     with pytest.raises(ValueError, match="needs an upstream 'video_model_replan' checkpoint"):
         train_policy("unipi_replan", videos, _train_cfg(tmp_path / "x", 1), labeled_per_task=1, overrides=TINY_POLICY)
-    with pytest.raises(ValueError, match="goal_size 32 differs from the video model's 16"):
+    with pytest.raises(ValueError, match="goal_size 16 differs from the video model's 32"):
         UniPiPolicy.build_training(lambda **d: UniPiPolicy.config_class.from_dict({**shapes, **d, **fields,
-                                                                                   "goal_size": 32}), data, upstream)  # fmt: skip
+                                                                                   "goal_size": 16}), data, upstream)  # fmt: skip
     with pytest.raises(ValueError, match="no tracks"):
         policy_config("unipi", "small", late_fusion=True)
 
@@ -465,9 +538,7 @@ def test_offline_errors_replay_with_generated_and_with_true_frames(policies, vid
 # -- the benchmark --------------------------------------------------------------------------------------
 
 
-def test_stage_fingerprints_follow_the_pretraining_budget(tmp_path, monkeypatch):
-    monkeypatch.setattr(video_model, "STAGE_PRESET", "small")  # what the benchmark trains (whatever ran before)
-
+def test_stage_fingerprints_follow_the_pretraining_budget(tmp_path):
     def fps(out: str, **overrides) -> dict[str, str]:
         plan = plan_benchmark(benchmark_config("tiny", methods=["unipi", "unipi_replan"], **overrides), tmp_path / out,
                               progress=False)  # fmt: skip
@@ -483,32 +554,48 @@ def test_stage_fingerprints_follow_the_pretraining_budget(tmp_path, monkeypatch)
 
 
 @pytest.mark.slow
-def test_tiny_benchmark_runs_unipi_and_unipi_replan(videos, tiny_stage_preset, tmp_path):
+def test_tiny_benchmark_runs_unipi_and_unipi_replan_and_restores_their_stages(videos, tmp_path):
     store = tmp_path / "results"
-    cfg = benchmark_config("tiny", methods=["unipi", "unipi_replan"], seeds=1, dataset=videos, labeled_per_task=1,
-                           results=str(store), policy_overrides={"frame_history": 2})  # fmt: skip
-    results = run_benchmark(cfg, tmp_path / "run", progress=False)
-    assert list(results["methods"]) == ["unipi", "unipi_replan"]
+    methods = ["unipi", "unipi_replan"]
+    cfg = benchmark_config("tiny", methods=methods, seeds=1, dataset=videos, labeled_per_task=1, results=str(store),
+                           policy_overrides={"frame_history": 2})  # fmt: skip
+    results = run_benchmark(cfg, tmp_path / "a", progress=False)
+    assert list(results["methods"]) == methods
     for method in results["methods"].values():
         assert set(method["seeds"]["0"]["tasks"]) == set(TASKS)
+    stages = {s["name"]: s for s in results["stages"]}
+    assert "track_transformer" not in stages and not stages["video_model"]["skipped"]
     pre = results["pretraining"]
     assert set(pre) == {"video_model", "video_model_replan"}
-    assert "held-out generation MSE" in pre["video_model"]["summary"]["metrics"]
     for kind in pre:
+        assert "held-out generation MSE" in pre[kind]["summary"]["metrics"]
         stored = store / "upstream" / kind / "checkpoint"
-        assert (stored / "model.safetensors").exists() and (stored / video_model.STRIP_MP4).exists()
-    offline = results["offline_action_mse"]["unipi"]["0"]["errors"]["all"]
-    assert offline["frames"] > 0 and np.isfinite(offline["mse"])
-    for name in ("unipi", "unipi_replan"):
-        assert type(load_policy(tmp_path / "run" / "policies" / "seed0" / name / "last")) is UniPiPolicy
-    assert "held-out generation MSE" in (store / "report.md").read_text()
+        for name in ("model.safetensors", video_model.STRIP_PNG, video_model.STRIP_MP4):
+            assert (stored / name).exists(), (kind, name)
+    offline = results["offline_action_mse"]["unipi_replan"]["0"]["errors"]["all"]
+    assert offline["frames"] > 0 and np.isfinite(offline["mse"]) and np.isfinite(offline["mse_true_frames"])
+    for name in methods:
+        policy = load_policy(tmp_path / "a" / "policies" / "seed0" / name / "last")
+        assert type(policy) is UniPiPolicy and policy.config.replan == (name == "unipi_replan")
+    report = (store / "report.md").read_text()
+    assert "held-out generation MSE" in report
+    assert f"(upstream/video_model/checkpoint/{video_model.STRIP_MP4})" in report  # resolves from the report
+    assert (store / "upstream" / "video_model" / "checkpoint" / video_model.STRIP_MP4).exists()
+
+    # another machine, one more seed: both video models come from the results folder, not retrained
+    again = run_benchmark(benchmark_config("tiny", methods=methods, seeds=2, dataset=videos, labeled_per_task=1,
+                                           results=str(store), policy_overrides={"frame_history": 2}),
+                          tmp_path / "b", progress=False)  # fmt: skip
+    stages = {s["name"]: s for s in again["stages"]}
+    assert stages["video_model"]["source"] == "results" and stages["video_model_replan"]["source"] == "results"
+    assert not stages["seed1/unipi/train"]["skipped"] and "seed0/unipi/train" not in stages
+    assert again["pretraining"] == results["pretraining"]
+    assert set(again["methods"]["unipi_replan"]["seeds"]) == {"0", "1"}
 
 
-def test_the_computation_table_compares_atm_unipi_and_unipi_replan(tmp_path, monkeypatch):
-    from anytraj.evaluation import bench_unipi as module
+def test_the_computation_table_compares_atm_unipi_and_unipi_replan(tmp_path):
     from anytraj.evaluation.bench_unipi import PAPER_V100, bench_unipi, write_unipi_report
 
-    monkeypatch.setattr(module, "matmul_peak", lambda dtype: 1e11)  # the 2048 x 2048 peak takes seconds
     result = bench_unipi(tt_presets=("small",), video_presets=("tiny",), repeats=1, episode_steps=20)
     rows = {r["method"]: r for r in result["rows"]}
     assert list(rows) == ["atm", "unipi", "unipi_replan"]
