@@ -40,7 +40,7 @@ TINY = {
     "atm": {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32, "temporal_depth": 1,
             "temporal_heads": 2, "head_hidden": 64, "frame_history": 2, "dropout": 0.0},
 }  # fmt: skip
-TINY["bc"] = TINY["vpt"] = TINY["r3m"] = TINY["atm"]
+TINY["bc"] = TINY["vpt"] = TINY["r3m"] = TINY["unipi"] = TINY["unipi_replan"] = TINY["atm"]
 
 
 def _cfg(out: Path, steps: int) -> TrainConfig:
@@ -51,13 +51,17 @@ def _cfg(out: Path, steps: int) -> TrainConfig:
 @pytest.fixture(scope="module")
 def upstream(tiny_dataset, tiny_tracks, tmp_path_factory) -> dict[str, Path]:
     from anytraj.policies.r3m.pretrain import train_r3m
+    from anytraj.policies.unipi.video_model import train_video_model
     from anytraj.policies.vpt.idm import train_inverse_dynamics
 
     tt = train_track_transformer(tiny_dataset, _cfg(tmp_path_factory.mktemp("tt"), 2),
                                  model_overrides={"dim": 32, "depth": 1, "heads": 2})  # fmt: skip
     idm = train_inverse_dynamics(tiny_dataset, _cfg(tmp_path_factory.mktemp("idm"), 2), 1, preset="tiny")
     r3m = train_r3m(tiny_dataset, _cfg(tmp_path_factory.mktemp("r3m"), 2), preset="tiny")
-    return {"track_transformer": tt.last_path, "inverse_dynamics": idm.last_path, "r3m_encoder": r3m.last_path}
+    video = {kind: train_video_model(tiny_dataset, _cfg(tmp_path_factory.mktemp(kind), 2), kind, preset="tiny")
+             for kind in ("plan", "replan")}  # fmt: skip
+    return {"track_transformer": tt.last_path, "inverse_dynamics": idm.last_path, "r3m_encoder": r3m.last_path,
+            "video_model": video["plan"].last_path, "video_model_replan": video["replan"].last_path}  # fmt: skip
 
 
 @pytest.mark.parametrize("name", available_policies())
