@@ -94,7 +94,7 @@ def write_unipi_report(result: dict, out: Path, command: str) -> str:
         f"Date: {date.today().isoformat()}  ",
         f"Load average (1 min) when the report was written: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
         "(other jobs on the machine slow these numbers).  ",
-        f"Machine: {platform.machine()}, {_cpu()}, {result['threads']} torch threads, torch {torch.__version__}",
+        f"Machine: {platform.machine()}, {_cpu()}, torch threads: {result['threads']}, torch {torch.__version__}",
         "",
         "A generation is what a method computes for its next guidance: ATM's track transformer on the newest frame "
         "of both views (every control step), UniPi's 7-frame plan (once per episode), UniPi-Replan's frame 8 steps "
