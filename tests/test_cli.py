@@ -110,3 +110,12 @@ def test_python_dash_m_runs_the_cli():
     proc = subprocess.run([sys.executable, "-m", "anytraj.cli", "--help"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "usage: anytraj" in proc.stdout and "train-policy" in proc.stdout
+
+
+def test_tasks_lists_one_env_when_asked(capsys):
+    assert main(["tasks", "--env", "libero"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("env libero:") and "suite libero_goal:" in out and "env metaworld" not in out
+    assert "open_the_middle_drawer_of_the_cabinet" in out
+    assert main(["tasks", "--env", "nope"]) == 2
+    assert "--env 'nope': unknown simulator" in capsys.readouterr().err

@@ -9,6 +9,7 @@ import-lerobot, import-libero); common.py holds the flags they share.
 
 from __future__ import annotations
 
+import os
 import sys
 
 from anytraj.cli import bench, benchmark, data, evaluate, interop, serve, train
@@ -54,3 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted; run the same command again to resume", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `anytraj tasks | head`: the reader left; say nothing more
+        sys.stderr.close()
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes
+        return 141

@@ -25,7 +25,9 @@ VIEW_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")  # becomes the obs key <view>_r
 def cmd_tasks(args: argparse.Namespace) -> int:
     from anytraj.envs import available_envs, env_spec
 
-    for i, name in enumerate(available_envs()):
+    if args.env is not None and args.env not in available_envs():
+        raise ValueError(f"--env {args.env!r}: unknown simulator; expected one of {available_envs()}")
+    for i, name in enumerate([args.env] if args.env else available_envs()):
         spec = env_spec(name)
         print(("\n" if i else "") + f"env {name}: {spec.description}")
         for suite, tasks in spec.suites.items():
@@ -133,6 +135,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     from anytraj.envs import DEFAULT_ENV, available_envs, env_spec
 
     p = sub.add_parser("tasks", help="list every env's suites, tasks and their language instructions")
+    p.add_argument("--env", default=None, help="only this simulator's (e.g. libero)")
     p.set_defaults(func=cmd_tasks)
 
     p = sub.add_parser("collect", help="roll out a simulator's scripted experts into a dataset")
