@@ -119,3 +119,13 @@ def test_tasks_lists_one_env_when_asked(capsys):
     assert "open_the_middle_drawer_of_the_cabinet" in out
     assert main(["tasks", "--env", "nope"]) == 2
     assert "--env 'nope': unknown simulator" in capsys.readouterr().err
+
+
+def test_a_suite_with_a_customary_budget_sets_the_benchmark_horizon():
+    from anytraj.cli.benchmark import suite_horizon
+
+    assert suite_horizon("cpu", {"env": "libero", "suite": "libero_goal"}) == 300
+    assert suite_horizon("cpu", {"env": "libero", "suite": "libero_10"}) == 520
+    assert suite_horizon("cpu", {"env": "libero", "suite": "libero_goal", "horizon": 50}) is None  # --set wins
+    assert suite_horizon("tiny", {"env": "libero", "suite": "libero_goal"}) is None  # the preset sets one
+    assert suite_horizon("cpu", {"suite": "mw10"}) is None  # Meta-World: the preset's 200

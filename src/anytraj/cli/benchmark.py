@@ -34,6 +34,9 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
             overrides["env"] = env_name_of(ds.env_args)
     if args.suite and not args.tasks:
         overrides["tasks"] = None  # a suite on the command line replaces the preset's task list
+    budget = suite_horizon(args.preset, overrides)
+    if budget is not None:
+        overrides["horizon"] = budget
     cfg = benchmark_config(args.preset, **overrides)
     cfg.task_list()  # an unknown task or suite fails here, before the run folder is made
     results = run_benchmark(cfg, args.out, command=command_line(args.argv), progress=not args.quiet)
@@ -44,6 +47,18 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
             print(line)
     print(f"report: {(Path(args.out) / 'report.html').resolve()}")
     return 0
+
+
+def suite_horizon(preset: str, overrides: dict) -> int | None:
+    """The suite's customary episode budget (e.g. LIBERO's libero_goal: 300) when neither `--set horizon`
+    nor the preset sets the horizon; None keeps the preset's."""
+    from anytraj.benchmark.pipeline import PRESETS, benchmark_config
+    from anytraj.envs import env_spec
+
+    if "horizon" in overrides or "horizon" in PRESETS.get(preset, {}) or not overrides.get("suite"):
+        return None
+    env = overrides.get("env") or benchmark_config(preset).env
+    return (env_spec(env).suite_horizons or {}).get(overrides["suite"])
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:

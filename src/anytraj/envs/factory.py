@@ -32,6 +32,8 @@ class EnvSpec:
     canonical_task: Callable[[str], str] | None = None  # e.g. strip a version suffix: "reach-v3" -> "reach"
     # Official initial states per task that evaluation episode e starts from (LIBERO: 50); 0: seeded scenes.
     fixed_initial_states: int = 0
+    # A suite's customary episode budget (LIBERO: goal 300, ...): the benchmark's horizon unless set.
+    suite_horizons: dict[str, int] | None = None
 
     @property
     def display_name(self) -> str:

@@ -26,6 +26,7 @@ SPEC = register_env(
         "suites libero_spatial/object/goal/10/90, evaluated from the 50 official initial states per task",
         title="LIBERO",
         fixed_initial_states=50,
+        suite_horizons=SUITE_MAX_STEPS,
     )
 )
 
