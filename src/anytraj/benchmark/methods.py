@@ -17,7 +17,7 @@ from typing import Any
 from anytraj.policies import available_policies, policy_needs, policy_spec
 
 # Ablation groups (paper section 4.3); each adds methods that reuse every shared stage.
-ABLATIONS = ("labeled", "track_length", "masking", "fusion")
+ABLATIONS = ("labeled", "track_length", "masking", "fusion", "videos")
 
 
 @dataclass(frozen=True)
@@ -70,6 +70,12 @@ def ablation_methods(cfg: Any) -> list[Method]:
                               overrides=(("late_fusion", False),)))  # fmt: skip
         methods.append(Method("atm_late", "atm", "ATM, tracks only at the action head (late fusion)",
                               overrides=(("early_fusion", False),)))  # fmt: skip
+    if "videos" in cfg.ablations:  # which videos the track transformer learns from (paper section 4.2)
+        methods.append(Method("atm_own_videos", "atm", "ATM whose track transformer saw only the evaluated tasks' "
+                              "videos", upstream=(("track_transformer", "track_transformer_own_videos"),)))  # fmt: skip
+        methods.append(Method("atm_other_videos", "atm", "ATM whose track transformer saw only the other tasks' "
+                              "videos (e.g. another arm's)",
+                              upstream=(("track_transformer", "track_transformer_other_videos"),)))  # fmt: skip
     return methods
 
 

@@ -350,8 +350,11 @@ def _data_steps(
         if not dataset.is_file():
             raise FileNotFoundError(f"--dataset {dataset} does not exist")
         recorded = _recorded_collect_config(dataset)
+        composed = _recorded_composition(dataset) if recorded is None else None
         if recorded is not None:  # collected by anytraj: the same fingerprint as the benchmark's own collection
             data = Step("collect", recorded, [], [], _noop)
+        elif composed is not None:  # merged from collected datasets: fingerprinted by their configs
+            data = Step("compose", composed, [], [], _noop)
         else:
             stat = dataset.stat()
             data = Step("dataset", {"dataset": str(dataset), "bytes": stat.st_size, "mtime": stat.st_mtime}, [], [],
@@ -398,16 +401,34 @@ def _data_steps(
 def _recorded_collect_config(dataset: Path) -> dict[str, Any] | None:
     """The collection config an anytraj-collected dataset records in its env_args, else None."""
     from anytraj.data.format import Dataset
-    from anytraj.envs.collect import CollectConfig
 
     with Dataset(dataset) as ds:
-        recorded = ds.env_args.get("collect")
+        return _collect_config_of(ds.env_args)
+
+
+def _collect_config_of(env_args: dict[str, Any]) -> dict[str, Any] | None:
+    from anytraj.envs.collect import CollectConfig
+
+    recorded = env_args.get("collect")
     if not isinstance(recorded, dict):
         return None
     try:  # through the dataclass: fields added since (with their defaults) fingerprint alike
         return dataclasses.asdict(dataclass_from_dict(CollectConfig, recorded, check_types=False))
     except (TypeError, ValueError):
         return None
+
+
+def _recorded_composition(dataset: Path) -> dict[str, Any] | None:
+    """For a dataset merged from anytraj-collected ones (`data.compose`): their collection configs, in
+    order (deterministic, so the same on every machine), else None."""
+    from anytraj.data.format import Dataset
+
+    with Dataset(dataset) as ds:
+        parts = ds.env_args.get("composed_from")
+    if not isinstance(parts, list) or not parts:
+        return None
+    configs = [_collect_config_of(p.get("env_args", {})) if isinstance(p, dict) else None for p in parts]
+    return None if any(c is None for c in configs) else {"composed_from": configs}
 
 
 def _recorded_annotate_config(sidecar: Path, dataset: Path) -> dict[str, Any] | None:
@@ -442,7 +463,30 @@ def _recorded_annotate_config(sidecar: Path, dataset: Path) -> dict[str, Any] | 
 UPSTREAM_STAGES: dict[str, dict[str, Any]] = {
     "track_transformer": {},
     "track_transformer_nomask": {"mask_ratio": 0.0},
+    "track_transformer_own_videos": {},
+    "track_transformer_other_videos": {},
 }
+# Track transformers trained on part of the dataset's videos (the videos ablation): those of the evaluated
+# tasks only, or those of the dataset's other tasks only (e.g. another arm doing the same task).
+VIDEO_SUBSETS: dict[str, str] = {"track_transformer_own_videos": "evaluated", "track_transformer_other_videos": "other"}
+
+
+def video_tasks(cfg: BenchmarkConfig, subset: str) -> list[str]:
+    """The tasks whose videos a VIDEO_SUBSETS stage trains on: the evaluated ones, or the given dataset's others."""
+    from anytraj.data.format import Dataset
+
+    evaluated = cfg.task_list()
+    if subset == "evaluated":
+        return evaluated
+    if cfg.dataset is None:
+        raise ValueError("the videos ablation (track transformer on other tasks' videos) needs --dataset: a dataset "
+                         "holding videos of tasks besides the evaluated ones (e.g. `anytraj cross-embodiment` makes one)")  # fmt: skip
+    with Dataset(cfg.dataset) as ds:
+        others = sorted({str(ds.attrs(d)["task"]) for d in ds.demo_names} - set(evaluated))
+    if not others:
+        raise ValueError(f"{cfg.dataset}: holds no tasks besides the evaluated {evaluated}: the videos ablation has "
+                         "no other videos to train on")  # fmt: skip
+    return others
 
 
 def _upstream_step(
@@ -452,6 +496,9 @@ def _upstream_step(
     folder registered for that kind (`anytraj.policies.upstream`)."""
     from anytraj.policies.upstream import registered_upstream
 
+    if name in VIDEO_SUBSETS:
+        tasks = video_tasks(cfg, VIDEO_SUBSETS[name])
+        return _track_step(cfg, out, store, dataset, data, name, progress, video_tasks=tasks)
     if name in UPSTREAM_STAGES:
         return _track_step(cfg, out, store, dataset, data, name, progress, **UPSTREAM_STAGES[name])
     if name in registered_upstream():
@@ -529,12 +576,13 @@ def _track_step(
     data: Step,
     name: str,
     progress: bool,
+    video_tasks: list[str] | None = None,
     **model_overrides: Any,
 ) -> Step:
     from anytraj.models.configuration_track_transformer import config_from_preset
     from anytraj.training.track_transformer import track_train_config, train_track_transformer
 
-    if not model_overrides and _given_tracks(cfg, name):
+    if not model_overrides and video_tasks is None and _given_tracks(cfg, name):
         return _given_track_step(Path(cfg.tracks_checkpoint), out / name, name)
     run_dir = out / name
     train_cfg = track_train_config(run_dir, epochs=cfg.tracks_epochs, max_steps=cfg.tracks_max_steps,
@@ -543,12 +591,14 @@ def _track_step(
     model = config_from_preset(cfg.tracks_preset, **model_overrides).to_dict()  # preset defaults included
     config = {"preset": cfg.tracks_preset, "overrides": model_overrides, "model": model,
               "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    if video_tasks is not None:  # only then: the other stages' fingerprints stay as they were
+        config["video_tasks"] = list(video_tasks)
     files = {"checkpoint": run_dir / "best", "metrics.jsonl": run_dir / "metrics.jsonl"}
 
     def run(resume: bool) -> None:
         resume = resume and (run_dir / "resume" / "training_state.pt").exists()
         train_track_transformer(dataset, train_cfg, preset=cfg.tracks_preset, model_overrides=model_overrides,
-                                resume=resume)  # fmt: skip
+                                resume=resume, tasks=video_tasks)  # fmt: skip
         stored = {"checkpoint": track_checkpoint(run_dir), "metrics.jsonl": run_dir / "metrics.jsonl"}
         if (stored["checkpoint"] / "model.safetensors").stat().st_size > MAX_STORED_CHECKPOINT_BYTES:
             stored.pop("checkpoint")  # too big to commit: only its fingerprint is kept

@@ -49,6 +49,24 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_cross_embodiment(args: argparse.Namespace) -> int:
+    from anytraj.benchmark.cross_embodiment import CrossEmbodimentConfig, run_cross_embodiment
+    from anytraj.benchmark.report import format_table, headline
+
+    cfg = CrossEmbodimentConfig(task=args.task, source=args.source, target=args.target,
+                                source_videos=args.source_videos, labeled=args.labeled, preset=args.preset,
+                                seeds=args.seeds, benchmark=parse_params(args.set, "--set"))  # fmt: skip
+    results = run_cross_embodiment(cfg, args.out, results=args.results, workers=args.workers,
+                                   command=command_line(args.argv), progress=not args.quiet)  # fmt: skip
+    if results and results["methods"]:
+        print(format_table(results))
+        line = headline(results)
+        if line:
+            print(line)
+    print(f"report: {(Path(args.out) / 'benchmark' / 'report.html').resolve()}")
+    return 0
+
+
 def suite_horizon(preset: str, overrides: dict) -> int | None:
     """The suite's customary episode budget (e.g. LIBERO's libero_goal: 300) when neither `--set horizon`
     nor the preset sets the horizon; None keeps the preset's."""
@@ -94,7 +112,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tasks", default=None, help="comma-separated tasks instead of a suite")
     p.add_argument("--seeds", type=positive_int, default=None, help="policy training + evaluation seeds")
     p.add_argument("--dataset", type=Path, default=None, help="use this (annotated) dataset instead of collecting")
-    p.add_argument("--ablations", default=None, help="comma-separated: labeled, track_length, masking, fusion")
+    p.add_argument(
+        "--ablations",
+        default=None,
+        help="comma-separated: labeled, track_length, masking, fusion, videos (ATM with its track transformer "
+        "trained on the evaluated tasks' videos only / on the dataset's other tasks' videos only)",
+    )
     p.add_argument(
         "--workers", type=positive_int, default=None, help="processes for collection, annotation and evaluation"
     )
@@ -103,3 +126,23 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_benchmark)
+
+    p = sub.add_parser(
+        "cross-embodiment",
+        help="the paper's robot-to-robot experiment: one arm's action-free videos, another arm's few labeled "
+        "demos, evaluated on the latter (BC; ATM on its own, the other's, both arms' videos)",
+    )
+    p.add_argument("--out", type=Path, required=True, help="run folder (collection and stages cached, resumed)")
+    p.add_argument("--results", type=Path, default=None, help="a results folder to commit, e.g. "
+                   "docs/results/cross_embodiment (default: the run folder)")  # fmt: skip
+    p.add_argument("--task", default="Lift", help="robosuite task with experts on both arms (default: Lift)")
+    p.add_argument("--source", default="Panda", help="the arm of the action-free videos (default: Panda)")
+    p.add_argument("--target", default="UR5e", help="the arm of the labeled demos and the evaluation (default: UR5e)")
+    p.add_argument("--source-videos", type=positive_int, default=160, help="source-arm training videos (paper: 160)")
+    p.add_argument("--labeled", type=positive_int, default=10, help="labeled target demonstrations (paper: 10)")
+    p.add_argument("--preset", default="cpu", help="the benchmark scale: cpu (default), tiny, paper")
+    p.add_argument("--seeds", type=positive_int, default=2)
+    p.add_argument("--workers", type=positive_int, default=1, help="processes for collection, annotation, evaluation")
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a BenchmarkConfig field")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_cross_embodiment)

@@ -280,7 +280,7 @@ def collect(
         record(result)
     bar.close()
     report.seconds = time.perf_counter() - start
-    _merge_parts(out, parts, units, cfg)
+    _merge_parts(out, parts, units, cfg, progress)
     shutil.rmtree(parts)
     return report
 
@@ -306,7 +306,9 @@ def splits_for(cfg: CollectConfig) -> dict[str, list[tuple[str, int]]]:
     return splits
 
 
-def _merge_parts(out: Path, parts: Path, units: list[tuple[str, int]], cfg: CollectConfig) -> None:
+def _merge_parts(
+    out: Path, parts: Path, units: list[tuple[str, int]], cfg: CollectConfig, progress: bool = True
+) -> None:
     """Copy every part's episode into one file, in (task, episode) order, then validate it."""
     names = {unit: f"demo_{i}" for i, unit in enumerate(units)}
     labeled = {(t, e) for t, e in units if e < cfg.labeled_per_task}
@@ -315,7 +317,7 @@ def _merge_parts(out: Path, parts: Path, units: list[tuple[str, int]], cfg: Coll
         with h5py.File(tmp, "w") as dst:
             data = dst.create_group("data")
             total, env_args = 0, None
-            for unit in tqdm(units, desc="merge", unit="ep", leave=False):
+            for unit in tqdm(units, desc="merge", unit="ep", leave=False, disable=not progress):
                 with h5py.File(parts / _part_name(*unit), "r") as src:
                     src.copy(src["data/demo_0"], data, name=names[unit])
                     part_args = json.loads(src["data"].attrs["env_args"])

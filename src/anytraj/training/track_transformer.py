@@ -49,13 +49,22 @@ def train_track_transformer(
     max_train_episodes: int | None = None,
     resume: bool = False,
     on_step: Any = None,
+    tasks: list[str] | None = None,
 ) -> TrainResult:
-    """Fit a track transformer; checkpoints land in `train_cfg.out_dir` ("best", "last")."""
+    """Fit a track transformer; checkpoints land in `train_cfg.out_dir` ("best", "last"). With `tasks`,
+    only those tasks' videos train and validate it (e.g. one arm's, in a dataset of two)."""
     dataset = Path(dataset)
     text_cfg = text_cfg or TextEncoderConfig()
     with Dataset(dataset) as ds:
-        train_demos = split_demos(ds, "train")[:max_train_episodes]
+        train_demos = split_demos(ds, "train")
         valid_demos = ds.mask("valid") if "valid" in ds.splits() else []
+        if tasks is not None:
+            keep = set(tasks)
+            train_demos = [d for d in train_demos if ds.attrs(d)["task"] in keep]
+            valid_demos = [d for d in valid_demos if ds.attrs(d)["task"] in keep]
+            if not train_demos:
+                raise ValueError(f"{dataset}: no training videos of the tasks {sorted(keep)}")
+        train_demos = train_demos[:max_train_episodes]
         instructions = sorted({str(ds.attrs(d)["instruction"]) for d in ds.demo_names})
         views = views or ds.views()
         image_size = ds.episode(ds.demo_names[0], keys=[f"{views[0]}_rgb"]).obs[f"{views[0]}_rgb"].shape[1]

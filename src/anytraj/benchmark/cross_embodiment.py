@@ -1,0 +1,126 @@
+"""`anytraj cross-embodiment`: the paper's robot-to-robot experiment (section 4.2) as one command.
+
+Action-free videos of one arm (the source, Panda: 160 per task) and a few action-labeled
+demonstrations of another (the target, UR5e: 10), evaluated on the target arm:
+
+  bc                BC on the target's labeled demonstrations
+  atm_own_videos    ATM whose track transformer saw only the target's videos (its 10 demonstrations + 1)
+  atm_other_videos  ATM whose track transformer saw only the source arm's videos
+  atm               ATM whose track transformer saw both
+
+Every policy trains on the same target demonstrations; only the videos behind the track transformer
+differ, so the table answers "do another embodiment's videos help?". The instruction is the task's,
+the same for both arms (robosuite task ids `<Task>-<Robot>`).
+
+Steps (each cached and resumable in the run folder): collect the source videos and the target
+demonstrations with the scripted experts, merge them (`data.compose`), then the shared benchmark:
+`benchmark --dataset <merged> --tasks <Task>-<target> --methods atm,bc --ablations videos`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
+from anytraj.data.compose import merge_datasets
+from anytraj.envs.collect import CollectConfig, collect, splits_for
+from anytraj.envs.robosuite.tasks import ROBOTS, TASK_INSTRUCTIONS
+
+ENV = "robosuite"
+
+
+@dataclass
+class CrossEmbodimentConfig:
+    task: str = "Lift"  # a robosuite task with scripted experts on both arms
+    source: str = "Panda"  # the arm of the action-free videos
+    target: str = "UR5e"  # the arm of the labeled demonstrations, and of the evaluation
+    source_videos: int = 160  # action-free training videos of the source arm (paper: 160)
+    labeled: int = 10  # labeled target demonstrations (paper: 10)
+    preset: str = "cpu"  # the benchmark's scale (training lengths, image size, evaluation episodes)
+    seeds: int = 2
+    benchmark: dict[str, Any] = field(default_factory=dict)  # further BenchmarkConfig overrides (--set)
+
+    def __post_init__(self) -> None:
+        if self.task not in TASK_INSTRUCTIONS:
+            raise ValueError(f"task {self.task!r}: expected one of {sorted(TASK_INSTRUCTIONS)}")
+        for role in ("source", "target"):
+            if getattr(self, role) not in ROBOTS:
+                raise ValueError(f"{role} arm {getattr(self, role)!r}: expected one of {list(ROBOTS)}")
+        if self.source == self.target:
+            raise ValueError(f"source and target are both {self.source}: the experiment needs two arms")
+        for name in ("source_videos", "labeled", "seeds"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def target_task(self) -> str:
+        return f"{self.task}-{self.target}"
+
+    @property
+    def source_task(self) -> str:
+        return f"{self.task}-{self.source}"
+
+
+def _episodes_for(action_free_train: int, valid_fraction: float = 0.1) -> int:
+    """The episodes to collect (none labeled) so that `action_free_train` remain after the held-out share."""
+    n = action_free_train
+    while True:
+        cfg = CollectConfig(tasks=["Lift-Panda"], episodes_per_task=n, labeled_per_task=0,
+                            valid_fraction=valid_fraction, env_name=ENV)  # fmt: skip
+        if len(splits_for(cfg)["train"]) >= action_free_train:
+            return n
+        n += 1
+
+
+def collect_configs(cfg: CrossEmbodimentConfig) -> tuple[CollectConfig, CollectConfig]:
+    """(source videos, target demonstrations): the target gets its labeled demonstrations plus two
+    action-free ones, one of which is held out (the track transformers' validation, the offline errors)."""
+    bench = benchmark_config(cfg.preset, **cfg.benchmark)
+    common = {"image_size": bench.image_size, "seed": bench.collect_seed, "env_name": ENV}
+    source = CollectConfig(tasks=[cfg.source_task], episodes_per_task=_episodes_for(cfg.source_videos),
+                           labeled_per_task=0, **common)  # fmt: skip
+    target = CollectConfig(tasks=[cfg.target_task], episodes_per_task=cfg.labeled + 2, labeled_per_task=cfg.labeled,
+                           **common)  # fmt: skip
+    return source, target
+
+
+def _collected(path: Path, collect_cfg: CollectConfig, workers: int, progress: bool) -> Path:
+    """`path` collected with `collect_cfg` (resumed when interrupted; made again if another config made it)."""
+    from anytraj.data.format import Dataset
+
+    if path.exists():
+        with Dataset(path) as ds:
+            if ds.env_args.get("collect") == json_ready(dataclasses.asdict(collect_cfg)):
+                return path
+        path.unlink()
+    collect(path, collect_cfg, workers=workers, progress=progress)
+    return path
+
+
+def json_ready(value: Any) -> Any:
+    import json
+
+    return json.loads(json.dumps(value))
+
+
+def run_cross_embodiment(
+    cfg: CrossEmbodimentConfig, out: str | Path, results: str | Path | None = None, workers: int = 1,
+    command: str = "", progress: bool = True,
+) -> dict:  # fmt: skip
+    """Collect, merge, and run the four methods on the target arm; returns the benchmark's results dict."""
+    out = Path(out)
+    data = out / "data"
+    source_cfg, target_cfg = collect_configs(cfg)
+    source = _collected(data / f"{cfg.source_task}.h5", source_cfg, workers, progress)
+    target = _collected(data / f"{cfg.target_task}.h5", target_cfg, workers, progress)
+    merged = data / f"{cfg.task}-{cfg.target}+{cfg.source}-videos.h5"
+    if not merged.exists() or merged.stat().st_mtime < max(source.stat().st_mtime, target.stat().st_mtime):
+        merge_datasets([target, source], merged, progress=progress)
+    bench = benchmark_config(cfg.preset, **{
+        **cfg.benchmark, "env": ENV, "dataset": str(merged), "tasks": cfg.target_task,
+        "methods": ["atm", "bc"], "ablations": ["videos"], "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
+        "workers": workers, "results": str(results) if results else None})  # fmt: skip
+    return run_benchmark(bench, out / "benchmark", command=command, progress=progress)
