@@ -13,9 +13,9 @@ from anytraj.cli import build_parser, main
 
 COMMANDS = [
     ["tasks"], ["collect"], ["info"], ["annotate"], ["import-videos"], ["train-tracks"], ["train-policy"],
-    ["eval"], ["eval-offline"], ["eval-tracks"], ["benchmark"], ["viz"], ["viz", "tracks"], ["viz", "predict"],
-    ["bench"], ["bench", "collect"], ["bench", "tracking"], ["bench", "tracks"], ["bench", "policy"], ["bench", "unipi"],
-    ["export-lerobot"], ["import-lerobot"], ["import-libero"], ["serve"],
+    ["eval"], ["eval-offline"], ["eval-tracks"], ["benchmark"], ["cross-embodiment"], ["viz"], ["viz", "tracks"], ["viz", "predict"],
+    ["viz", "attention"], ["bench"], ["bench", "collect"], ["bench", "tracking"], ["bench", "tracks"],
+    ["bench", "policy"], ["bench", "unipi"], ["export-lerobot"], ["import-lerobot"], ["import-libero"], ["serve"],
 ]  # fmt: skip
 
 

@@ -1,4 +1,4 @@
-"""Evaluation commands: eval, eval-offline, eval-tracks, viz predict."""
+"""Evaluation commands: eval, eval-offline, eval-tracks, viz predict, viz attention."""
 
 from __future__ import annotations
 
@@ -91,6 +91,27 @@ def cmd_viz_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def frame_index(text: str) -> int | None:
+    """`--frame 12` -> 12; `--frame all` -> None (every frame)."""
+    if text == "all":
+        return None
+    try:
+        return non_negative_int(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a frame index >= 0 or 'all', got {text!r}") from None
+
+
+def cmd_viz_attention(args: argparse.Namespace) -> int:
+    from anytraj.viz.attention import attention_figure
+
+    out = args.out or Path("attention.mp4" if args.frame is None else "attention.png")
+    path, what = attention_figure(args.checkpoint, args.dataset, args.episode, out, view=args.view, frame=args.frame,
+                                  layer=args.layer, point=args.point, num_points=args.num_points,
+                                  grid=args.grid)  # fmt: skip
+    print(f"attention of the track tokens on the image patches ({what}): {path}")
+    return 0
+
+
 def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="closed-loop success rate of a policy in the env it was trained in")
     p.add_argument("checkpoint", type=Path, help="a policy checkpoint folder, e.g. runs/atm/last")
@@ -140,3 +161,18 @@ def add_viz_parsers(viz: argparse._SubParsersAction) -> None:
     p.add_argument("--num-points", type=positive_int, default=32)
     p.add_argument("--out", type=Path, default=Path("predict.mp4"))
     p.set_defaults(func=cmd_viz_predict)
+
+    p = viz.add_parser("attention", help="a track transformer's attention from the track tokens to the image patches")
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--episode", default="0", help="episode index or demo name")
+    p.add_argument("--view", default=None, help="one view (default: every view the model was trained on, side by side)")
+    p.add_argument("--frame", type=frame_index, default=0, help="frame index, or 'all' for an MP4 of every frame")
+    p.add_argument("--layer", type=positive_int, default=None, help="transformer layer, from 1 (default: the last)")
+    p.add_argument("--point", type=non_negative_int, default=None,
+                   help="show query point K's attention alone (default: the mean over all points)")  # fmt: skip
+    p.add_argument("--num-points", type=positive_int, default=32, help="query points per view")
+    p.add_argument("--grid", action="store_true",
+                   help="query the policy's fixed grid (default: annotated points, the grid when there is no sidecar)")  # fmt: skip
+    p.add_argument("--out", type=Path, default=None, help="PNG, or MP4 with --frame all (default: attention.png/.mp4)")
+    p.set_defaults(func=cmd_viz_attention)
