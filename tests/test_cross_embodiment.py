@@ -38,7 +38,7 @@ def test_merge_keeps_every_episode_and_unites_the_splits(tmp_path):
         assert int(ds.episode("demo_3").obs["agentview_rgb"][0, 0, 0, 0]) == 1  # b's second episode
         assert [p["path"] for p in ds.env_args["composed_from"]] == [str(tmp_path / "a.h5"), str(tmp_path / "b.h5")]
     _dataset(tmp_path / "c.h5", "Lift-IIWA", 1, views=("agentview", "eye_in_hand"))
-    with pytest.raises(ValueError, match="c.h5: \\(simulator, views, frame sizes\\)"):
+    with pytest.raises(ValueError, match=r"c\.h5: \(simulator, views, frame sizes\)"):
         merge_datasets([tmp_path / "a.h5", tmp_path / "c.h5"], tmp_path / "ac.h5", progress=False)
     assert not (tmp_path / "ac.h5").exists()
 
@@ -50,6 +50,10 @@ def test_the_paper_sized_collection_has_160_source_videos_and_10_target_demos():
     assert target.tasks == ["Lift-UR5e"] and len(splits_for(target)["labeled"]) == 10
     with pytest.raises(ValueError, match="both Panda"):
         CrossEmbodimentConfig(target="Panda")
+    # the different-embodiment videos: the Panda drawn as a lone gripper; the evaluated arm must be a real one
+    assert collect_configs(CrossEmbodimentConfig(source="GripperOnly"))[0].tasks == ["Lift-GripperOnly"]
+    with pytest.raises(ValueError, match="target arm 'GripperOnly'"):
+        CrossEmbodimentConfig(source="Panda", target="GripperOnly")
 
 
 @pytest.mark.slow

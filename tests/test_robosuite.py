@@ -16,7 +16,7 @@ from anytraj.data.format import Dataset
 from anytraj.data.tracks_sidecar import TrackSidecar
 from anytraj.envs import env_from_episode, env_spec, make, resolve_tasks
 from anytraj.envs.collect import CollectConfig, collect, episode_seed
-from anytraj.envs.robosuite.tasks import ROBOTS
+from anytraj.envs.robosuite.tasks import ROBOTS, TASK_IDS
 from anytraj.tracking.annotate import AnnotateConfig, annotate
 from anytraj.tracking.base import TrackContext
 from anytraj.tracking.registry import make_tracker
@@ -40,7 +40,8 @@ def dataset(tmp_path_factory) -> str:
 
 def test_registered_tasks_suites_and_spaces():
     spec = env_spec(ENV)
-    assert set(spec.suites["all"]) == set(spec.instructions) and len(spec.instructions) == 3 * len(ROBOTS)
+    assert set(spec.suites["all"]) == set(spec.instructions) and len(spec.instructions) == 3 * (len(ROBOTS) + 1)
+    assert spec.suites["gripperonly"] == ("Lift-GripperOnly", "Stack-GripperOnly", "PickPlaceCan-GripperOnly")
     assert resolve_tasks("lift", env_name=ENV) == ["Lift-Panda", "Lift-UR5e", "Lift-IIWA"]
     assert resolve_tasks(None, "lift-panda,PickPlaceCan-UR5e", env_name=ENV) == ["Lift-Panda", "PickPlaceCan-UR5e"]
     assert [spec.task_index(t) for t in spec.suites["all"]] == list(range(len(spec.instructions)))
@@ -187,3 +188,27 @@ def test_sim_tracker_annotates_the_collected_dataset(dataset):
                 points, vis = tracks.tracks(demo, view)
                 assert points.shape == (ds.length(demo), 24, 2) and vis.shape == points.shape[:2]
                 assert np.isfinite(points).all() and vis.any()
+
+
+def test_gripper_only_moves_as_the_panda_and_draws_only_its_gripper():
+    """ "Lift-GripperOnly" is the Panda's physics and expert, drawn without arm, base or mount: the same
+    states as Lift-Panda under the same actions, and no pixel (RGB or segmentation) of the arm."""
+    assert TASK_IDS[-3:] == ("Lift-GripperOnly", "Stack-GripperOnly", "PickPlaceCan-GripperOnly")  # appended
+    drawn, panda = make(ENV, "Lift-GripperOnly"), make(ENV, "Lift-Panda")
+    drawn.reset(seed=5)
+    panda.reset(seed=5)
+    for _ in range(10):
+        action = panda.expert_action()
+        obs, *_ = drawn.step(action)
+        reference, *_ = panda.step(action)
+    np.testing.assert_array_equal(drawn.get_state(), panda.get_state())
+    for view in ("agentview", "eye_in_hand"):
+        seg = drawn.render_segmentation(view)
+        names = {drawn.model.body(int(b)).name for b in np.unique(seg[seg >= 0])}
+        assert not any(n.startswith(("robot0_", "mount0_")) for n in names), f"{view}: {sorted(names)}"
+        assert any(n.startswith("gripper0_") for n in names), f"{view}: the gripper is drawn"
+    arm = np.isin(panda.render_segmentation("agentview"),
+                  [b for b in range(panda.model.nbody) if panda.model.body(b).name.startswith("robot0_")])  # fmt: skip
+    assert arm.any() and not np.array_equal(obs["agentview_rgb"][arm], reference["agentview_rgb"][arm])
+    drawn.close()
+    panda.close()

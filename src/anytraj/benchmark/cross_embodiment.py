@@ -27,7 +27,7 @@ from typing import Any
 from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
 from anytraj.data.compose import merge_datasets
 from anytraj.envs.collect import CollectConfig, collect, splits_for
-from anytraj.envs.robosuite.tasks import ROBOTS, TASK_INSTRUCTIONS
+from anytraj.envs.robosuite.tasks import ROBOTS, TASK_INSTRUCTIONS, VIEW_ONLY_EMBODIMENTS
 
 ENV = "robosuite"
 
@@ -35,7 +35,7 @@ ENV = "robosuite"
 @dataclass
 class CrossEmbodimentConfig:
     task: str = "Lift"  # a robosuite task with scripted experts on both arms
-    source: str = "Panda"  # the arm of the action-free videos
+    source: str = "Panda"  # the arm of the action-free videos, or "GripperOnly" (the Panda drawn as a lone gripper)
     target: str = "UR5e"  # the arm of the labeled demonstrations, and of the evaluation
     source_videos: int = 160  # action-free training videos of the source arm (paper: 160)
     labeled: int = 10  # labeled target demonstrations (paper: 10)
@@ -46,9 +46,10 @@ class CrossEmbodimentConfig:
     def __post_init__(self) -> None:
         if self.task not in TASK_INSTRUCTIONS:
             raise ValueError(f"task {self.task!r}: expected one of {sorted(TASK_INSTRUCTIONS)}")
-        for role in ("source", "target"):
-            if getattr(self, role) not in ROBOTS:
-                raise ValueError(f"{role} arm {getattr(self, role)!r}: expected one of {list(ROBOTS)}")
+        if self.source not in (*ROBOTS, *VIEW_ONLY_EMBODIMENTS):
+            raise ValueError(f"source {self.source!r}: expected one of {[*ROBOTS, *VIEW_ONLY_EMBODIMENTS]}")
+        if self.target not in ROBOTS:  # the evaluated arm must be one a policy can act with as drawn
+            raise ValueError(f"target arm {self.target!r}: expected one of {list(ROBOTS)}")
         if self.source == self.target:
             raise ValueError(f"source and target are both {self.source}: the experiment needs two arms")
         for name in ("source_videos", "labeled", "seeds"):

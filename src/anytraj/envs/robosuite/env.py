@@ -38,7 +38,7 @@ from gymnasium import spaces
 
 from anytraj.envs.base import Obs, SimulatorStateEnv, observation_space_for
 from anytraj.envs.mujoco_views import STATE_SPEC, STATE_SPEC_NAME, MujocoViews
-from anytraj.envs.robosuite.tasks import INSTRUCTIONS, split_task
+from anytraj.envs.robosuite.tasks import INSTRUCTIONS, VIEW_ONLY_EMBODIMENTS, split_task
 
 ENV_NAME = "robosuite"  # the registered name, also stored in datasets (env_args, sim/ attrs)
 CONTROLLER = "OSC_POSE"
@@ -46,6 +46,7 @@ CONTROL_FREQ = 20  # Hz: robosuite's default; 25 physics steps of 2 ms per env s
 
 DEFAULT_VIEWS: dict[str, str] = {"agentview": "agentview", "eye_in_hand": "robot0_eye_in_hand"}
 HIDDEN_GEOM_GROUPS = (0,)  # robosuite's collision geoms; visual geoms are group 1
+UNDRAWN_GROUP = 4  # a geom group MuJoCo's default visual options never draw (3-5 are off)
 
 ARM_JOINTS = 7  # joint_states width: the widest arm here (Panda, IIWA); narrower arms are zero-padded
 PROPRIO_KEYS = ("ee_pos", "ee_ori", "gripper_states", "joint_states")
@@ -145,8 +146,10 @@ class RobosuiteEnv(SimulatorStateEnv):
         self.max_steps = max_steps
         self.action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), dtype=np.float32)
 
-        self._env = _make_robosuite_env(self.suite_task, self.robot)
+        self._env = _make_robosuite_env(self.suite_task, VIEW_ONLY_EMBODIMENTS.get(self.robot, self.robot))
         self.model, self.data = self._env.sim.model._model, self._env.sim.data._data
+        if self.robot in VIEW_ONLY_EMBODIMENTS:
+            _draw_only_the_gripper(self.model)
         arm = self._env.robots[0]
         if arm.action_dim != self.action_dim:
             raise RuntimeError(f"{task}: robosuite's {CONTROLLER} action has {arm.action_dim} dims, expected 7")
@@ -338,6 +341,16 @@ class RobosuiteEnv(SimulatorStateEnv):
             self._closed = True
             self._views.close()
             self._env.close()
+
+
+def _draw_only_the_gripper(model: mujoco.MjModel) -> None:
+    """Move the arm's, its base's and its mount's geoms to a group no view draws (RGB, depth and
+    segmentation alike); the gripper (robosuite's "gripper0_" bodies) stays. Physics is untouched:
+    collisions do not depend on geom groups."""
+    for geom in range(model.ngeom):
+        body = model.body(model.geom_bodyid[geom]).name
+        if body.startswith(("robot0_", "mount0_")):
+            model.geom_group[geom] = UNDRAWN_GROUP
 
 
 def _axis_angle(rotation: np.ndarray) -> np.ndarray:

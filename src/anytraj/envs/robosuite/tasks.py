@@ -21,16 +21,27 @@ TASK_INSTRUCTIONS: dict[str, str] = {
 # small: robot0_head_1".)
 ROBOTS: tuple[str, ...] = ("Panda", "UR5e", "IIWA")
 
+# Embodiments that exist only in the pictures: an arm's physics and expert, drawn differently.
+# "GripperOnly": the Panda with its arm links, base and mount hidden, only the gripper drawn - a
+# manipulator unlike any arm, moving as the Panda's expert moves (the different-embodiment videos of
+# the cross-embodiment experiment, in the spirit of the paper's human videos).
+VIEW_ONLY_EMBODIMENTS: dict[str, str] = {"GripperOnly": "Panda"}
+
 # Every task id, in a fixed order that only ever grows at the end: `task_index` (from which
 # episode seeds derive) is the position here, so collected datasets keep their seeds.
-TASK_IDS: tuple[str, ...] = tuple(f"{task}-{robot}" for task in TASK_INSTRUCTIONS for robot in ROBOTS)
+TASK_IDS: tuple[str, ...] = tuple(f"{task}-{robot}" for task in TASK_INSTRUCTIONS for robot in ROBOTS) + tuple(
+    f"{task}-{embodiment}" for task in TASK_INSTRUCTIONS for embodiment in VIEW_ONLY_EMBODIMENTS
+)
 
 INSTRUCTIONS: dict[str, str] = {task_id: TASK_INSTRUCTIONS[task_id.split("-")[0]] for task_id in TASK_IDS}
 
 SUITES: dict[str, tuple[str, ...]] = {
-    # One arm, every task.
-    **{robot.lower(): tuple(f"{task}-{robot}" for task in TASK_INSTRUCTIONS) for robot in ROBOTS},
-    # One task, every arm (cross-embodiment).
+    # One arm (or view-only embodiment), every task.
+    **{
+        robot.lower(): tuple(f"{task}-{robot}" for task in TASK_INSTRUCTIONS)
+        for robot in (*ROBOTS, *VIEW_ONLY_EMBODIMENTS)
+    },
+    # One task, every physical arm (cross-embodiment).
     **{task.lower(): tuple(f"{task}-{robot}" for robot in ROBOTS) for task in TASK_INSTRUCTIONS},
     "all": TASK_IDS,
 }
