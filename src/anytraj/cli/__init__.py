@@ -2,8 +2,8 @@
 
 One module per command group, each adding its sub-commands with `add_parsers(sub)`:
 data.py (tasks, collect, info, annotate, import-videos, viz tracks), train.py (train-tracks,
-train-policy), evaluate.py (eval, eval-offline, eval-tracks, viz predict), benchmark.py
-(benchmark), bench.py (bench ...), serve.py (serve), interop.py (export-lerobot,
+train-policy), evaluate.py (eval, eval-offline, eval-tracks, viz predict, viz attention), benchmark.py
+(benchmark, cross-embodiment), bench.py (bench ...), serve.py (serve), interop.py (export-lerobot,
 import-lerobot, import-libero); common.py holds the flags they share.
 """
 
