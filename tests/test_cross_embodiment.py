@@ -73,5 +73,11 @@ def test_cross_embodiment_runs_end_to_end_and_each_track_transformer_sees_its_vi
     evaluation = json.loads((out / "benchmark" / "evals" / "seed0" / "atm_other_videos.json").read_text())
     assert {e["task"] for e in evaluation["episodes"]} == {"Lift-UR5e"}  # evaluated on the target arm only
     assert "| Lift-UR5e |" in capsys.readouterr().out
+    attention = (out / "benchmark" / "attention.md").read_text()
+    for stage in ("track_transformer", "track_transformer_own_videos", "track_transformer_other_videos"):
+        assert (
+            f"![{stage}](attention_{stage}.png)" in attention
+            and (out / "benchmark" / f"attention_{stage}.png").stat().st_size > 0
+        )
     # a second run is all cached
     assert main(args) == 0

@@ -124,4 +124,46 @@ def run_cross_embodiment(
         **cfg.benchmark, "env": ENV, "dataset": str(merged), "tasks": cfg.target_task,
         "methods": ["atm", "bc"], "ablations": ["videos"], "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
         "workers": workers, "results": str(results) if results else None})  # fmt: skip
-    return run_benchmark(bench, out / "benchmark", command=command, progress=progress)
+    results = run_benchmark(bench, out / "benchmark", command=command, progress=progress)
+    write_attention_maps(cfg, merged, out / "benchmark", Path(bench.results) if bench.results else None)
+    return results
+
+
+# The three track transformers of the experiment, by what they saw (the paper's appendix compares their attention).
+ATTENTION_STAGES = {
+    "track_transformer_own_videos": "the target arm's videos only",
+    "track_transformer_other_videos": "the source's videos only",
+    "track_transformer": "both",
+}
+
+
+def write_attention_maps(cfg: CrossEmbodimentConfig, dataset: Path, run: Path, results: Path | None) -> Path:
+    """Each track transformer's attention (last layer, heads and points averaged) on the same frame of a
+    held-out target episode, as `attention_<stage>.png` plus `attention.md` in the run folder (and the
+    results folder, when there is one). Returns the markdown file."""
+    from anytraj.benchmark.pipeline import upstream_checkpoint
+    from anytraj.config_io import write_text_atomic
+    from anytraj.data.format import Dataset
+    from anytraj.viz.attention import attention_figure
+
+    with Dataset(dataset) as ds:
+        held_out = [d for d in ds.mask("valid") if ds.attrs(d)["task"] == cfg.target_task]
+        episode = held_out[0] if held_out else next(d for d in ds.demo_names if ds.attrs(d)["task"] == cfg.target_task)
+        frame = ds.length(episode) // 2
+    lines = [f"# Attention of the track transformers ({cfg.task}: {cfg.source} videos -> {cfg.target})", "",
+             f"Held-out {cfg.target} episode {episode}, frame {frame}: the last layer's attention from the track "
+             "tokens to the image patches, heads and points averaged (`anytraj viz attention`). The paper's appendix "
+             "finds it focused on the arm and the objects with the extra videos, dispersed without.", ""]  # fmt: skip
+    for stage, saw in ATTENTION_STAGES.items():
+        png, description = attention_figure(upstream_checkpoint(run, stage), dataset, episode, run / f"attention_{stage}.png",
+                                            frame=frame)  # fmt: skip
+        lines += [f"## {stage}: trained on {saw}", "", description, "", f"![{stage}]({png.name})", ""]
+        if results is not None:
+            results.mkdir(parents=True, exist_ok=True)
+            tmp = results / f".{png.name}.tmp"
+            tmp.write_bytes(png.read_bytes())
+            tmp.replace(results / png.name)
+    text = "\n".join(lines)
+    if results is not None:
+        write_text_atomic(results / "attention.md", text)
+    return write_text_atomic(run / "attention.md", text)
