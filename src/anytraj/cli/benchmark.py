@@ -10,7 +10,6 @@ from anytraj.cli.common import command_line, name_list, parse_params, positive_i
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
     from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
-    from anytraj.benchmark.report import format_table, headline
 
     overrides = parse_params(args.set, "--set")
     tasks = name_list(args.tasks, "--tasks")
@@ -40,30 +39,31 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     cfg = benchmark_config(args.preset, **overrides)
     cfg.task_list()  # an unknown task or suite fails here, before the run folder is made
     results = run_benchmark(cfg, args.out, command=command_line(args.argv), progress=not args.quiet)
+    _print_results(results, Path(args.out) / "report.html")
+    return 0
+
+
+def _print_results(results: dict, report: Path) -> None:
+    """The success table, the one-line reading of it, and where the report is."""
+    from anytraj.benchmark.report import format_table, headline
+
     if results and results["methods"]:
         print(format_table(results))
         line = headline(results)
         if line:
             print(line)
-    print(f"report: {(Path(args.out) / 'report.html').resolve()}")
-    return 0
+    print(f"report: {report.resolve()}")
 
 
 def cmd_cross_embodiment(args: argparse.Namespace) -> int:
     from anytraj.benchmark.cross_embodiment import CrossEmbodimentConfig, run_cross_embodiment
-    from anytraj.benchmark.report import format_table, headline
 
     cfg = CrossEmbodimentConfig(task=args.task, source=args.source, target=args.target,
                                 source_videos=args.source_videos, labeled=args.labeled, preset=args.preset,
                                 seeds=args.seeds, benchmark=parse_params(args.set, "--set"))  # fmt: skip
     results = run_cross_embodiment(cfg, args.out, results=args.results, workers=args.workers,
                                    command=command_line(args.argv), progress=not args.quiet)  # fmt: skip
-    if results and results["methods"]:
-        print(format_table(results))
-        line = headline(results)
-        if line:
-            print(line)
-    print(f"report: {(Path(args.out) / 'benchmark' / 'report.html').resolve()}")
+    _print_results(results, Path(args.out) / "benchmark" / "report.html")
     return 0
 
 

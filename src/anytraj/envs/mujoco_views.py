@@ -14,6 +14,7 @@ import weakref
 import mujoco
 import numpy as np
 
+from anytraj.envs.base import SimulatorStateEnv
 from anytraj.envs.camera import intrinsics_from_fovy, mujoco_camera_to_world
 
 # The full state stored per frame: robomimic's [time, qpos, qvel] first, then act and the
@@ -146,3 +147,43 @@ class MujocoViews:
             if renderer is not None:
                 renderer.close()
         self._rgb = self._depth = self._seg = None
+
+
+class MujocoViewsEnv(SimulatorStateEnv):
+    """A `SimulatorStateEnv` whose frames, geometry and state come from a `MujocoViews` in `self._views`
+    (Meta-World's, robosuite's and LIBERO's envs): the delegation and the action check they share."""
+
+    _views: MujocoViews
+
+    def checked_action(self, action: np.ndarray) -> np.ndarray:
+        """`action` as (action_dim,) float32 clipped to [-1, 1]; a wrong shape or NaN/inf raises, naming the task."""
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"{self.task}: action must have shape ({self.action_dim},), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"{self.task}: action contains NaN or inf: {action}")
+        return np.clip(action, -1.0, 1.0)
+
+    def render(self, view: str | None = None) -> np.ndarray:
+        return self._views.render(view or self.views[0])  # (H, W, 3) uint8
+
+    def render_depth(self, view: str) -> np.ndarray:
+        return self._views.render_depth(view)  # (H, W) float32 metres
+
+    def render_segmentation(self, view: str) -> np.ndarray:
+        return self._views.render_segmentation(view)  # (H, W) int32 body ids
+
+    def camera_intrinsics(self, view: str) -> np.ndarray:
+        return self._views.camera_intrinsics(view)
+
+    def camera_extrinsics(self, view: str) -> np.ndarray:
+        return self._views.camera_extrinsics(view)
+
+    def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._views.body_poses()
+
+    def get_state(self) -> np.ndarray:
+        return self._views.get_state()
+
+    def set_state(self, state: np.ndarray) -> None:
+        self._views.set_state(state)

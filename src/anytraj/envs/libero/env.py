@@ -39,10 +39,10 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from anytraj.envs.base import Obs, SimulatorStateEnv, observation_space_for
+from anytraj.envs.base import Obs, observation_space_for
 from anytraj.envs.libero.package import assets_dir, import_libero
 from anytraj.envs.libero.task_table import SUITES, TASKS
-from anytraj.envs.mujoco_views import MujocoViews
+from anytraj.envs.mujoco_views import MujocoViews, MujocoViewsEnv
 
 ENV_NAME = "libero"
 CONTROLLER = "OSC_POSE"
@@ -116,7 +116,7 @@ def load_initial_states(task: str) -> np.ndarray:
     return np.asarray(torch.load(path, weights_only=False), dtype=np.float64)
 
 
-class LiberoEnv(SimulatorStateEnv):
+class LiberoEnv(MujocoViewsEnv):
     """One LIBERO task; `reset(seed=s)` starts from its official initial state s mod 50.
 
     Episodes never terminate (success is `info["success"]`, LIBERO's BDDL goal check); they are
@@ -184,12 +184,8 @@ class LiberoEnv(SimulatorStateEnv):
     def step(self, action: np.ndarray) -> tuple[Obs, float, bool, bool, dict[str, Any]]:
         if not self._started:
             raise RuntimeError(f"{self.task}: call reset(seed=...) before step()")
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != (self.action_dim,):
-            raise ValueError(f"{self.task}: action must have shape ({self.action_dim},), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"{self.task}: action contains NaN or inf: {action}")
-        self._env.step(np.clip(action, -1.0, 1.0).astype(np.float64))
+        action = self.checked_action(action)
+        self._env.step(action.astype(np.float64))
         # robosuite's last physics step leaves body poses one sub-step behind the state: bring them
         # up to date, so that a frame renders exactly as its stored state restores.
         mujoco.mj_forward(self.model, self.data)
@@ -225,25 +221,7 @@ class LiberoEnv(SimulatorStateEnv):
             "env_kwargs": {"image_size": image_size, "views": dict(self.camera_names), "max_steps": self.max_steps},
         }
 
-    # -- rendering, geometry and state ------------------------------------------------------
-    def render(self, view: str | None = None) -> np.ndarray:
-        return self._views.render(view or self.views[0])  # (H, W, 3) uint8
-
-    def render_depth(self, view: str) -> np.ndarray:
-        return self._views.render_depth(view)
-
-    def render_segmentation(self, view: str) -> np.ndarray:
-        return self._views.render_segmentation(view)
-
-    def camera_intrinsics(self, view: str) -> np.ndarray:
-        return self._views.camera_intrinsics(view)
-
-    def camera_extrinsics(self, view: str) -> np.ndarray:
-        return self._views.camera_extrinsics(view)
-
-    def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._views.body_poses()
-
+    # -- state (LIBERO's format; rendering and geometry come from MujocoViewsEnv) ----------
     def get_state(self) -> np.ndarray:
         """LIBERO's state (1 + nq + nv,) float64: [time, qpos, qvel]."""
         return np.asarray(self._env.sim.get_state().flatten(), dtype=np.float64)

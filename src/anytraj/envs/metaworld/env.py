@@ -16,9 +16,9 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from anytraj.envs.base import Obs, SimulatorStateEnv, observation_space_for
+from anytraj.envs.base import Obs, observation_space_for
 from anytraj.envs.metaworld.tasks import METAWORLD_VERSION_SUFFIX, instruction
-from anytraj.envs.mujoco_views import STATE_SPEC, STATE_SPEC_NAME, MujocoViews
+from anytraj.envs.mujoco_views import STATE_SPEC, STATE_SPEC_NAME, MujocoViews, MujocoViewsEnv
 
 ENV_NAME = "metaworld"  # the registered name, also stored in datasets (env_args, sim/ attrs)
 
@@ -47,7 +47,7 @@ def _make_metaworld_env(sim_name: str, variation: int) -> Any:
     return env
 
 
-class MetaWorldEnv(SimulatorStateEnv):
+class MetaWorldEnv(MujocoViewsEnv):
     """One Meta-World task; every `reset(seed=...)` draws fresh, seeded object and goal positions.
 
     Episodes never terminate (Meta-World keeps running after success, `info["success"]` says
@@ -111,12 +111,8 @@ class MetaWorldEnv(SimulatorStateEnv):
     def step(self, action: np.ndarray) -> tuple[Obs, float, bool, bool, dict[str, Any]]:
         if self._last_mw_obs is None:
             raise RuntimeError(f"{self.task}: call reset(seed=...) before step()")
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != (self.action_dim,):
-            raise ValueError(f"{self.task}: action must have shape ({self.action_dim},), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"{self.task}: action contains NaN or inf: {action}")
-        mw_obs, reward, _, truncated, info = self._env.step(np.clip(action, -1.0, 1.0))
+        action = self.checked_action(action)
+        mw_obs, reward, _, truncated, info = self._env.step(action)
         self._last_mw_obs = mw_obs
         info = dict(info)
         info["success"] = bool(info["success"])
@@ -148,31 +144,6 @@ class MetaWorldEnv(SimulatorStateEnv):
             "type": self.env_name,
             "env_kwargs": {"image_size": image_size, "views": dict(self.camera_names), "max_steps": self.max_steps},
         }
-
-    # -- rendering, geometry and state: delegated to MujocoViews ---------------------------
-    def render(self, view: str | None = None) -> np.ndarray:
-        return self._views.render(view or self.views[0])  # (H, W, 3) uint8
-
-    def render_depth(self, view: str) -> np.ndarray:
-        return self._views.render_depth(view)  # (H, W) float32 metres
-
-    def render_segmentation(self, view: str) -> np.ndarray:
-        return self._views.render_segmentation(view)  # (H, W) int32 body ids
-
-    def camera_intrinsics(self, view: str) -> np.ndarray:
-        return self._views.camera_intrinsics(view)
-
-    def camera_extrinsics(self, view: str) -> np.ndarray:
-        return self._views.camera_extrinsics(view)
-
-    def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._views.body_poses()
-
-    def get_state(self) -> np.ndarray:
-        return self._views.get_state()
-
-    def set_state(self, state: np.ndarray) -> None:
-        self._views.set_state(state)
 
     def scene(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """What rebuilds this episode's scene: the model fields that `reset` randomizes

@@ -36,8 +36,8 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from anytraj.envs.base import Obs, SimulatorStateEnv, observation_space_for
-from anytraj.envs.mujoco_views import STATE_SPEC, STATE_SPEC_NAME, MujocoViews
+from anytraj.envs.base import Obs, observation_space_for
+from anytraj.envs.mujoco_views import STATE_SPEC, STATE_SPEC_NAME, MujocoViews, MujocoViewsEnv
 from anytraj.envs.robosuite.tasks import INSTRUCTIONS, VIEW_ONLY_EMBODIMENTS, split_task
 
 ENV_NAME = "robosuite"  # the registered name, also stored in datasets (env_args, sim/ attrs)
@@ -117,7 +117,7 @@ def _make_robosuite_env(task: str, robot: str) -> Any:
         )
 
 
-class RobosuiteEnv(SimulatorStateEnv):
+class RobosuiteEnv(MujocoViewsEnv):
     """One robosuite task with one arm; every `reset(seed=...)` draws seeded object placements.
 
     Episodes never terminate (success is `info["success"]`, robosuite's `_check_success`); they are
@@ -189,12 +189,8 @@ class RobosuiteEnv(SimulatorStateEnv):
     def step(self, action: np.ndarray) -> tuple[Obs, float, bool, bool, dict[str, Any]]:
         if not self._started:
             raise RuntimeError(f"{self.task}: call reset(seed=...) before step()")
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != (self.action_dim,):
-            raise ValueError(f"{self.task}: action must have shape ({self.action_dim},), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"{self.task}: action contains NaN or inf: {action}")
-        self._env.step(np.clip(action, -1.0, 1.0).astype(np.float64))
+        action = self.checked_action(action)
+        self._env.step(action.astype(np.float64))
         # robosuite's last physics step leaves body poses one sub-step behind the state: bring
         # them up to date, so that a frame renders exactly as its stored state restores.
         mujoco.mj_forward(self.model, self.data)
@@ -256,31 +252,6 @@ class RobosuiteEnv(SimulatorStateEnv):
             "type": self.env_name,
             "env_kwargs": {"image_size": image_size, "views": dict(self.camera_names), "max_steps": self.max_steps},
         }
-
-    # -- rendering, geometry and state: delegated to MujocoViews ---------------------------
-    def render(self, view: str | None = None) -> np.ndarray:
-        return self._views.render(view or self.views[0])  # (H, W, 3) uint8
-
-    def render_depth(self, view: str) -> np.ndarray:
-        return self._views.render_depth(view)  # (H, W) float32 metres
-
-    def render_segmentation(self, view: str) -> np.ndarray:
-        return self._views.render_segmentation(view)  # (H, W) int32 body ids
-
-    def camera_intrinsics(self, view: str) -> np.ndarray:
-        return self._views.camera_intrinsics(view)
-
-    def camera_extrinsics(self, view: str) -> np.ndarray:
-        return self._views.camera_extrinsics(view)
-
-    def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._views.body_poses()
-
-    def get_state(self) -> np.ndarray:
-        return self._views.get_state()
-
-    def set_state(self, state: np.ndarray) -> None:
-        self._views.set_state(state)
 
     def scene(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """What rebuilds this episode's scene: the model fields a reset may change (robosuite moves
