@@ -64,7 +64,7 @@ def test_config_errors():
     with pytest.raises(ValueError, match="labeled_per_task"):
         BenchmarkConfig(episodes_per_task=5, labeled_per_task=6)
     names = [m.name for m in methods_for(BenchmarkConfig(ablations=list(ABLATIONS)))]
-    assert names[:2] == ["atm", "bc"] and len(names) == len(set(names)) == 9
+    assert names[:2] == ["atm", "bc"] and len(names) == len(set(names)) == 11  # videos: atm_own/other_videos
 
 
 def test_tiny_benchmark_end_to_end(tmp_path, capsys):
