@@ -129,3 +129,10 @@ def test_a_suite_with_a_customary_budget_sets_the_benchmark_horizon():
     assert suite_horizon("cpu", {"env": "libero", "suite": "libero_goal", "horizon": 50}) is None  # --set wins
     assert suite_horizon("tiny", {"env": "libero", "suite": "libero_goal"}) is None  # the preset sets one
     assert suite_horizon("cpu", {"suite": "mw10"}) is None  # Meta-World: the preset's 200
+
+
+def test_a_missing_libero_install_stops_the_benchmark_before_it_writes(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("LIBERO_ASSETS", str(tmp_path / "no_assets"))
+    out = tmp_path / "run"
+    assert main(["benchmark", "--env", "libero", "--suite", "libero_goal", "--out", str(out)]) == 2
+    assert "LIBERO" in capsys.readouterr().err and not out.exists()

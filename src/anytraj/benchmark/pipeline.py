@@ -133,7 +133,9 @@ class BenchmarkConfig:
 
     def task_list(self) -> list[str]:
         from anytraj.envs import resolve_tasks
+        from anytraj.envs.factory import check_installed
 
+        check_installed(self.env)  # e.g. LIBERO without its assets: one line, before anything is written
         return resolve_tasks(self.suite, self.tasks, env_name=self.env)
 
     def to_dict(self) -> dict[str, Any]:

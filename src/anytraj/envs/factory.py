@@ -34,6 +34,9 @@ class EnvSpec:
     fixed_initial_states: int = 0
     # A suite's customary episode budget (LIBERO: goal 300, ...): the benchmark's horizon unless set.
     suite_horizons: dict[str, int] | None = None
+    # Raises a one-line ValueError when the simulator's optional install is missing (LIBERO's package or
+    # assets), so that a run stops before it writes anything rather than when it first builds an env.
+    check_installed: Callable[[], object] | None = None
 
     @property
     def display_name(self) -> str:
@@ -70,6 +73,13 @@ def env_spec(name: str) -> EnvSpec:
     if name not in _REGISTRY:
         raise ValueError(f"unknown env {name!r}; registered envs: {', '.join(available_envs()) or 'none'}")
     return _REGISTRY[name]
+
+
+def check_installed(env_name: str) -> None:
+    """The simulator's install check (see `EnvSpec.check_installed`); a no-op for the built-in ones."""
+    spec = env_spec(env_name)
+    if spec.check_installed is not None:
+        spec.check_installed()
 
 
 def make(env_name: str, task: str, **kwargs: Any) -> RobotEnv:

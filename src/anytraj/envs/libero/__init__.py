@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from anytraj.envs.factory import EnvSpec, register_env
 from anytraj.envs.libero.env import ENV_NAME, SUITE_MAX_STEPS, LiberoEnv
+from anytraj.envs.libero.package import assets_dir
 from anytraj.envs.libero.task_table import SUITES, TASKS
 
 INSTRUCTIONS = {task: entry["instruction"] for task, entry in TASKS.items()}
@@ -27,6 +28,7 @@ SPEC = register_env(
         title="LIBERO",
         fixed_initial_states=50,
         suite_horizons=SUITE_MAX_STEPS,
+        check_installed=assets_dir,  # hf-libero and the scene assets, found without importing LIBERO
     )
 )
 
