@@ -164,6 +164,18 @@ class MujocoViewsEnv(SimulatorStateEnv):
             raise ValueError(f"{self.task}: action contains NaN or inf: {action}")
         return np.clip(action, -1.0, 1.0)
 
+    def model_fields(self, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """Copies of the named MjModel arrays (the scene fields a reset may change), for `scene()`."""
+        return {key: getattr(self._views.model, key).copy() for key in keys}
+
+    def restore_model_fields(self, arrays: dict[str, np.ndarray], keys: tuple[str, ...]) -> None:
+        """Put back stored MjModel arrays; a shape that differs from this model's raises, naming the field."""
+        for key in keys:
+            target = getattr(self._views.model, key)
+            if target.shape != arrays[key].shape:
+                raise ValueError(f"stored sim/scene/{key} has shape {arrays[key].shape}, this model has {target.shape}")
+            target[:] = arrays[key]
+
     def render(self, view: str | None = None) -> np.ndarray:
         return self._views.render(view or self.views[0])  # (H, W, 3) uint8
 

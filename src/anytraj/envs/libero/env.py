@@ -44,6 +44,7 @@ from anytraj.envs.libero.package import assets_dir, import_libero
 from anytraj.envs.libero.task_table import SUITES, TASKS
 from anytraj.envs.mujoco_views import MujocoViews, MujocoViewsEnv
 
+SCENE_FIELDS = ("body_pos", "body_quat", "geom_rgba", "site_rgba")  # the model fields a reset changes (see `scene`)
 ENV_NAME = "libero"
 CONTROLLER = "OSC_POSE"
 CONTROL_FREQ = 20
@@ -246,12 +247,7 @@ class LiberoEnv(MujocoViewsEnv):
     def scene(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """What rebuilds this episode's scene: the model fields LIBERO's reset moves (fixtures are placed
         through the model, not the state) or its object states toggle (colours), plus names and versions."""
-        arrays = {
-            "body_pos": self.model.body_pos.copy(),  # (nbody, 3)
-            "body_quat": self.model.body_quat.copy(),  # (nbody, 4)
-            "geom_rgba": self.model.geom_rgba.copy(),  # (ngeom, 4)
-            "site_rgba": self.model.site_rgba.copy(),  # (nsite, 4)
-        }
+        arrays = self.model_fields(SCENE_FIELDS)  # each (n, k) for its nbody / ngeom / nsite
         attrs = {
             "simulator": self.env_name,
             "libero_task": self.task,
@@ -267,11 +263,7 @@ class LiberoEnv(MujocoViewsEnv):
         return arrays, attrs
 
     def restore_scene(self, arrays: dict[str, np.ndarray]) -> None:
-        for key in ("body_pos", "body_quat", "geom_rgba", "site_rgba"):
-            target = getattr(self.model, key)
-            if target.shape != arrays[key].shape:
-                raise ValueError(f"stored sim/scene/{key} has shape {arrays[key].shape}, this model has {target.shape}")
-            target[:] = arrays[key]
+        self.restore_model_fields(arrays, SCENE_FIELDS)
 
     def load_model_xml(self, xml: str) -> None:
         """Rebuild the scene from a model XML as LIBERO's demonstration files store it (`model_file`),

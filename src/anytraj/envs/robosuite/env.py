@@ -40,6 +40,7 @@ from anytraj.envs.base import Obs, observation_space_for
 from anytraj.envs.mujoco_views import STATE_SPEC, STATE_SPEC_NAME, MujocoViews, MujocoViewsEnv
 from anytraj.envs.robosuite.tasks import INSTRUCTIONS, VIEW_ONLY_EMBODIMENTS, split_task
 
+SCENE_FIELDS = ("body_pos", "body_quat", "geom_size", "site_rgba")  # the model fields a reset changes (see `scene`)
 ENV_NAME = "robosuite"  # the registered name, also stored in datasets (env_args, sim/ attrs)
 CONTROLLER = "OSC_POSE"
 CONTROL_FREQ = 20  # Hz: robosuite's default; 25 physics steps of 2 ms per env step
@@ -257,12 +258,7 @@ class RobosuiteEnv(MujocoViewsEnv):
         """What rebuilds this episode's scene: the model fields a reset may change (robosuite moves
         visual-only objects such as PickPlace's bin markers through the model, and toggles site
         colours) plus the names and versions that make the model."""
-        arrays = {
-            "body_pos": self.model.body_pos.copy(),  # (nbody, 3)
-            "body_quat": self.model.body_quat.copy(),  # (nbody, 4)
-            "geom_size": self.model.geom_size.copy(),  # (ngeom, 3)
-            "site_rgba": self.model.site_rgba.copy(),  # (nsite, 4)
-        }
+        arrays = self.model_fields(SCENE_FIELDS)  # each (n, k) for its nbody / ngeom / nsite
         attrs = {
             "simulator": self.env_name,
             "robosuite_env": self.suite_task,
@@ -280,11 +276,7 @@ class RobosuiteEnv(MujocoViewsEnv):
 
     def restore_scene(self, arrays: dict[str, np.ndarray]) -> None:
         """Put back the model fields of a stored episode (see `scene`)."""
-        for key in ("body_pos", "body_quat", "geom_size", "site_rgba"):
-            target = getattr(self.model, key)
-            if target.shape != arrays[key].shape:
-                raise ValueError(f"stored sim/scene/{key} has shape {arrays[key].shape}, this model has {target.shape}")
-            target[:] = arrays[key]
+        self.restore_model_fields(arrays, SCENE_FIELDS)
         self._expert = None
 
     @classmethod
