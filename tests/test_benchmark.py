@@ -67,6 +67,30 @@ def test_config_errors():
     assert names[:2] == ["atm", "bc"] and len(names) == len(set(names)) == 11  # videos: atm_own/other_videos
 
 
+def test_the_benchmark_annotates_with_the_pixel_geometry_unless_told(tmp_path):
+    """The committed results' tracks came from the sim tracker's "pixel" geometry: the benchmark keeps it
+    (with the fingerprints it had), and the exact "ray" geometry is a new annotation."""
+    from anytraj.benchmark.pipeline import benchmark_tracker_params, plan_benchmark
+
+    assert benchmark_tracker_params(BenchmarkConfig()) == ({"geometry": "pixel"}, {})
+    assert benchmark_tracker_params(BenchmarkConfig(tracker_params={"geometry": "pixel"})) == (
+        {"geometry": "pixel"},
+        {},
+    )
+    ray = BenchmarkConfig(tracker_params={"geometry": "ray"})
+    assert benchmark_tracker_params(ray) == ({"geometry": "ray"}, {"geometry": "ray"})
+    assert benchmark_tracker_params(BenchmarkConfig(tracker="lk")) == ({}, {})
+    tiny = benchmark_config("tiny")
+    plans = [plan_benchmark(benchmark_config("tiny", tracker_params=p), tmp_path / "run", progress=False)
+             for p in ({}, {"geometry": "pixel"}, {"geometry": "ray"})]  # fmt: skip
+    assert plans[0].data.fp == plans[1].data.fp != plans[2].data.fp
+    assert plans[0].data.config["tracker_params"] == {} and tiny.tracker == "sim"
+    with pytest.raises(ValueError, match="geometry must be one of"):
+        BenchmarkConfig(tracker_params={"geometry": "mesh"})
+    with pytest.raises(ValueError, match="has no parameter"):
+        BenchmarkConfig(tracker_params={"radius": 1})
+
+
 def test_tiny_benchmark_end_to_end(tmp_path, capsys):
     out = tmp_path / "bench"
     rc = main(["benchmark", "--preset", "tiny", "--out", str(out), "--ablations", "track_length,fusion", "--quiet"])

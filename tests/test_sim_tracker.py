@@ -1,4 +1,5 @@
-"""The exact simulator tracker against analytic motion, an independent ray cast, and bad input."""
+"""The exact simulator tracker against analytic motion, silhouettes, occluder edges, sites, an
+independent ray cast, the renders themselves, and bad input."""
 
 from __future__ import annotations
 
@@ -7,10 +8,11 @@ import numpy as np
 import pytest
 
 from anytraj.data.format import Dataset
+from anytraj.envs.camera import unproject
 from anytraj.envs.mujoco_views import MujocoViews
 from anytraj.tracking.base import TrackContext
 from anytraj.tracking.registry import make_tracker
-from anytraj.tracking.sim import track_in_scene
+from anytraj.tracking.sim import SimTrackerParams, track_in_scene
 
 # A box slides along x under a fixed top-down camera; a floating roof hides it mid-way.
 SCENE_XML = """
@@ -36,8 +38,8 @@ FOVY = 60.0
 CAM_HEIGHT = 2.0
 
 
-def _scene_and_states(xs: np.ndarray) -> tuple[MujocoViews, np.ndarray]:
-    model = mujoco.MjModel.from_xml_string(SCENE_XML)
+def _scene_and_states(xs: np.ndarray, xml: str = SCENE_XML) -> tuple[MujocoViews, np.ndarray]:
+    model = mujoco.MjModel.from_xml_string(xml)
     data = mujoco.MjData(model)
     scene = MujocoViews(model, data, {"top": "top"}, SIZE, SIZE)
     states = []
@@ -95,14 +97,116 @@ def test_visibility_turns_off_under_the_roof_and_back_on_after():
     assert vis[0, 0] and vis[-1, 0]  # visible again after passing under
 
 
+def _focal() -> float:
+    return 0.5 * SIZE / np.tan(np.deg2rad(FOVY) / 2)
+
+
+def test_queries_a_tenth_of_a_pixel_either_side_of_a_silhouette_land_on_the_surface_they_show():
+    xs = np.array([-0.4, -0.2])
+    scene, states = _scene_and_states(xs)
+    # The box's left top edge (x = -0.48 at z = 0.15; its left face turns away from the camera)
+    # is at u = 35.24, inside pixel 35, whose centre shows the box.
+    edge_u = SIZE / 2 + _focal() * (xs[0] - 0.08) / 1.85
+    assert 35.0 < edge_u < 35.5
+    queries = np.array([[0, (edge_u - 0.1) / SIZE, 0.5], [0, (edge_u + 0.1) / SIZE, 0.5]])
+    tracks, vis = track_in_scene(scene, "top", states, queries)
+    moved = (tracks[1] - tracks[0])[:, 0] * SIZE  # px along u
+    assert abs(moved[0]) < 1e-6  # the floor stays put
+    np.testing.assert_allclose(moved[1], _focal() * (xs[1] - xs[0]) / 1.85, atol=1e-6)  # the box moves
+    assert vis.all()
+    # The pixel geometry puts both on the box: the pixel's centre shows it.
+    pixel_tracks, _ = track_in_scene(scene, "top", states, queries, SimTrackerParams(geometry="pixel"))
+    assert abs((pixel_tracks[1] - pixel_tracks[0])[0, 0] * SIZE) > 5
+
+
+def test_a_point_a_fifth_of_a_pixel_behind_an_occluder_edge_is_hidden_and_one_outside_is_seen():
+    # The box top's centre hides under the roof (top face 0.99 m from the camera, half-width 0.06 m)
+    # while x < 0.06 * 1.85 / 0.99; 0.2 px in the image is 0.2 * 1.85 / f in x.
+    threshold, margin = 0.06 * 1.85 / 0.99, 0.2 * 1.85 / _focal()
+    xs = np.array([-0.3, threshold - margin, threshold + margin])
+    scene, states = _scene_and_states(xs)
+    query = np.concatenate([[[0.0]], _analytic_pixels(np.array([[-0.3, 0.0, 0.15]])) / SIZE], axis=1)
+    _, vis = track_in_scene(scene, "top", states, query)
+    assert vis[:, 0].tolist() == [True, False, True]
+    _, pixel_vis = track_in_scene(scene, "top", states, query, SimTrackerParams(geometry="pixel"))
+    assert pixel_vis[1, 0]  # the 4 pixel centres around it: some show the box, so it stays "visible"
+
+
+SITE_XML = SCENE_XML.replace(
+    '<geom type="box" size=".08 .08 .05" rgba=".8 .2 .2 1"/>',
+    '<geom type="box" size=".08 .08 .05" rgba=".8 .2 .2 1"/>'
+    '<site name="marker" pos=".04 0 .06" size=".015" rgba="0 1 0 1"/>'
+    '<site name="hidden" pos="-.04 0 .06" size=".015" rgba="0 1 0 0"/>',
+)
+
+
+def test_a_visible_site_carries_its_points_and_a_transparent_one_lets_rays_through():
+    xs = np.array([-0.5, -0.3])  # clear of the roof
+    scene, states = _scene_and_states(xs, SITE_XML)
+    # Marker top at z = 0.1 + 0.06 + 0.015 (1.825 m from the camera); without the site, the box top at 0.15 (1.85 m).
+    tops = np.array([[-0.5 + 0.04, 0.0, 0.175], [-0.5 - 0.04, 0.0, 0.15]])
+    queries = np.concatenate([np.zeros((2, 1)), _analytic_pixels(tops) / SIZE], axis=1)
+    tracks, vis = track_in_scene(scene, "top", states, queries)
+    moved = (tracks[1] - tracks[0])[:, 0] * SIZE
+    np.testing.assert_allclose(moved, _focal() * 0.2 / np.array([1.825, 1.85]), atol=1e-6)
+    assert vis.all()
+
+
+def test_ray_casts_agree_with_the_rendered_depth_also_from_inside_a_geom():
+    # A camera inside a hollow-looking sphere: the renderer culls the sphere's inside, so must the rays.
+    xml = SCENE_XML.replace(
+        '<camera name="top" pos="0 0 2" xyaxes="1 0 0 0 1 0" fovy="60"/>',
+        '<camera name="top" pos="0 0 2" xyaxes="1 0 0 0 1 0" fovy="60"/>'
+        '<geom name="shell" type="sphere" pos="0 0 2" size=".05" rgba=".1 .9 .1 1"/>',
+    )
+    xs = np.array([-0.3])
+    scene, _ = _scene_and_states(xs, xml)
+    uv = np.stack(np.meshgrid(np.arange(SIZE) + 0.5, np.arange(SIZE) + 0.5), -1).reshape(-1, 2)
+    pose = scene.camera_extrinsics("top")
+    dist, body = scene.cast_rays(
+        "top", unproject(uv, np.ones(len(uv)), scene.camera_intrinsics("top"), pose) - pose[:3, 3]
+    )
+    depth = scene.render_depth("top").reshape(-1)
+    dist = np.where(np.isfinite(dist), dist, scene.clip_depths()[1])  # past the floor's edge: the far plane
+    assert np.mean(np.abs(dist - depth) < 1e-3 + 1e-4 * depth) > 0.995  # float32 depth at the far plane
+    assert np.mean(body == scene.render_segmentation("top").reshape(-1)) > 0.995
+
+
+def test_metaworld_ray_casts_agree_with_the_renders_in_both_views(tiny_dataset):
+    """Geom groups, Meta-World's visible goal site and the wrist camera's near clipping plane as the
+    renderer has them: the rays' depth and body at pixel centres match the renders' nearly everywhere
+    (what differs: pixels right at a mesh's silhouette)."""
+    with Dataset(tiny_dataset) as ds:
+        episode = ds.episode(ds.demo_names[0])
+    env = make_tracker("sim")._scene_for(TrackContext(view="agentview", episode=episode, source="tiny demo_0"))
+    H, W = env.height, env.width
+    uv = np.stack(np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5), -1).reshape(-1, 2)
+    for view in ("agentview", "eye_in_hand"):
+        for t in (0, len(episode.states) - 1):
+            env.set_state(episode.states[t])
+            pose = env.camera_extrinsics(view)
+            directions = unproject(uv, np.ones(len(uv)), env.camera_intrinsics(view), pose) - pose[:3, 3]
+            dist, body = env.cast_rays(view, directions)
+            depth = env.render_depth(view).reshape(-1)
+            agree = np.abs(np.where(np.isfinite(dist), dist, depth) - depth) < 1e-3
+            assert agree.mean() > 0.995, f"{view} frame {t}: {agree.mean():.4f}"
+            assert np.mean(body == env.render_segmentation(view).reshape(-1)) > 0.995
+
+
+def test_unknown_geometry_is_named():
+    with pytest.raises(ValueError, match=r"geometry must be one of \('ray', 'pixel'\), got 'mesh'"):
+        make_tracker("sim", geometry="mesh")
+
+
 def test_metaworld_tracks_agree_with_independent_ray_casts(tiny_dataset):
-    """Lift queries with mujoco.mj_ray (exact, sub-pixel) instead of rendered depth, move them
-    with MuJoCo's body poses and project with MuJoCo's own camera: <= 0.5 px from `sim`."""
+    """Lift random sub-pixel queries (silhouettes included) with mujoco.mj_ray, move them with MuJoCo's
+    body poses, project them with MuJoCo's own camera and test their visibility with another mj_ray:
+    `sim` agrees to 1e-4 px, and on visibility nearly everywhere."""
     with Dataset(tiny_dataset) as ds:
         episode = ds.episode(ds.demo_names[0])
     video = episode.obs["agentview_rgb"]
     T, H, W = video.shape[:3]
-    grid = (np.stack(np.meshgrid(np.arange(4, W, 8), np.arange(4, H, 8)), -1).reshape(-1, 2) + 0.5) / [W, H]
+    grid = np.random.default_rng(0).uniform(0, 1, (300, 2))
     queries = np.concatenate([np.zeros((len(grid), 1)), grid], axis=1)
     tracker = make_tracker("sim")
     context = TrackContext(view="agentview", episode=episode, source="tiny demo_0")
@@ -120,7 +224,8 @@ def test_metaworld_tracks_agree_with_independent_ray_casts(tiny_dataset):
         direction = data.cam_xmat[cam].reshape(3, 3) @ np.array([xm / f, -ym / f, -1.0])
         geom = np.array([-1], dtype=np.int32)
         dist = mujoco.mj_ray(model, data, data.cam_xpos[cam], direction, geomgroup, 1, -1, geom)
-        return data.cam_xpos[cam] + dist * direction, int(geom[0])
+        far = 50.0  # nothing there: a far background point
+        return data.cam_xpos[cam] + (dist if dist >= 0 else far) * direction, int(geom[0])
 
     def to_pixel(p: np.ndarray) -> np.ndarray:
         pc = data.cam_xmat[cam].reshape(3, 3).T @ (p - data.cam_xpos[cam])
@@ -133,23 +238,28 @@ def test_metaworld_tracks_agree_with_independent_ray_casts(tiny_dataset):
         body = model.geom_bodyid[geom] if geom >= 0 else 0
         R, p = data.xmat[body].reshape(3, 3).copy(), data.xpos[body].copy()
         anchors.append((body, R.T @ (point - p)))
-    errors, seg_agree, seg_total = [], 0, 0
+    errors, vis_agree, seen = [], [], 0
     for t in range(0, T, 5):
         env.set_state(episode.states[t])
-        seg = env.render_segmentation("agentview")
         for n, (body, local) in enumerate(anchors):
-            if not vis[t, n]:
-                continue
-            expected = to_pixel(data.xmat[body].reshape(3, 3) @ local + data.xpos[body])
-            errors.append(np.abs(expected - tracks[t, n] * [W, H]).max())
-            if body != 0:
-                px = np.clip(np.floor(tracks[t, n] * [W, H]).astype(int), 0, [W - 1, H - 1])
-                seg_total += 1
-                seg_agree += seg[px[1], px[0]] == body
+            world = data.xmat[body].reshape(3, 3) @ local + data.xpos[body]
+            expected = to_pixel(world)
+            geom = np.array([-1], dtype=np.int32)
+            hit = mujoco.mj_ray(model, data, data.cam_xpos[cam], world - data.cam_xpos[cam], geomgroup, 1, -1, geom)
+            inside = np.all((expected >= 0) & (expected <= [W, H]))
+            expected_vis = bool(inside and (hit < 0 or hit >= 1 - 1e-6))
+            vis_agree.append(expected_vis == vis[t, n])
+            if expected_vis and vis[t, n]:
+                seen += 1
+                errors.append(np.abs(expected - tracks[t, n] * [W, H]).max())
     errors = np.array(errors)
-    assert len(errors) > 100
-    assert np.quantile(errors, 0.99) <= 0.5, f"99th percentile {np.quantile(errors, 0.99):.3f} px"
-    assert seg_total > 20 and seg_agree / seg_total >= 0.9
+    assert seen > 1000
+    # The tracker also sees Meta-World's visible sites (the goal marker, the finger-tip markers), which
+    # mj_ray does not: the few queries on them attach elsewhere here.
+    print(f"sim vs independent ray casts: {seen} visible point-frames, error p99 {np.quantile(errors, 0.99):.2e} "
+          f"max {errors.max():.2e} px, visibility agrees on {np.mean(vis_agree):.4f}")  # fmt: skip
+    assert errors.max() <= 1e-4, f"max {errors.max():.2e} px"
+    assert np.mean(vis_agree) >= 0.995, f"visibility agrees on {np.mean(vis_agree):.4f}"
 
 
 def test_bad_input_gives_clear_errors(tiny_dataset):

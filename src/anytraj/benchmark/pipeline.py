@@ -72,6 +72,9 @@ class BenchmarkConfig:
     image_size: int = 128
     collect_seed: int = 0
     tracker: str = "sim"
+    # Tracker parameters over BENCHMARK_TRACKER_PARAMS, e.g. {"geometry": "ray"}: the exact sim tracks
+    # (a new annotation, so every method runs again).
+    tracker_params: dict[str, Any] = field(default_factory=dict)
 
     # -- track transformer (trained once, seed 0, on every episode's video) --
     tracks_preset: str = "small"
@@ -130,6 +133,11 @@ class BenchmarkConfig:
             raise ValueError(
                 f"labeled_per_task must be in 1..episodes_per_task ({self.episodes_per_task}), got {self.labeled_per_task}"
             )
+        if not isinstance(self.tracker_params, dict):
+            raise ValueError(f"BenchmarkConfig.tracker_params must be a dict, got {self.tracker_params!r}")
+        from anytraj.tracking.annotate import check_tracker
+
+        check_tracker(self.tracker, benchmark_tracker_params(self)[0])  # a bad name or value fails here
 
     def task_list(self) -> list[str]:
         from anytraj.envs import resolve_tasks
@@ -140,6 +148,20 @@ class BenchmarkConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+# The tracker parameters every committed benchmark result was annotated with: the sim tracker's "pixel"
+# geometry, from before its exact ray casts (tracking/sim.py). Kept so that the committed results stay
+# reproducible and extendable; moving the benchmark to "ray" means running every method again.
+BENCHMARK_TRACKER_PARAMS: dict[str, dict[str, Any]] = {"sim": {"geometry": "pixel"}}
+
+
+def benchmark_tracker_params(cfg: BenchmarkConfig) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(the parameters the benchmark's tracker runs with, those its fingerprint records: only the ones
+    that differ from BENCHMARK_TRACKER_PARAMS, so that fingerprints made before it stay valid)."""
+    base = BENCHMARK_TRACKER_PARAMS.get(cfg.tracker, {})
+    changed = {k: v for k, v in cfg.tracker_params.items() if k not in base or base[k] != v}
+    return {**base, **cfg.tracker_params}, changed
 
 
 # Scales. "cpu" (the defaults) is what fits this 2-core machine for mw10; "demo" is `make demo`'s
@@ -345,8 +367,9 @@ def _data_steps(
     from anytraj.envs.collect import CollectConfig, collect, splits_for
     from anytraj.tracking.annotate import AnnotateConfig, annotate
 
-    annotate_cfg = AnnotateConfig(tracker=cfg.tracker)
-    annotate_config = json.loads(json.dumps(dataclasses.asdict(annotate_cfg)))
+    run_params, recorded_params = benchmark_tracker_params(cfg)
+    annotate_cfg = AnnotateConfig(tracker=cfg.tracker, tracker_params=run_params)
+    annotate_config = json.loads(json.dumps(dataclasses.asdict(AnnotateConfig(cfg.tracker, recorded_params))))
     if cfg.dataset:
         dataset = Path(cfg.dataset).resolve()
         if not dataset.is_file():
@@ -385,7 +408,7 @@ def _data_steps(
         return dataset, data, split
     sidecar = sidecar_path(dataset)
     if cfg.dataset and sidecar.exists():
-        recorded = _recorded_annotate_config(sidecar, dataset)
+        recorded = _recorded_annotate_config(sidecar, dataset, cfg)
         if recorded == annotate_config:  # the tracks the benchmark would make: the same fingerprint
             return dataset, Step("annotate", annotate_config, [data], [], _noop), split
         stat = sidecar.stat()  # other tracks brought along: taken as they are
@@ -433,27 +456,32 @@ def _recorded_composition(dataset: Path) -> dict[str, Any] | None:
     return None if any(c is None for c in configs) else {"composed_from": configs}
 
 
-def _recorded_annotate_config(sidecar: Path, dataset: Path) -> dict[str, Any] | None:
-    """The annotation config a sidecar written by `anytraj annotate` records, else None. Every view
-    of the dataset recorded by name counts as "every view" (views=None), as the benchmark asks."""
+def _recorded_annotate_config(sidecar: Path, dataset: Path, bench: BenchmarkConfig) -> dict[str, Any] | None:
+    """The annotation config a sidecar written by `anytraj annotate` records, in the benchmark's terms
+    (tracker parameters as `benchmark_tracker_params` records them), else None. Every view of the
+    dataset recorded by name counts as "every view" (views=None), as the benchmark asks."""
     import h5py
 
     from anytraj.data.format import Dataset
     from anytraj.tracking.annotate import AnnotateConfig
     from anytraj.tracking.registry import make_tracker
     from anytraj.tracking.sampling import SamplingConfig
+    from anytraj.tracking.sim import recorded_sim_params
 
     try:
         with h5py.File(sidecar, "r") as f:
             attrs = dict(f.attrs)
         tracker = str(attrs["tracker"])
         params = json.loads(attrs["tracker_params"])
-        if params != make_tracker(tracker).params():
-            return None  # non-default tracker parameters: not what the benchmark would make
+        if tracker == "sim":
+            params = recorded_sim_params(params)
+        run_params, recorded_params = benchmark_tracker_params(bench)
+        if tracker != bench.tracker or params != make_tracker(tracker, **run_params).params():
+            return None  # other tracker parameters: not what the benchmark would make
         views = json.loads(attrs["views"])
         with Dataset(dataset) as ds:
             views = None if views == ds.views() else views
-        cfg = AnnotateConfig(tracker=tracker, views=views, seed=int(attrs["seed"]),
+        cfg = AnnotateConfig(tracker=tracker, tracker_params=recorded_params, views=views, seed=int(attrs["seed"]),
                              sampling=dataclass_from_dict(SamplingConfig, json.loads(attrs["sampling"])))  # fmt: skip
     except (OSError, KeyError, ValueError, TypeError):
         return None

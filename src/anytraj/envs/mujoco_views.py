@@ -127,6 +127,129 @@ class MujocoViews:
         """World positions (nbody, 3) and rotation matrices (nbody, 3, 3) of every body."""
         return self.data.xpos.copy(), self.data.xmat.reshape(-1, 3, 3).copy()
 
+    # -- ray casting ---------------------------------------------------------------------
+    def clip_depths(self) -> tuple[float, float]:
+        """The renders' near and far clipping depths along the optical axis, metres."""
+        extent = self.model.stat.extent
+        return float(self.model.vis.map.znear * extent), float(self.model.vis.map.zfar * extent)
+
+    def cast_rays(self, view: str, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The surface each ray from the view's camera along `directions` (N, 3) (world) meets first,
+        as the render shows it: geoms of the rendered groups, visible sites, nothing nearer than the
+        near clipping plane. Returns distances (N,) in units of each direction (inf: nothing) and
+        body ids (N,) (-1: nothing)."""
+        model, data = self.model, self.data
+        directions = np.ascontiguousarray(directions, dtype=np.float64).reshape(-1, 3)
+        pose = self.camera_extrinsics(view)
+        origin, forward = pose[:3, 3], pose[:3, 2]
+        # The renderer clips everything nearer than znear along the optical axis: start there.
+        with np.errstate(divide="ignore"):
+            near = self.clip_depths()[0] / (directions @ forward)  # (N,) in direction units
+        near = np.where(near > 0, near, 0.0)
+        starts = origin + near[:, None] * directions  # (N, 3)
+        hit = np.empty(len(directions))
+        geoms = np.full(len(directions), -1, dtype=np.int32)
+        groups = self._option.geomgroup
+        for i in range(len(directions)):  # one C call per ray; mj_multiRay's culling misses geoms
+            hit[i] = mujoco.mj_ray(model, data, starts[i], directions[i], groups, 1, -1, geoms[i : i + 1])
+        # A ray that starts inside a geom (the wrist camera's near plane cuts through a handle) first
+        # meets its inside, which the renderer culls: only rays that start within the bounding box of
+        # the geom they hit can, and those step past such back faces.
+        for i in np.flatnonzero(self._start_in_box(starts, hit, geoms)):
+            hit[i], geoms[i] = self._first_front_face(starts[i], directions[i], hit[i], int(geoms[i]))
+        found = hit >= 0
+        dist = np.where(found, near + hit, np.inf)
+        body = np.where(found, model.geom_bodyid[np.maximum(geoms, 0)], -1).astype(np.int64)
+        self._cast_at_sites(origin, directions, near, dist, body)
+        return dist, body
+
+    def _start_in_box(self, starts: np.ndarray, hit: np.ndarray, geoms: np.ndarray) -> np.ndarray:
+        """(N,) whether each ray's start lies in the bounding box of the closed geom it hit. All starts lie
+        near the camera: first the geoms whose box, grown by the starts' spread, holds their mean."""
+        model, data = self.model, self.data
+        centre = starts.mean(axis=0)
+        spread = float(np.max(np.linalg.norm(starts - centre, axis=1)))
+        local = np.einsum("gji,gj->gi", data.geom_xmat.reshape(-1, 3, 3), centre - data.geom_xpos)  # (G, 3)
+        box = model.geom_aabb  # (G, 6): centre, half-sizes in each geom's frame
+        near_geoms = np.all(np.abs(local - box[:, :3]) <= box[:, 3:] + spread, axis=1)
+        near_geoms &= (model.geom_type != mujoco.mjtGeom.mjGEOM_PLANE) & (
+            model.geom_type != mujoco.mjtGeom.mjGEOM_HFIELD
+        )
+        maybe = np.flatnonzero((hit >= 0) & near_geoms[np.maximum(geoms, 0)])
+        g = geoms[maybe]  # then each of those rays' own start in its geom's box
+        own = np.einsum("nji,nj->ni", data.geom_xmat[g].reshape(-1, 3, 3), starts[maybe] - data.geom_xpos[g])
+        inside = np.zeros(len(starts), dtype=bool)
+        inside[maybe] = np.all(np.abs(own - box[g, :3]) <= box[g, 3:], axis=1)
+        return inside
+
+    def _first_front_face(self, start: np.ndarray, vec: np.ndarray, hit: float, geom: int) -> tuple[float, int]:
+        """The first hit (distance, geom) along start + x vec that is not the inside of the geom the
+        ray starts in; (-1, -1) when there is none."""
+        step = 1e-7 / np.linalg.norm(vec)  # 0.1 um past each surface, in units of vec
+        found = np.zeros(1, dtype=np.int32)
+        for _ in range(8):  # a few nested insides at most
+            if not self._inside(geom, start + (hit - step) * vec, vec, step):
+                return hit, geom
+            offset = hit + step
+            x = mujoco.mj_ray(self.model, self.data, start + offset * vec, vec, self._option.geomgroup, 1, -1, found)
+            if x < 0:
+                return -1.0, -1
+            hit, geom = offset + x, int(found[0])
+        return hit, geom
+
+    def _inside(self, geom: int, point: np.ndarray, vec: np.ndarray, step: float) -> bool:
+        """Whether `point` is inside `geom`: an odd number of its surfaces lies ahead along vec."""
+        model, data = self.model, self.data
+        if model.geom_type[geom] in (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD):
+            return False  # not closed: nothing is inside
+        crossings = 0
+        for _ in range(64):
+            if model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_MESH:
+                x = mujoco.mj_rayMesh(model, data, geom, point, vec)
+            else:
+                x = mujoco.mju_rayGeom(
+                    data.geom_xpos[geom], data.geom_xmat[geom], model.geom_size[geom], point, vec, model.geom_type[geom]
+                )
+            if x < 0:
+                break
+            crossings += 1
+            point = point + (x + step) * vec
+        return crossings % 2 == 1
+
+    def _visible_sites(self) -> np.ndarray:
+        """Ids of the sites the renders draw (an enabled site group, not transparent)."""
+        model = self.model
+        alpha = model.site_rgba[:, 3].copy()
+        textured = model.site_matid >= 0  # as mj_ray treats geoms: a material's alpha replaces the rgba's
+        alpha[textured] = model.mat_rgba[model.site_matid[textured], 3]
+        enabled = np.asarray(self._option.sitegroup, dtype=bool)[np.clip(model.site_group, 0, 5)]
+        return np.flatnonzero(enabled & (alpha > 0))
+
+    def _cast_at_sites(
+        self, origin: np.ndarray, directions: np.ndarray, near: np.ndarray, dist: np.ndarray, body: np.ndarray
+    ) -> None:
+        """Let visible sites (e.g. Meta-World's goal marker) take the rays they meet first; mj_ray sees
+        only geoms. Only rays that pass a site's bounding sphere are intersected exactly."""
+        model, data = self.model, self.data
+        sites = self._visible_sites()
+        if not sites.size:
+            return
+        size, kind = model.site_size[sites], model.site_type[sites]  # (S, 3), (S,)
+        radius = np.where(
+            kind == mujoco.mjtGeom.mjGEOM_SPHERE,
+            size[:, 0],
+            np.where(kind == mujoco.mjtGeom.mjGEOM_CAPSULE, size[:, 0] + size[:, 1], np.linalg.norm(size, axis=1)),
+        )  # (S,) bounding radius: cylinders, ellipsoids and boxes by their half-size vector
+        to_centre = data.site_xpos[sites] - origin  # (S, 3)
+        along = to_centre @ directions.T / np.einsum("ni,ni->n", directions, directions)  # (S, N)
+        miss = to_centre[:, None, :] - along[..., None] * directions  # (S, N, 3) centre to the ray's closest point
+        for k, i in zip(*np.nonzero(np.einsum("sni,sni->sn", miss, miss) <= radius[:, None] ** 2), strict=True):
+            site = sites[k]
+            start = origin + near[i] * directions[i]
+            x = mujoco.mju_rayGeom(data.site_xpos[site], data.site_xmat[site], size[k], start, directions[i], kind[k])
+            if x >= 0 and near[i] + x < dist[i]:
+                dist[i], body[i] = near[i] + x, model.site_bodyid[site]
+
     # -- state ---------------------------------------------------------------------------
     def get_state(self) -> np.ndarray:
         state = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC), dtype=np.float64)
@@ -193,6 +316,12 @@ class MujocoViewsEnv(SimulatorStateEnv):
 
     def body_poses(self) -> tuple[np.ndarray, np.ndarray]:
         return self._views.body_poses()
+
+    def cast_rays(self, view: str, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._views.cast_rays(view, directions)  # distances (N,), body ids (N,)
+
+    def clip_depths(self) -> tuple[float, float]:
+        return self._views.clip_depths()
 
     def get_state(self) -> np.ndarray:
         return self._views.get_state()
