@@ -134,7 +134,7 @@ def imported(env, tmp_path_factory) -> Path:
 
 def test_sim_tracks_of_an_imported_demo_agree_with_ray_casts(imported):
     """Query every pixel that shows the moving gripper at frame 0, lift it with mj_ray through the camera
-    (no rendered depth), move it with the body's pose, project: the sim tracker's tracks within 0.5 px."""
+    (no rendered depth), move it with the body's pose, project: the sim tracker's tracks within 1e-3 px."""
     with Dataset(imported) as ds:
         episode = ds.episode("demo_0")
     T, H, W = episode.obs["agentview_rgb"].shape[:3]
@@ -171,7 +171,7 @@ def test_sim_tracks_of_an_imported_demo_agree_with_ray_casts(imported):
         expected = np.stack([_pinhole(rotation @ a + position, K, pose) for a in anchors])
         errors += list(np.abs(expected - tracks[t] * [W, H]).max(axis=1)[vis[t]])
     assert vis[0].all() and len(errors) >= T
-    assert np.quantile(errors, 0.99) <= 0.5, f"99th percentile {np.quantile(errors, 0.99):.3f} px"
+    assert max(errors) <= 1e-3, f"max {max(errors):.2e} px"  # both ray-cast: equal up to round-off
 
 
 def test_annotate_sim_gives_tracks_for_every_imported_demo(imported, tmp_path):

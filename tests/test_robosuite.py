@@ -138,7 +138,7 @@ def _pinhole(point: np.ndarray, K: np.ndarray, camera_to_world: np.ndarray) -> n
 def test_sim_tracker_agrees_with_ray_casts_and_body_poses(dataset):
     """Query every pixel that shows the cube at frame 0. Lift each with mujoco.mj_ray through the
     stored camera (exact, no rendered depth), move that body point with MuJoCo's body pose at every
-    frame, project it with the stored intrinsics and per-frame extrinsics: <= 0.5 px from `sim`."""
+    frame, project it with the stored intrinsics and per-frame extrinsics: <= 1e-3 px from `sim`."""
     with Dataset(dataset) as ds:
         episode = ds.episode("demo_0")
     T, H, W = episode.obs["agentview_rgb"].shape[:3]
@@ -175,7 +175,7 @@ def test_sim_tracker_agrees_with_ray_casts_and_body_poses(dataset):
             errors += list(np.abs(expected - tracks[t] * [W, H]).max(axis=1)[vis[t]])
             moved.append(expected[:, 1].mean())
         assert vis[0].all() and len(errors) >= T, f"{view}: the cube stays visible most of the time"
-        assert np.quantile(errors, 0.99) <= 0.5, f"{view}: 99th percentile {np.quantile(errors, 0.99):.3f} px"
+        assert max(errors) <= 1e-3, f"{view}: max {max(errors):.2e} px"  # both ray-cast: equal up to round-off
         if view == "agentview":  # the cube is lifted: it moves up the upright image
             assert moved[0] - moved[-1] > 3.0
 
