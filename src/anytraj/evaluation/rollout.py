@@ -82,13 +82,22 @@ def rollout(policy, env, seed: int, horizon: int, record: bool = False) -> tuple
     for step in range(horizon):
         action = policy.select_action(obs)
         if record:
-            frames.append(_frame(obs[f"{policy.views[0]}_rgb"], policy.extras().get("tracks")))
+            frames.append(video_frame(obs[f"{policy.views[0]}_rgb"], policy.extras()))
         obs, _, terminated, truncated, info = env.step(action)
         if info["success"]:
             return True, step + 1, frames
         if terminated or truncated:
             break
     return False, horizon, frames
+
+
+def video_frame(image: np.ndarray, extras: dict[str, np.ndarray]) -> np.ndarray:
+    """A rollout video frame: the first view (H, W, 3) upscaled 4x, with what the policy shows of its
+    next step (`Policy.extras()`): predicted tracks drawn on it, or a generated plan beside it."""
+    frame = _frame(image, extras.get("tracks"))
+    if "plan" in extras and "goal" in extras:
+        frame = _with_plan(frame, extras["plan"], extras["goal"], extras.get("goal_index"))
+    return frame
 
 
 def _frame(image: np.ndarray, tracks: np.ndarray | None) -> np.ndarray:
@@ -102,6 +111,27 @@ def _frame(image: np.ndarray, tracks: np.ndarray | None) -> np.ndarray:
     canvas = overlay_tracks(image[None], future[:1], np.ones((1, future.shape[1]), bool), tail=0)[0]
     _draw_future(canvas, tracks[0])
     return canvas
+
+
+def _with_plan(frame: np.ndarray, plan: np.ndarray, goal: np.ndarray, goal_index: np.ndarray | None) -> np.ndarray:
+    """The frame (S, S, 3) beside the sub-goal it follows (S, S, 3), above a strip of the generated plan
+    (N, s, s, 3) with the followed frame outlined when it has more than one: (S + 2 S // N, 2 S, 3)."""
+    import cv2
+
+    size = frame.shape[0]
+    goal_big = cv2.resize(np.ascontiguousarray(goal), (size, size), interpolation=cv2.INTER_NEAREST)
+    cv2.putText(goal_big, "sub-goal", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
+    top = np.concatenate([frame, goal_big], axis=1)
+    if len(plan) < 2:  # UniPi-Replan: the plan is the sub-goal
+        return top
+    cell = 2 * size // len(plan)
+    strip = np.zeros((cell, 2 * size, 3), dtype=np.uint8)
+    for i, planned in enumerate(plan):
+        strip[:, i * cell : (i + 1) * cell] = cv2.resize(np.ascontiguousarray(planned), (cell, cell))
+    if goal_index is not None and 0 <= int(goal_index) < len(plan):
+        x = int(goal_index) * cell
+        cv2.rectangle(strip, (x + 1, 1), (x + cell - 2, cell - 2), (255, 220, 0), 3)
+    return np.concatenate([top, strip], axis=0)
 
 
 def _draw_future(canvas: np.ndarray, tracks: np.ndarray) -> None:
