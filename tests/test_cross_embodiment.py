@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from anytraj.benchmark.cross_embodiment import CrossEmbodimentConfig, collect_configs
+from anytraj.benchmark.cross_embodiment import ATTENTION_STAGES, CrossEmbodimentConfig, collect_configs
 from anytraj.cli import main
 from anytraj.data.compose import merge_datasets
 from anytraj.data.format import Dataset, DatasetWriter, Episode
@@ -79,5 +79,10 @@ def test_cross_embodiment_runs_end_to_end_and_each_track_transformer_sees_its_vi
             f"![{stage}](attention_{stage}.png)" in attention
             and (out / "benchmark" / f"attention_{stage}.png").stat().st_size > 0
         )
+    # ... and the report shows them: linked in report.md, embedded in the self-contained report.html
+    figures = json.loads((out / "benchmark" / "results.json").read_text())["figures"]
+    assert [f["path"] for f in figures] == [f"attention_{s}.png" for s in ATTENTION_STAGES]
+    assert "(<attention_track_transformer_own_videos.png>)" in (out / "benchmark" / "report.md").read_text()
+    assert (out / "benchmark" / "report.html").read_text().count("data:image/png;base64,") == 1 + len(figures)
     # a second run is all cached
     assert main(args) == 0

@@ -125,8 +125,24 @@ def run_cross_embodiment(
         "methods": ["atm", "bc"], "ablations": ["videos"], "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
         "workers": workers, "results": str(results) if results else None})  # fmt: skip
     results = run_benchmark(bench, out / "benchmark", command=command, progress=progress)
-    write_attention_maps(cfg, merged, out / "benchmark", Path(bench.results) if bench.results else None)
-    return results
+    store = Path(bench.results) if bench.results else None
+    figures = write_attention_maps(cfg, merged, out / "benchmark", store)
+    return _with_figures(results, figures, [out / "benchmark"] + ([store] if store else []))
+
+
+def _with_figures(results: dict, figures: list[dict[str, str]], folders: list[Path]) -> dict:
+    """The benchmark's results and report in each folder again, with the attention maps in them."""
+    import json
+
+    from anytraj.benchmark.report import write_report
+    from anytraj.config_io import write_json_atomic
+
+    for folder in folders:
+        written = json.loads((folder / "results.json").read_text())  # its own video links
+        written["figures"] = figures
+        write_json_atomic(folder / "results.json", written)
+        write_report(written, folder)
+    return {**results, "figures": figures}
 
 
 # The three track transformers of the experiment, by what they saw (the paper's appendix compares their attention).
@@ -137,10 +153,12 @@ ATTENTION_STAGES = {
 }
 
 
-def write_attention_maps(cfg: CrossEmbodimentConfig, dataset: Path, run: Path, results: Path | None) -> Path:
+def write_attention_maps(
+    cfg: CrossEmbodimentConfig, dataset: Path, run: Path, results: Path | None
+) -> list[dict[str, str]]:
     """Each track transformer's attention (last layer, heads and points averaged) on the same frame of a
     held-out target episode, as `attention_<stage>.png` plus `attention.md` in the run folder (and the
-    results folder, when there is one). Returns the markdown file."""
+    results folder, when there is one). Returns them as report figures (title, caption, path)."""
     from anytraj.benchmark.pipeline import upstream_checkpoint
     from anytraj.config_io import write_text_atomic
     from anytraj.data.format import Dataset
@@ -154,10 +172,13 @@ def write_attention_maps(cfg: CrossEmbodimentConfig, dataset: Path, run: Path, r
              f"Held-out {cfg.target} episode {episode}, frame {frame}: the last layer's attention from the track "
              "tokens to the image patches, heads and points averaged (`anytraj viz attention`). The paper's appendix "
              "finds it focused on the arm and the objects with the extra videos, dispersed without.", ""]  # fmt: skip
+    figures = []
     for stage, saw in ATTENTION_STAGES.items():
         png, description = attention_figure(upstream_checkpoint(run, stage), dataset, episode, run / f"attention_{stage}.png",
                                             frame=frame)  # fmt: skip
         lines += [f"## {stage}: trained on {saw}", "", description, "", f"![{stage}]({png.name})", ""]
+        figures.append({"title": f"Attention: {stage} (trained on {saw})", "path": png.name,
+                        "caption": f"Held-out {cfg.target} episode {episode}, frame {frame}. {description}"})  # fmt: skip
         if results is not None:
             results.mkdir(parents=True, exist_ok=True)
             tmp = results / f".{png.name}.tmp"
@@ -166,4 +187,5 @@ def write_attention_maps(cfg: CrossEmbodimentConfig, dataset: Path, run: Path, r
     text = "\n".join(lines)
     if results is not None:
         write_text_atomic(results / "attention.md", text)
-    return write_text_atomic(run / "attention.md", text)
+    write_text_atomic(run / "attention.md", text)
+    return figures

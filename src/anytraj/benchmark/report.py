@@ -369,6 +369,8 @@ def _markdown(results: dict, summary: dict[str, dict]) -> str:
             parts += [f"**{stage}**: {description}", "", _md_table(table), ""] + ([note, ""] if note else [])
     if videos := _md_videos(results):
         parts += ["## Videos", ""] + videos + [""]
+    for figure in results.get("figures") or []:  # e.g. the cross-embodiment attention maps
+        parts += [f"## {figure['title']}", "", figure["caption"], "", f"![{figure['title']}](<{figure['path']}>)", ""]
     if results.get("notes"):
         parts += ["## Notes", ""] + [f"- {note}" for note in results["notes"]] + [""]
     if results.get("stages"):
@@ -483,6 +485,20 @@ def _html_videos(results: dict, run_dir: Path, max_videos: int) -> list[str]:
     return parts
 
 
+def _html_figures(results: dict, run_dir: Path) -> list[str]:
+    """results["figures"]: [{"title", "caption", "path"}] PNGs (paths relative to the report), embedded."""
+    parts = []
+    for figure in results.get("figures") or []:
+        path = run_dir / figure["path"]
+        parts += [f"<h2>{_esc(figure['title'])}</h2>", f"<p>{_esc(figure['caption'])}</p>"]
+        if path.is_file():
+            data = base64.b64encode(path.read_bytes()).decode("ascii")
+            parts.append(f'<img class="chart" alt="{_esc(figure["title"])}" src="data:image/png;base64,{data}">')
+        else:
+            parts.append(f"<p>{_esc(figure['path'])} is missing.</p>")
+    return parts
+
+
 def _html(results: dict, summary: dict[str, dict], chart: bytes, run_dir: Path, max_videos: int) -> str:
     title = f"Benchmark report: {results.get('name', '')}"
     parts = [
@@ -520,6 +536,7 @@ def _html(results: dict, summary: dict[str, dict], chart: bytes, run_dir: Path, 
             parts += [f"<p><b>{_esc(stage)}</b>: {_esc(description)}</p>", _html_table(table)]
             parts += [f"<p>{_esc(note)}</p>"] if note else []
     parts += _html_videos(results, run_dir, max_videos)
+    parts += _html_figures(results, run_dir)
     if results.get("notes"):
         parts += ["<h2>Notes</h2>", "<ul>"] + [f"<li>{_esc(n)}</li>" for n in results["notes"]] + ["</ul>"]
     if results.get("stages"):
