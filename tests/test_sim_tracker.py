@@ -262,6 +262,19 @@ def test_metaworld_tracks_agree_with_independent_ray_casts(tiny_dataset):
     assert np.mean(vis_agree) >= 0.995, f"visibility agrees on {np.mean(vis_agree):.4f}"
 
 
+def test_episodes_tracked_in_turn_never_share_poses_even_without_a_source(tiny_dataset):
+    with Dataset(tiny_dataset) as ds:
+        first, second = (ds.episode(name) for name in ds.demo_names[:2])
+    queries = np.array([[0, 0.3, 0.6], [0, 0.7, 0.4]])
+    reused = make_tracker("sim")
+    for episode in (first, second, first):
+        video = episode.obs["agentview_rgb"]
+        got = reused.track(video, queries, TrackContext(view="agentview", episode=episode))  # source ""
+        fresh = make_tracker("sim").track(video, queries, TrackContext(view="agentview", episode=episode))
+        np.testing.assert_array_equal(got[0], fresh[0])
+        np.testing.assert_array_equal(got[1], fresh[1])
+
+
 def test_bad_input_gives_clear_errors(tiny_dataset):
     with Dataset(tiny_dataset) as ds:
         episode = ds.episode(ds.demo_names[0])

@@ -231,7 +231,7 @@ class SimTracker(Tracker):
     def __init__(self, geometry: str = "ray", depth_abs_tol: float = 0.005, depth_rel_tol: float = 0.01) -> None:
         self.params_ = SimTrackerParams(geometry, depth_abs_tol, depth_rel_tol)
         self._envs: dict[tuple, Any] = {}  # rebuilt scenes, reused across episodes of a task
-        self._frames: dict[tuple[str, str], SceneFrames] = {}  # last episode's renders, per view
+        self._frames: dict[str, tuple[Any, SceneFrames]] = {}  # view -> (episode, its poses): the last episode only
         self._loaded: dict[tuple, Any] = {}  # the episode each rebuilt scene currently holds
 
     def params(self) -> dict[str, Any]:
@@ -275,8 +275,11 @@ class SimTracker(Tracker):
             raise ValueError(
                 f"{context.source}: video is {video.shape[1:3]}, the scene renders {(env.height, env.width)}"
             )
-        cache_key = (context.source, context.view)
-        if cache_key not in self._frames:
-            self._frames = {k: v for k, v in self._frames.items() if k[0] == context.source}  # keep one episode
-            self._frames[cache_key] = render_frames(env, context.view, states, self.params_.geometry == "pixel")
-        return track_in_scene(env, context.view, states, queries, self.params_, self._frames[cache_key])
+        # The paper's two tracking passes share one episode's poses (and renders): keyed by the episode
+        # object itself, not its name, so that two episodes never share them.
+        cached = self._frames.get(context.view)
+        if cached is None or cached[0] is not context.episode:
+            self._frames = {v: c for v, c in self._frames.items() if c[0] is context.episode}
+            frames = render_frames(env, context.view, states, self.params_.geometry == "pixel")
+            self._frames[context.view] = (context.episode, frames)
+        return track_in_scene(env, context.view, states, queries, self.params_, self._frames[context.view][1])
