@@ -170,6 +170,15 @@ def test_a_given_dataset_is_used_as_it_is_or_annotated(tmp_path, tiny_dataset, t
     assert again.name == "annotate" and again.fp == annotated.fp
     with pytest.raises(FileNotFoundError, match="does not exist"):
         _data_steps(benchmark_config("tiny", dataset=str(tmp_path / "nope.h5")), tmp_path, [], False)
+    # the dataset changed since its tracks were made: refused at planning, naming the sidecar
+    import h5py
+
+    with h5py.File(bare, "r+") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        f["data"].attrs["env_args"] = json.dumps({**env_args, "note": "edited"})
+    with pytest.raises(ValueError, match=r"bare\.tracks\.h5.*made for another dataset"):
+        _data_steps(cfg, tmp_path / "run4", cfg.task_list(), progress=False)
+    assert not (tmp_path / "run4").exists()
 
 
 def test_results_accumulate_across_machines(tmp_path):

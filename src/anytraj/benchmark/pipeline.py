@@ -408,6 +408,7 @@ def _data_steps(
         return dataset, data, split
     sidecar = sidecar_path(dataset)
     if cfg.dataset and sidecar.exists():
+        _check_sidecar(sidecar, dataset)  # tracks of another version of the dataset: say so before anything runs
         recorded = _recorded_annotate_config(sidecar, dataset, cfg)
         if recorded == annotate_config:  # the tracks the benchmark would make: the same fingerprint
             return dataset, Step("annotate", annotate_config, [data], [], _noop), split
@@ -421,6 +422,15 @@ def _data_steps(
 
     parts = sidecar.with_name(sidecar.name + ".parts")
     return dataset, Step("annotate", annotate_config, [data], [sidecar, parts], run_annotate), split
+
+
+def _check_sidecar(sidecar: Path, dataset: Path) -> None:
+    """Raise SidecarFormatError, naming the file, when `sidecar` does not hold tracks of `dataset` as it is."""
+    from anytraj.data.format import Dataset
+    from anytraj.data.tracks_sidecar import TrackSidecar
+
+    with Dataset(dataset) as ds, TrackSidecar(sidecar, ds):
+        pass
 
 
 def _recorded_collect_config(dataset: Path) -> dict[str, Any] | None:
