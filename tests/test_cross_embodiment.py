@@ -64,6 +64,7 @@ def test_cross_embodiment_runs_end_to_end_and_each_track_transformer_sees_its_vi
     assert main(args) == 0
     results = json.loads((out / "benchmark" / "results.json").read_text())
     assert sorted(results["methods"]) == ["atm", "atm_other_videos", "atm_own_videos", "bc"]
+    assert results["config"]["tracker_params"] == {"geometry": "ray"}  # the exact tracks
     seen = {}
     for stage in ("track_transformer", "track_transformer_own_videos", "track_transformer_other_videos"):
         config = json.loads((out / "benchmark" / stage / "last" / "config.json").read_text())

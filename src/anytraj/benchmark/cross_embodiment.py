@@ -120,8 +120,9 @@ def run_cross_embodiment(
     merged = data / f"{cfg.task}-{cfg.target}+{cfg.source}-videos.h5"
     if not merged.exists() or merged.stat().st_mtime < max(source.stat().st_mtime, target.stat().st_mtime):
         merge_datasets([target, source], merged, progress=progress)
+    # Exact ray-cast tracks: no result of this experiment predates them (the mw10 benchmark keeps its pixel ones).
     bench = benchmark_config(cfg.preset, **{
-        **cfg.benchmark, "env": ENV, "dataset": str(merged), "tasks": cfg.target_task,
+        "tracker_params": {"geometry": "ray"}, **cfg.benchmark, "env": ENV, "dataset": str(merged), "tasks": cfg.target_task,
         "methods": ["atm", "bc"], "ablations": ["videos"], "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
         "workers": workers, "results": str(results) if results else None})  # fmt: skip
     results = run_benchmark(bench, out / "benchmark", command=command, progress=progress)
