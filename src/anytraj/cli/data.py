@@ -175,7 +175,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("dataset", type=Path)
     p.add_argument("--tracker", default="sim", help="sim (exact, needs stored simulator state), lk, or cotracker")
     p.add_argument(
-        "--param", action="append", metavar="NAME=VALUE", help="tracker parameter, repeatable (e.g. win_size=21)"
+        "--param",
+        action="append",
+        metavar="NAME=VALUE",
+        help="tracker parameter, repeatable (e.g. win_size=21 for lk; geometry=pixel for sim: the earlier geometry)",
     )
     p.add_argument("--views", default=None, help="comma-separated views (default: all)")
     p.add_argument("--grid-size", type=positive_int, default=20, help="n of the n x n grid sampled at a random frame")
