@@ -474,17 +474,16 @@ def _recorded_annotate_config(sidecar: Path, dataset: Path, bench: BenchmarkConf
 
     from anytraj.data.format import Dataset
     from anytraj.tracking.annotate import AnnotateConfig
-    from anytraj.tracking.registry import make_tracker
+    from anytraj.tracking.registry import TRACKERS, make_tracker
     from anytraj.tracking.sampling import SamplingConfig
-    from anytraj.tracking.sim import recorded_sim_params
 
     try:
         with h5py.File(sidecar, "r") as f:
             attrs = dict(f.attrs)
         tracker = str(attrs["tracker"])
         params = json.loads(attrs["tracker_params"])
-        if tracker == "sim":
-            params = recorded_sim_params(params)
+        if tracker in TRACKERS:
+            params = TRACKERS[tracker].recorded_params(params)
         run_params, recorded_params = benchmark_tracker_params(bench)
         if tracker != bench.tracker or params != make_tracker(tracker, **run_params).params():
             return None  # other tracker parameters: not what the benchmark would make

@@ -50,6 +50,12 @@ class Tracker(ABC):
         """The parameters that determine this tracker's output (stored next to the tracks)."""
         return {}
 
+    @classmethod
+    def recorded_params(cls, params: dict[str, Any]) -> dict[str, Any]:
+        """Parameters a sidecar recorded for this tracker, in today's terms (e.g. a parameter added since,
+        with the value that made those tracks); as they are by default."""
+        return dict(params)
+
 
 # name -> tracker class, filled by `register_tracker`; read it through `anytraj.tracking.registry`.
 _REGISTERED: dict[str, type[Tracker]] = {}

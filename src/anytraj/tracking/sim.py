@@ -62,12 +62,6 @@ class SimTrackerParams:
             raise ValueError(f"sim tracker: geometry must be one of {GEOMETRIES}, got {self.geometry!r}")
 
 
-def recorded_sim_params(params: dict[str, Any]) -> dict[str, Any]:
-    """Parameters a sidecar records for the sim tracker, as today's: those written before `geometry`
-    existed were made with the "pixel" geometry."""
-    return {"geometry": "pixel", **params}
-
-
 @dataclass
 class SceneFrames:
     """Per-frame poses (and, for the "pixel" geometry, depth) of one episode and view, computed once."""
@@ -236,6 +230,11 @@ class SimTracker(Tracker):
 
     def params(self) -> dict[str, Any]:
         return asdict(self.params_)
+
+    @classmethod
+    def recorded_params(cls, params: dict[str, Any]) -> dict[str, Any]:
+        """Sidecars written before `geometry` existed were made with the "pixel" geometry."""
+        return {"geometry": "pixel", **params}
 
     def _scene_for(self, context: TrackContext) -> Any:
         from anytraj.envs.factory import env_from_episode
