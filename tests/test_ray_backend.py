@@ -159,10 +159,6 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.slow
-@pytest.mark.skip(
-    reason="failed once and hung once (400 s) on the loaded 2-core machine on 2026-12-13; passes when "
-    "the machine is quiet. Skipped until it is made robust to load (see the issue 17 note)"
-)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
     ray_session, tiny_dataset, tmp_path, tmp_path_factory, capsys
@@ -176,18 +172,19 @@ def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
                             stderr=subprocess.PIPE, start_new_session=True)  # fmt: skip
     started: set[int] = set()  # the driver's Ray processes: head, raylet, agents, workers
     try:
-        deadline = time.monotonic() + 120
+        # Generous: on a loaded 2-core machine (load 5) starting Ray and the first episode took ~150 s.
+        deadline = time.monotonic() + 360
         while not list(parts.glob("*.h5")):
             assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
-            assert time.monotonic() < deadline, "no part file after 120 s"
+            assert time.monotonic() < deadline, "no part file after 360 s"
             started |= _descendants(proc.pid)
             time.sleep(0.1)
         started |= _descendants(proc.pid)
         assert len(started) >= 4, started
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole foreground group
-        assert proc.wait(timeout=60) == 130, proc.stderr.read().decode()[-3000:]
+        assert proc.wait(timeout=120) == 130, proc.stderr.read().decode()[-3000:]
         assert "run the same command again to resume" in proc.stderr.read().decode()
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 30
         while [p for p in started if _alive(p)] and time.monotonic() < deadline:
             time.sleep(0.1)
         assert not [p for p in started if _alive(p)], "Ray processes outlived the interrupted command"
