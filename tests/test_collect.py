@@ -142,3 +142,18 @@ def test_killed_collect_resumes_and_matches_an_uninterrupted_run(tmp_path, tiny_
     assert report.resumed_units == done_before
     assert not parts.exists()
     _assert_same_h5(reference, out)
+
+
+def test_an_expert_that_cannot_finish_is_a_one_line_error_and_writes_no_dataset(tmp_path, capsys):
+    """Three steps are too few for any Meta-World expert: every attempt fails, and the CLI says
+    which task, how many attempts and what to change, with no traceback and no dataset."""
+    from anytraj.cli import main
+
+    out = tmp_path / "data.h5"
+    argv = ["collect", "--tasks", "reach", "--episodes-per-task", "1", "--labeled-per-task", "1",
+            "--image-size", "32", "--max-steps", "3", "--quiet", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("anytraj collect: error: metaworld task 'reach', episode 0: the scripted expert failed 20")
+    assert "within 3 steps" in err and "--max-steps" in err and "Traceback" not in err
+    assert not out.exists()

@@ -25,6 +25,12 @@ from anytraj.envs.base import SimulatorStateEnv
 from anytraj.envs.factory import DEFAULT_ENV, env_spec, make
 from anytraj.workers import check_backend, map_unordered
 
+
+class ExpertFailedError(ValueError):
+    """The scripted expert failed every attempt at one (task, episode): most often a horizon
+    (`max_steps`) too short for the task. A ValueError, so the CLI prints it as one line."""
+
+
 COLLECT_STREAM = 0  # seed streams: collection and evaluation never share an episode seed
 EVAL_STREAM = 1
 
@@ -182,10 +188,11 @@ def _collect_unit(cfg_dict: dict, task: str, episode: int, part_path: str) -> di
                 "steps": steps,
                 "rollout_seconds": rollout_seconds,
             }
-    raise RuntimeError(
-        f"{task} episode {episode}: the expert failed {cfg.max_attempts} times in a row "
-        f"(seeds from episode_seed({cfg.seed}, {task!r}, {episode}, 0..{cfg.max_attempts - 1}, "
-        f"env_name={cfg.env_name!r}))"
+    raise ExpertFailedError(
+        f"{cfg.env_name} task {task!r}, episode {episode}: the scripted expert failed {cfg.max_attempts} "
+        f"times in a row within {cfg.max_steps} steps (seeds episode_seed({cfg.seed}, {task!r}, {episode}, "
+        f"0..{cfg.max_attempts - 1})). A longer horizon usually fixes it (collect --max-steps, benchmark "
+        f"--set horizon=N): that is a new collection, so delete {Path(part_path).parent} first"
     )
 
 
