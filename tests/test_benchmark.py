@@ -229,8 +229,12 @@ def test_the_committed_mw10_results_are_current_and_extendable(tmp_path):
 
     root = Path(__file__).resolve().parents[1] / "docs" / "results" / "mw10"
     recorded = json.loads((root / "results.json").read_text())
-    cfg = dataclass_from_dict(BenchmarkConfig, {**recorded["config"], "results": str(root)}, check_types=False)
     store = ResultsStore(root)
+    # every method with a stored entry, not only the last run's (--methods names the ones it adds)
+    methods = list(dict.fromkeys([*recorded["config"]["methods"], *(e["dir"].parent.name for e in store.entries())]))
+    cfg = dataclass_from_dict(
+        BenchmarkConfig, {**recorded["config"], "methods": methods, "results": str(root)}, check_types=False
+    )
     plan = plan_benchmark(cfg, tmp_path / "run", store, progress=False)
     runs = [(m.name, s) for m, s, *_ in plan.runs]
     assert {("atm", 0), ("bc", 0), ("atm", 1), ("bc", 1)} <= set(runs)

@@ -131,6 +131,16 @@ def test_env_from_episode_rerenders_a_collected_episode_pixel_exact(tiny_dataset
         for view in env.views:
             np.testing.assert_array_equal(env.render(view), episode.obs[f"{view}_rgb"][t], err_msg=f"{view} {t}")
     env.close()
+    sim_attrs, states = episode.sim_attrs, episode.states
+    episode.states = None
+    with pytest.raises(ValueError, match="has no stored simulator states; it cannot be re-rendered"):
+        env_from_episode(episode)
+    episode.states, scene = states, episode.sim.pop("scene/body_pos")
+    with pytest.raises(ValueError, match=r"has no stored scene \(sim/scene\)"):
+        env_from_episode(episode)
+    episode.sim["scene/body_pos"], episode.sim_attrs = scene, {**sim_attrs, "simulator": "libero"}
+    with pytest.raises(ValueError, match="recorded in simulator 'libero', not metaworld"):
+        type(env).from_episode(episode)
     episode.sim_attrs = {}
     with pytest.raises(ValueError, match="names no simulator"):
         env_from_episode(episode)

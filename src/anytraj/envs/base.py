@@ -132,6 +132,22 @@ class SimulatorStateEnv(RobotEnv):
         )
 
     @classmethod
+    def stored_views(cls, episode: Any) -> tuple[dict[str, str], tuple[int, int]]:
+        """The views (view -> camera name) and image size (height, width) a stored episode was
+        recorded with, after checking that this simulator recorded it with its states."""
+        attrs = episode.sim_attrs
+        if attrs.get("simulator") != cls.env_name:
+            raise ValueError(f"episode was recorded in simulator {attrs.get('simulator')!r}, not {cls.env_name}")
+        if episode.states is None:
+            raise ValueError(
+                f"episode of task {episode.task!r} has no stored simulator states; it cannot be re-rendered: "
+                "collect it with `anytraj collect`"
+            )
+        cameras = dict(item.split("=", 1) for item in str(attrs["cameras"]).split(","))
+        height, width = next(episode.obs[f"{v}_rgb"] for v in cameras if f"{v}_rgb" in episode.obs).shape[1:3]
+        return cameras, (height, width)
+
+    @classmethod
     @abstractmethod
     def from_episode(cls, episode: Any) -> SimulatorStateEnv:
         """A new env in the scene of a stored episode (a `data.format.Episode` with states and sim/)."""

@@ -278,15 +278,10 @@ class LiberoEnv(MujocoViewsEnv):
     def from_episode(cls, episode: Any) -> LiberoEnv:
         """A new env in the scene of a stored episode: collected here (its seeded reset and stored scene
         arrays), or imported from LIBERO's files (its `model_file` XML), ready for `set_state(states[t])`."""
+        cameras, (height, width) = cls.stored_views(episode)
         attrs = episode.sim_attrs
-        if attrs.get("simulator") != cls.env_name:
-            raise ValueError(f"episode was recorded in simulator {attrs.get('simulator')!r}, not {cls.env_name}")
-        if episode.states is None:
-            raise ValueError(f"episode of task {episode.task!r} has no stored states: it cannot be re-rendered")
         if attrs.get("state_spec_name", STATE_SPEC_NAME) != STATE_SPEC_NAME:
             raise ValueError(f"stored state spec {attrs.get('state_spec_name')!r} is not {STATE_SPEC_NAME!r}")
-        cameras = dict(item.split("=", 1) for item in str(attrs["cameras"]).split(","))
-        height, width = next(episode.obs[f"{v}_rgb"] for v in cameras if f"{v}_rgb" in episode.obs).shape[1:3]
         if "scene/body_pos" not in episode.sim and "model_file" not in attrs:
             raise ValueError(
                 f"episode of task {episode.task!r} stores neither a scene (sim/scene) nor LIBERO's model_file: "

@@ -183,18 +183,15 @@ class MetaWorldEnv(MujocoViewsEnv):
     def from_episode(cls, episode: Any) -> MetaWorldEnv:
         """Rebuild the scene of a stored episode (a `data.format.Episode` with states and sim/),
         ready for `set_state(episode.states[t])`."""
+        cameras, (height, width) = cls.stored_views(episode)
         attrs = episode.sim_attrs
-        if episode.states is None or "scene/body_pos" not in episode.sim:
+        if "scene/body_pos" not in episode.sim:
             raise ValueError(
-                f"episode of task {episode.task!r} has no stored simulator state (states, sim/scene); "
+                f"episode of task {episode.task!r} has no stored scene (sim/scene); "
                 "it cannot be re-rendered: collect it with `anytraj collect`"
             )
-        if attrs.get("simulator") != cls.env_name:
-            raise ValueError(f"episode was recorded in simulator {attrs.get('simulator')!r}, not {cls.env_name}")
         if int(attrs.get("state_spec", STATE_SPEC)) != STATE_SPEC:
             raise ValueError(f"stored state spec {attrs.get('state_spec')} differs from this version's {STATE_SPEC}")
-        cameras = dict(item.split("=", 1) for item in str(attrs["cameras"]).split(","))
-        height, width = next(iter(episode.obs[f"{v}_rgb"] for v in cameras if f"{v}_rgb" in episode.obs)).shape[1:3]
         env = cls(
             episode.task,
             image_size=(height, width),

@@ -57,41 +57,19 @@ class ATMPolicy(TrackPolicy, Policy):
     def build_training(
         cls, make_config: Callable[..., TrackPolicyConfig], data: TrainingData, upstream: dict[str, Path]
     ) -> tuple[ATMPolicy, torch.utils.data.Dataset, dict[str, Any]]:
-        from anytraj.training.track_transformer import load_track_transformer
-
         probe = make_config()
-        track_model, tracks_ckpt = None, None
-        if not probe.bc_mode:
-            tracks_ckpt = upstream.get("track_transformer")
-            if tracks_ckpt is None:
-                raise ValueError(
-                    "an ATM policy needs --tracks-ckpt (a trained track transformer); use --bc for the baseline"
-                )
-            track_model, track_meta = load_track_transformer(tracks_ckpt)
-            if track_meta["dataset"]["views"] != data.views:
-                raise ValueError(
-                    f"track transformer {tracks_ckpt} was trained on views {track_meta['dataset']['views']}, "
-                    f"the dataset has {data.views}"
-                )
-            _copy_track_model(Path(tracks_ckpt), data.out_dir / TRACK_MODEL_DIR)
-        horizon = track_model.config.horizon if track_model is not None else 16
+        cache, horizon, tracks_extra = frozen_track_predictions(
+            upstream, data, needed=not probe.bc_mode,
+            missing="an ATM policy needs --tracks-ckpt (a trained track transformer); use --bc for the baseline",
+        )  # fmt: skip
         config = make_config(num_points=NUM_POINTS, track_horizon=horizon)
         window_cfg = PolicyWindowConfig(frame_history=config.frame_history, seed=data.seed)
-        cache = None
-        if track_model is not None:
-            cache = build_track_cache(track_model, data.dataset, data.demos, data.views, data.embeddings,
-                                      NUM_POINTS, progress=data.progress)  # fmt: skip
         train_set = PolicyWindowDataset(data.dataset, data.demos, data.views, cache, data.embeddings,
                                         data.action_norm, data.proprio_norm, window_cfg,
                                         proprio_keys=data.proprio_keys)  # fmt: skip
         torch.manual_seed(data.seed)  # same seed, same initial weights (the caller restores the RNG)
         policy = cls(config)
-        extra = {
-            "track_transformer": None if config.bc_mode else f"../{TRACK_MODEL_DIR}",
-            "track_transformer_source": None if config.bc_mode else str(tracks_ckpt),
-            "window": asdict(window_cfg),
-        }
-        return policy, train_set, extra
+        return policy, train_set, {**tracks_extra, "window": asdict(window_cfg)}
 
     # -- runtime -----------------------------------------------------------------------------
     def setup_runtime(self, meta: dict[str, Any], path: Path) -> None:
@@ -221,7 +199,31 @@ def load_run_track_transformer(meta: dict[str, Any], path: Path, required: bool)
     return track_model
 
 
-def _copy_track_model(source: Path, target: Path) -> None:
-    """The run folder's own copy of the track transformer, written once, atomically."""
-    if not target.exists():
-        copy_folder(source, target)
+def frozen_track_predictions(
+    upstream: dict[str, Path], data: TrainingData, needed: bool, missing: str
+) -> tuple[dict | None, int, dict[str, str | None]]:
+    """What a track-guided policy (ATM, ATM-DP) trains on: the upstream track transformer's
+    predictions for every training frame and view (the cache of `build_track_cache`), its horizon,
+    and the config.json fields that name the run folder's own copy of it. Without `needed` (the
+    tracks-zeroed baselines): no cache, the default horizon 16 and no track transformer named.
+    `missing` is the error when it is needed and upstream has none."""
+    from anytraj.training.track_transformer import load_track_transformer
+
+    if not needed:
+        return None, 16, {"track_transformer": None, "track_transformer_source": None}
+    tracks_ckpt = upstream.get("track_transformer")
+    if tracks_ckpt is None:
+        raise ValueError(missing)
+    track_model, track_meta = load_track_transformer(tracks_ckpt)
+    if track_meta["dataset"]["views"] != data.views:
+        raise ValueError(
+            f"track transformer {tracks_ckpt} was trained on views {track_meta['dataset']['views']}, "
+            f"the dataset has {data.views}"
+        )
+    target = data.out_dir / TRACK_MODEL_DIR
+    if not target.exists():  # the run folder's own copy, written once, atomically
+        copy_folder(Path(tracks_ckpt), target)
+    cache = build_track_cache(track_model, data.dataset, data.demos, data.views, data.embeddings, NUM_POINTS,
+                              progress=data.progress)  # fmt: skip
+    names = {"track_transformer": f"../{TRACK_MODEL_DIR}", "track_transformer_source": str(tracks_ckpt)}
+    return cache, track_model.config.horizon, names

@@ -27,12 +27,11 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 
 from anytraj.data.policy_windows import PolicyWindowConfig, PolicyWindowDataset
-from anytraj.policies.atm.policy import NUM_POINTS, TRACK_MODEL_DIR, load_run_track_transformer
+from anytraj.policies.atm.policy import NUM_POINTS, frozen_track_predictions, load_run_track_transformer
 from anytraj.policies.atm.track_cache import build_track_cache, predict_grid_tracks
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.policies.dp.configuration_dp import DiffusionPolicyConfig
 from anytraj.policies.dp.modeling_dp import DiffusionPolicyNet, ema_decay, ema_update
-from anytraj.training.checkpoint import copy_folder
 from anytraj.training.precision import inference_precision
 
 
@@ -97,28 +96,13 @@ class DiffusionPolicy(Policy):
     def build_training(
         cls, make_config: Callable[..., DiffusionPolicyConfig], data: TrainingData, upstream: dict[str, Path]
     ) -> tuple[DiffusionPolicy, torch.utils.data.Dataset, dict[str, Any]]:
-        from anytraj.training.track_transformer import load_track_transformer
-
         probe = make_config()
-        track_model, tracks_ckpt = None, None
-        if not probe.bc_mode:
-            tracks_ckpt = upstream.get("track_transformer")
-            if tracks_ckpt is None:
-                raise ValueError("ATM-DP needs a trained track transformer (upstream 'track_transformer')")
-            track_model, track_meta = load_track_transformer(tracks_ckpt)
-            if track_meta["dataset"]["views"] != data.views:
-                raise ValueError(f"track transformer {tracks_ckpt} was trained on views "
-                                 f"{track_meta['dataset']['views']}, the dataset has {data.views}")  # fmt: skip
-            target = data.out_dir / TRACK_MODEL_DIR
-            if not target.exists():
-                copy_folder(Path(tracks_ckpt), target)
-        horizon = track_model.config.horizon if track_model is not None else 16
+        cache, horizon, tracks_extra = frozen_track_predictions(
+            upstream, data, needed=not probe.bc_mode,
+            missing="ATM-DP needs a trained track transformer (upstream 'track_transformer')",
+        )  # fmt: skip
         config = make_config(num_points=NUM_POINTS, track_horizon=horizon)
         window_cfg = PolicyWindowConfig(frame_history=config.frame_history, seed=data.seed)
-        cache = None
-        if track_model is not None:
-            cache = build_track_cache(track_model, data.dataset, data.demos, data.views, data.embeddings,
-                                      NUM_POINTS, progress=data.progress)  # fmt: skip
         train_set = ChunkWindowDataset(data.dataset, data.demos, data.views, cache, data.embeddings,
                                        data.action_norm, data.proprio_norm, window_cfg,
                                        proprio_keys=data.proprio_keys, pred_horizon=config.pred_horizon)  # fmt: skip
@@ -128,12 +112,7 @@ class DiffusionPolicy(Policy):
         for net in (policy.net, policy.ema):
             if net is not None:
                 net.set_action_range(actions.min(0).values, actions.max(0).values)
-        extra = {
-            "track_transformer": None if config.bc_mode else f"../{TRACK_MODEL_DIR}",
-            "track_transformer_source": None if config.bc_mode else str(tracks_ckpt),
-            "window": asdict(window_cfg),
-        }
-        return policy, train_set, extra
+        return policy, train_set, {**tracks_extra, "window": asdict(window_cfg)}
 
     # -- training ----------------------------------------------------------------------------
     def _encode_window(self, net: DiffusionPolicyNet, batch: dict[str, torch.Tensor]) -> torch.Tensor:
