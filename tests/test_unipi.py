@@ -25,6 +25,7 @@ from anytraj.policies.unipi import video_model
 from anytraj.policies.unipi.configuration_unipi import VideoModelConfig, video_model_config
 from anytraj.policies.unipi.modeling_unipi import VideoDiffusionModel, ema_decay, resize_frames
 from anytraj.policies.unipi.policy import GoalWindowDataset, UniPiPolicy, sample_goal
+from anytraj.policies.unipi.video_model import SAMPLE_STEP_CANDIDATES
 from anytraj.policies.upstream import UpstreamRun
 from anytraj.training.config import TrainConfig
 
@@ -310,6 +311,33 @@ def test_the_stages_train_on_training_videos_and_check_held_out_plans(videos, st
         assert f"(upstream/{kind}/checkpoint/{video_model.STRIP_MP4})" in summary["note"]
 
 
+def test_the_policy_samples_with_the_ddim_step_count_best_on_held_out_videos(videos, stages, policies, tmp_path):
+    """Trained with sample_steps None, the policy stores the count whose generations are closest to the held-out
+    videos' true frames; each candidate's error is the held-out check's at that count. Without held-out videos
+    the video model's own count is kept; a count given explicitly is used as given."""
+    model, _ = video_model.load_video_model(stages[video_model.PLAN_KIND][0])
+    with Dataset(videos) as ds:
+        held_out = held_out_videos(ds)
+        texts = {str(ds.attrs(d)["instruction"]): np.full(384, i, np.float32) for i, d in enumerate(held_out)}
+    best, errors = video_model.choose_sample_steps(model, videos, texts, candidates=(1, 3, 6))
+    assert set(errors) == {1, 3, 6} and errors[best] == min(errors.values()) and len(set(errors.values())) == 3
+    for steps in (1, 6):
+        assert (
+            errors[steps]
+            == video_model.generation_check(model, videos, held_out, texts, sample_steps=steps)["generated_mse"]
+        )
+    assert video_model.choose_sample_steps(model, videos, {}) == (model.config.sample_steps, {})  # none embedded
+    import json
+
+    for name in ("unipi", "unipi_replan"):
+        stored = json.loads((policies[name] / "config.json").read_text())
+        sweep = {int(k): v for k, v in stored["sample_steps_held_out_mse"].items()}
+        assert set(sweep) == set(SAMPLE_STEP_CANDIDATES)
+        assert stored["model_config"]["sample_steps"] == min(sweep, key=sweep.__getitem__)
+    with pytest.raises(ValueError, match="sample_steps must be > 0 or None"):
+        policy_config("unipi", sample_steps=0)
+
+
 def test_the_check_scores_the_generated_and_the_copied_frame_against_the_true_ones(videos, stages):
     model, _ = video_model.load_video_model(stages[video_model.PLAN_KIND][0])
     with Dataset(videos) as ds:
@@ -421,10 +449,12 @@ def test_unipi_plans_once_and_moves_to_the_next_sub_goal_when_done(policies, vid
     assert isinstance(policy, UniPiPolicy) and not policy.config.replan and policy.config.goal_size == 32
     instruction, steps = _episode(videos)
     F = policy.config.frame_history
-    # the plan is the video model's from the first frame, with the noise of the policy's sample seed
+    # the plan is the video model's from the first frame, with the noise of the policy's sample seed and the
+    # DDIM step count chosen on held-out videos when it was trained
+    assert policy.config.sample_steps in SAMPLE_STEP_CANDIDATES
     expected_plan = policy.video_model.sample(
         torch.from_numpy(steps[0]["agentview_rgb"]).permute(2, 0, 1)[None].float() / 255,
-        torch.from_numpy(policy.embed(instruction))[None],
+        torch.from_numpy(policy.embed(instruction))[None], steps=policy.config.sample_steps,
         generator=torch.Generator().manual_seed(policy.config.sample_seed),
     )[0]  # fmt: skip
     done_at = {2, 3, 6}
@@ -488,7 +518,8 @@ def test_unipi_replan_predicts_the_frame_h_ahead_every_h_steps(policies, videos)
         actions.append(policy.select_action(steps[t]))
         if t % 8 == 0:  # from the current frame, the policy's noise stream continued
             frame = torch.from_numpy(steps[t]["agentview_rgb"]).permute(2, 0, 1)[None].float() / 255
-            torch.testing.assert_close(policy.plan, policy.video_model.sample(frame, text, generator=generator)[0])
+            expected = policy.video_model.sample(frame, text, steps=policy.config.sample_steps, generator=generator)
+            torch.testing.assert_close(policy.plan, expected[0])
             plans.append(policy.plan)
         assert policy.plan is plans[-1] and torch.equal(policy.goal, policy.plan[0])
         worst = max(worst, _cache_error(policy, steps[max(0, t - F + 1) : t + 1], policy.goal, actions[-1]))

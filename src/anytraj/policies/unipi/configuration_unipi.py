@@ -194,12 +194,18 @@ class UniPiPolicyConfig(TrackPolicyConfig):
     replan_every: int = 8
     # The video model's initial noise comes from a generator reseeded with this at every `reset`.
     sample_seed: int = 0
+    # DDIM steps per generation at run time. None: chosen when the policy is trained, the count with the
+    # lowest generation error on held-out videos (video_model.choose_sample_steps); the chosen count is
+    # what the checkpoint stores.
+    sample_steps: int | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.early_fusion or self.late_fusion or self.bc_mode:
             raise ValueError("UniPi's policy reads no tracks and no instruction token: early_fusion, late_fusion "
                              "and bc_mode must be False")  # fmt: skip
+        if self.sample_steps is not None and self.sample_steps <= 0:
+            raise ValueError(f"UniPiPolicyConfig.sample_steps must be > 0 or None, got {self.sample_steps}")
         for name in ("goal_size", "t_max", "replan_every"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"UniPiPolicyConfig.{name} must be > 0, got {getattr(self, name)}")

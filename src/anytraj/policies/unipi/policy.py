@@ -31,7 +31,15 @@ from anytraj.data.policy_windows import PolicyWindowConfig, PolicyWindowDataset
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.policies.unipi.configuration_unipi import UniPiPolicyConfig
 from anytraj.policies.unipi.modeling_unipi import GoalConditionedNet, frames_to_unit
-from anytraj.policies.unipi.video_model import PLAN_KIND, REPLAN_KIND, clip_indices, load_video, load_video_model, unit
+from anytraj.policies.unipi.video_model import (
+    PLAN_KIND,
+    REPLAN_KIND,
+    choose_sample_steps,
+    clip_indices,
+    load_video,
+    load_video_model,
+    unit,
+)
 from anytraj.policies.upstream import require_upstream
 from anytraj.training.checkpoint import copy_folder
 from anytraj.training.precision import inference_precision
@@ -127,6 +135,9 @@ class UniPiPolicy(Policy):
         derived = {"goal_size": vc.image_size, "goal_view": vc.view}
         if probe.replan:
             derived["replan_every"] = vc.frame_stride
+        sweep: dict[int, float] = {}
+        if probe.sample_steps is None:  # measured on held-out videos, once, before training
+            derived["sample_steps"], sweep = choose_sample_steps(video, data.dataset, data.embeddings)
         config = make_config(**derived)
         for name, value in derived.items():
             if getattr(config, name) != value:
@@ -144,7 +155,8 @@ class UniPiPolicy(Policy):
         torch.manual_seed(data.seed)  # same seed, same initial weights (the caller restores the RNG)
         policy = cls(config)
         extra = {"video_model": f"../{VIDEO_MODEL_DIR}", "video_model_source": str(source),
-                 "window": asdict(window_cfg)}  # fmt: skip
+                 "window": asdict(window_cfg),
+                 "sample_steps_held_out_mse": {str(k): v for k, v in sweep.items()}}  # fmt: skip
         return policy, train_set, extra
 
     # -- training ----------------------------------------------------------------------------
@@ -213,7 +225,8 @@ class UniPiPolicy(Policy):
             return self._oracle[torch.from_numpy(steps)]
         cond = frames_to_unit(obs[f"{self.config.goal_view}_rgb"])[None]  # (1, 3, H, W)
         text = torch.from_numpy(self._text)[None]
-        return video.sample(cond, text, generator=self._generator)[0]  # (N, 3, s, s)
+        steps = self.config.sample_steps  # None only in a policy built by hand: the video model's own
+        return video.sample(cond, text, steps=steps, generator=self._generator)[0]  # (N, 3, s, s)
 
     def _set_goal(self, goal: torch.Tensor) -> None:
         self.goal = goal

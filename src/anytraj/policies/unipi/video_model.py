@@ -200,8 +200,9 @@ def generation_check(
     embeddings: dict[str, np.ndarray],
     seed: int = 0,
     batch_size: int = 16,
+    sample_steps: int | None = None,
 ) -> dict[str, Any] | None:
-    """Generated against true frames of `demos`: per clip (plan: from frame 0; replan: from frames 0, H, 2H, ...
+    """Generated (`sample_steps` DDIM steps, default the model's) against true frames of `demos`: per clip (plan: from frame 0; replan: from frames 0, H, 2H, ...
     before the last), the MSE per predicted frame, and the same for copying the condition frame. None without
     clips. Also returns the arrays of the clips for the strips ("arrays": [Clip])."""
     import h5py
@@ -230,7 +231,7 @@ def generation_check(
         part = clips[i : i + batch_size]
         cond = torch.stack([clip.cond for clip in part])  # (b, 3, s, s)
         text = torch.from_numpy(np.stack([embeddings[meta[clip.demo][1]] for clip in part])).float()
-        generated.append(model.sample(cond, text, generator=generator))  # (b, N, 3, s, s)
+        generated.append(model.sample(cond, text, steps=sample_steps, generator=generator))  # (b, N, 3, s, s)
     generated = torch.cat(generated)
     true = torch.stack([clip.true for clip in clips])  # (n, N, 3, s, s)
     cond = torch.stack([clip.cond for clip in clips])  # (n, 3, s, s)
@@ -245,6 +246,36 @@ def generation_check(
         "copy_mse_per_frame": copy_mse.mean(0).tolist(),
         "arrays": [clip._replace(generated=generated[i]) for i, clip in enumerate(clips)],
     }
+
+
+SAMPLE_STEP_CANDIDATES = (1, 2, 3, 5, 10, 20)
+
+
+def choose_sample_steps(
+    model: VideoDiffusionModel,
+    dataset: str | Path,
+    embeddings: dict[str, np.ndarray],
+    candidates: tuple[int, ...] = SAMPLE_STEP_CANDIDATES,
+    max_videos: int = 16,
+) -> tuple[int, dict[int, float]]:
+    """The DDIM step count whose generations are closest to the true frames (MSE) on held-out videos
+    (up to `max_videos`, spread over the `valid` split; never a training or evaluation episode), and
+    the MSE of every candidate. A small video model trained briefly can be a good one-step denoiser
+    and still drift over a long DDIM chain (mw10's plan model: 0.0062 at 2 steps, 0.0139 at 10, 0.0174
+    at 50), so the count is measured, not assumed. Without held-out videos: the model's own count."""
+    with Dataset(dataset) as ds:
+        held_out = held_out_videos(ds)
+        held_out = held_out[:: max(1, len(held_out) // max_videos)][:max_videos]
+        known = {d for d in held_out if str(ds.attrs(d)["instruction"]) in embeddings}
+    held_out = [d for d in held_out if d in known]  # instructions the caller embedded
+    candidates = tuple(n for n in candidates if n <= model.config.train_timesteps)
+    errors: dict[int, float] = {}
+    for steps in candidates:
+        check = generation_check(model, dataset, held_out, embeddings, sample_steps=steps) if held_out else None
+        if check is None:
+            return model.config.sample_steps, {}
+        errors[steps] = check["generated_mse"]
+    return min(errors, key=errors.__getitem__), errors
 
 
 def _to_uint8(x: torch.Tensor, scale: int) -> np.ndarray:
