@@ -654,3 +654,11 @@ def test_the_computation_table_compares_atm_unipi_and_unipi_replan(tmp_path):
     text = write_unipi_report(result, tmp_path / "unipi.md", command="anytraj bench unipi")
     assert (tmp_path / "unipi.md").read_text() == text
     assert f"{PAPER_V100['unipi'][0]} TFLOPs, {PAPER_V100['unipi'][1]} s" in text and "UniPi-Replan" in text
+    # a row per DDIM step count asked for: the FLOPs grow with the UNet passes
+    counted = bench_unipi(
+        tt_presets=("small",), video_presets=("tiny",), repeats=1, episode_steps=20, sample_steps=(1, 3)
+    )
+    plans = [r for r in counted["rows"] if r["method"] == "unipi"]
+    assert ["1 DDIM steps" in plans[0]["what"], "3 DDIM steps" in plans[1]["what"]] == [True, True]
+    assert plans[1]["flops"] == pytest.approx(3 * plans[0]["flops"], rel=0.01)
+    assert "UniPi at 3 DDIM steps" in write_unipi_report(counted, tmp_path / "steps.md", command="anytraj bench unipi")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from anytraj.cli.common import command_line, name_list, positive_int
+from anytraj.cli.common import command_line, name_list, positive_int, positive_int_list
 
 
 def cmd_bench_collect(args: argparse.Namespace) -> int:
@@ -62,7 +62,7 @@ def cmd_bench_unipi(args: argparse.Namespace) -> int:
     bad = sorted(set(precisions) - {"fp32", "bf16"})
     if bad:
         raise SystemExit(f"anytraj bench unipi: --precisions takes fp32 and/or bf16, got {bad}")
-    result = bench_unipi(repeats=args.repeats, precisions=precisions)
+    result = bench_unipi(repeats=args.repeats, precisions=precisions, sample_steps=args.sample_steps)
     print(write_unipi_report(result, args.out, command=command_line(args.argv)))
     return 0
 
@@ -110,5 +110,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--precisions", default=None, help="fp32,bf16 (default: bf16 too only where the CPU computes it natively)"
     )
+    p.add_argument(
+        "--sample-steps", type=positive_int_list, default=(), metavar="N,M,...",
+        help="DDIM step counts to time the video models at, a row each (default: the preset's, 10); a trained "
+        "UniPi policy's count is its config.json's sample_steps",
+    )  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/unipi.md"))
     p.set_defaults(func=cmd_bench_unipi)

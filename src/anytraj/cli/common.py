@@ -103,6 +103,14 @@ def positive_int(text: str) -> int:
     return value
 
 
+def positive_int_list(text: str) -> tuple[int, ...]:
+    """`2,10` -> (2, 10): integers >= 1, each once."""
+    values = tuple(positive_int(part.strip()) for part in text.split(","))
+    if len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"expected each value once, got {text!r}")
+    return values
+
+
 def non_negative_int(text: str) -> int:
     """An integer >= 0 (seeds, optional counts)."""
     value = _number(text, int)

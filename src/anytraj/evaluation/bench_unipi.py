@@ -38,7 +38,10 @@ def bench_unipi(
     repeats: int = 5,
     precisions: tuple[str, ...] = ("fp32",),
     episode_steps: int = EPISODE_STEPS,
+    sample_steps: tuple[int, ...] = (),
 ) -> dict:
+    """`sample_steps`: the DDIM step counts to measure the video models at (a row each; default the preset's).
+    A trained UniPi policy samples with the count best on held-out videos (its config.json's sample_steps)."""
     from anytraj.models.configuration_track_transformer import config_from_preset
     from anytraj.models.modeling_track_transformer import TrackTransformer
     from anytraj.policies.unipi.configuration_unipi import video_model_config
@@ -58,16 +61,17 @@ def bench_unipi(
                        tt.num_parameters()))  # fmt: skip
     for preset in video_presets:
         for method, kind in (("unipi", "plan"), ("unipi_replan", "replan")):
-            model = VideoDiffusionModel(video_model_config(preset, kind, use_ema=False)).eval()
-            c = model.config
-            cond, text = torch.rand(1, 3, c.image_size, c.image_size), torch.randn(1, c.text_dim)
-            per_episode = 1 if kind == "plan" else math.ceil(episode_steps / c.frame_stride)
-            what = f"{c.num_frames} frames" if kind == "plan" else f"1 frame {c.frame_stride} steps ahead"
-            guidance = "" if c.guidance_scale == 1.0 else f", guidance {c.guidance_scale} (2 passes per step)"
-            models.append((method, preset, f"video UNet, {what}, {c.image_size} px, {c.sample_steps} DDIM steps{guidance}",
-                           per_episode, lambda m=model, cond=cond, text=text: m.sample(
-                               cond, text, generator=torch.Generator().manual_seed(0)),
-                           model.num_parameters()))  # fmt: skip
+            for steps in sample_steps or (video_model_config(preset, kind).sample_steps,):
+                model = VideoDiffusionModel(video_model_config(preset, kind, use_ema=False, sample_steps=steps)).eval()
+                c = model.config
+                cond, text = torch.rand(1, 3, c.image_size, c.image_size), torch.randn(1, c.text_dim)
+                per_episode = 1 if kind == "plan" else math.ceil(episode_steps / c.frame_stride)
+                what = f"{c.num_frames} frames" if kind == "plan" else f"1 frame {c.frame_stride} steps ahead"
+                guidance = "" if c.guidance_scale == 1.0 else f", guidance {c.guidance_scale} (2 passes per step)"
+                models.append((method, preset, f"video UNet, {what}, {c.image_size} px, {c.sample_steps} DDIM steps"
+                               f"{guidance}", per_episode, lambda m=model, cond=cond, text=text: m.sample(
+                                   cond, text, generator=torch.Generator().manual_seed(0)),
+                               model.num_parameters()))  # fmt: skip
     rows = []
     for method, preset, description, per_episode, fn, params in models:
         flops = _flops(fn)
@@ -115,7 +119,6 @@ def write_unipi_report(result: dict, out: Path, command: str) -> str:
             f"{r['flops'] * r['per_episode'] / 1e9:.1f} | {r['ms'] * r['per_episode'] / 1e3:.2f} | "
             f"{tflops} TFLOPs, {seconds} s |"
         )
-    by = {(r["method"], r["precision"]): r for r in result["rows"] if r["method"] != "atm"}  # the video presets
     lines += [
         "",
         "The paper's row is its own models on a V100 (ATM's 12 M-parameter track transformer at 128 px; AVDC-sized "
@@ -128,11 +131,11 @@ def write_unipi_report(result: dict, out: Path, command: str) -> str:
     atm_small = next((r for r in result["rows"] if r["method"] == "atm" and r["preset"] == "small"), None)
     if atm_small is not None:
         ratios = []
-        for method in ("unipi_replan", "unipi"):
-            r = by.get((method, atm_small["precision"]))
-            if r is not None:
-                ratios.append(f"{names[method]} {r['flops'] / atm_small['flops']:.1f}x the FLOPs and "
-                              f"{r['ms'] / atm_small['ms']:.1f}x the latency of one ATM (small) generation")  # fmt: skip
+        video_rows = [r for r in result["rows"] if r["method"] != "atm" and r["precision"] == atm_small["precision"]]
+        for r in sorted(video_rows, key=lambda r: r["method"] != "unipi_replan"):
+            steps = r["what"].rsplit(", ", 1)[-1].split(" DDIM")[0]  # "<n>" from "..., <n> DDIM steps"
+            ratios.append(f"{names[r['method']]} at {steps} DDIM steps {r['flops'] / atm_small['flops']:.1f}x the "
+                          f"FLOPs and {r['ms'] / atm_small['ms']:.1f}x the latency of one ATM (small) generation")  # fmt: skip
         paper = [f"{names[m]} {PAPER_V100[m][0] / PAPER_V100['atm'][0]:.1f}x / {PAPER_V100[m][1] / PAPER_V100['atm'][1]:.0f}x"
                  for m in ("unipi_replan", "unipi")]  # fmt: skip
         if ratios:
