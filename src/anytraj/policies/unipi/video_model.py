@@ -202,9 +202,10 @@ def generation_check(
     batch_size: int = 16,
     sample_steps: int | None = None,
 ) -> dict[str, Any] | None:
-    """Generated (`sample_steps` DDIM steps, default the model's) against true frames of `demos`: per clip (plan: from frame 0; replan: from frames 0, H, 2H, ...
-    before the last), the MSE per predicted frame, and the same for copying the condition frame. None without
-    clips. Also returns the arrays of the clips for the strips ("arrays": [Clip])."""
+    """Generated (`sample_steps` DDIM steps, default the model's) against true frames of `demos`: per clip
+    (plan: from frame 0; replan: from frames 0, H, 2H, ... before the last), the MSE per predicted frame, and
+    the same for copying the condition frame. None without clips. Also returns the arrays of the clips for the
+    strips ("arrays": [Clip])."""
     import h5py
 
     c = model.config
