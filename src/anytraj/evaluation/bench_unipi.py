@@ -50,7 +50,7 @@ def bench_unipi(
     torch.manual_seed(0)
     dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
     peaks = {p: matmul_peak(dtypes[p]) for p in precisions}
-    models = []  # (method, preset, description, generations per episode, fn, params)
+    models = []  # (method, preset, description, generations per episode, fn, params, DDIM steps or None)
     for preset in tt_presets:
         tt = TrackTransformer(config_from_preset(preset)).eval()
         c = tt.config
@@ -58,7 +58,7 @@ def bench_unipi(
         grid = torch.rand(2, 32, 2)
         models.append(("atm", preset, f"track transformer, 2 views x 32 points, {c.image_size} px", episode_steps,
                        lambda tt=tt, images=images, text=text, grid=grid: tt.predict(images, text, grid),
-                       tt.num_parameters()))  # fmt: skip
+                       tt.num_parameters(), None))  # fmt: skip
     for preset in video_presets:
         for method, kind in (("unipi", "plan"), ("unipi_replan", "replan")):
             for steps in sample_steps or (video_model_config(preset, kind).sample_steps,):
@@ -71,9 +71,9 @@ def bench_unipi(
                 models.append((method, preset, f"video UNet, {what}, {c.image_size} px, {c.sample_steps} DDIM steps"
                                f"{guidance}", per_episode, lambda m=model, cond=cond, text=text: m.sample(
                                    cond, text, generator=torch.Generator().manual_seed(0)),
-                               model.num_parameters()))  # fmt: skip
+                               model.num_parameters(), steps))  # fmt: skip
     rows = []
-    for method, preset, description, per_episode, fn, params in models:
+    for method, preset, description, per_episode, fn, params, steps in models:
         flops = _flops(fn)
         for precision in precisions:
             bf16 = precision == "bf16"
@@ -84,7 +84,7 @@ def bench_unipi(
 
             ms = _median_ms(run, repeats)
             rows.append({"method": method, "preset": preset, "precision": precision, "what": description,
-                         "params": params, "flops": flops, "ms": ms, "per_episode": per_episode,
+                         "params": params, "flops": flops, "ms": ms, "per_episode": per_episode, "sample_steps": steps,
                          "peak_share": flops / (ms / 1e3) / peaks[precision]})  # fmt: skip
     return {"rows": rows, "peaks": peaks, "threads": torch.get_num_threads(), "episode_steps": episode_steps}
 
@@ -133,9 +133,9 @@ def write_unipi_report(result: dict, out: Path, command: str) -> str:
         ratios = []
         video_rows = [r for r in result["rows"] if r["method"] != "atm" and r["precision"] == atm_small["precision"]]
         for r in sorted(video_rows, key=lambda r: r["method"] != "unipi_replan"):
-            steps = r["what"].rsplit(", ", 1)[-1].split(" DDIM")[0]  # "<n>" from "..., <n> DDIM steps"
-            ratios.append(f"{names[r['method']]} at {steps} DDIM steps {r['flops'] / atm_small['flops']:.1f}x the "
-                          f"FLOPs and {r['ms'] / atm_small['ms']:.1f}x the latency of one ATM (small) generation")  # fmt: skip
+            flops, ms = r["flops"] / atm_small["flops"], r["ms"] / atm_small["ms"]
+            ratios.append(f"{names[r['method']]} at {r['sample_steps']} DDIM steps {flops:.1f}x the FLOPs and "
+                          f"{ms:.1f}x the latency of one ATM (small) generation")  # fmt: skip
         paper = [f"{names[m]} {PAPER_V100[m][0] / PAPER_V100['atm'][0]:.1f}x / {PAPER_V100[m][1] / PAPER_V100['atm'][1]:.0f}x"
                  for m in ("unipi_replan", "unipi")]  # fmt: skip
         if ratios:
