@@ -267,13 +267,11 @@ def choose_sample_steps(
     with Dataset(dataset) as ds:
         held_out = held_out_videos(ds)
         held_out = held_out[:: max(1, len(held_out) // max_videos)][:max_videos]
-        known = {d for d in held_out if str(ds.attrs(d)["instruction"]) in embeddings}
-    held_out = [d for d in held_out if d in known]  # instructions the caller embedded
-    candidates = tuple(n for n in candidates if n <= model.config.train_timesteps)
+        held_out = [d for d in held_out if str(ds.attrs(d)["instruction"]) in embeddings]  # the caller embedded
     errors: dict[int, float] = {}
-    for steps in candidates:
-        check = generation_check(model, dataset, held_out, embeddings, sample_steps=steps) if held_out else None
-        if check is None:
+    for steps in (n for n in candidates if n <= model.config.train_timesteps):
+        check = generation_check(model, dataset, held_out, embeddings, sample_steps=steps)
+        if check is None:  # no held-out video, or all too short
             return model.config.sample_steps, {}
         errors[steps] = check["generated_mse"]
     return min(errors, key=errors.__getitem__), errors
