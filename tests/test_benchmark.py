@@ -129,14 +129,14 @@ def test_tiny_benchmark_end_to_end(tmp_path, capsys):
     assert all(stage["skipped"] for stage in again["stages"])
     assert again["methods"] == results["methods"]
 
-    # A changed policy setting re-runs policies and evaluations only.
-    changed = run_benchmark(benchmark_config("tiny", policy_lr=1e-3), out, progress=False)
+    # A changed policy setting re-runs policies and evaluations only (one seed: the second adds nothing here).
+    changed = run_benchmark(benchmark_config("tiny", policy_lr=1e-3, seeds=1), out, progress=False)
     skipped = {s["name"]: s["skipped"] for s in changed["stages"]}
     # cached stages are not even visited upstream of cached ones: collect is cached or untouched
     assert (
         skipped.get("collect", True) and skipped["annotate"] and skipped["track_transformer"] and skipped["track_eval"]
     )
-    assert not skipped["seed0/atm/train"] and not skipped["seed1/bc/eval"]
+    assert not skipped["seed0/atm/train"] and not skipped["seed0/bc/eval"] and not skipped["seed0/bc/offline"]
     assert list(changed["methods"]) == ["atm", "bc"]
 
 
@@ -186,9 +186,13 @@ def test_results_accumulate_across_machines(tmp_path):
     (method, seed) entries are reused, the track transformer is restored instead of retrained, and the
     report holds every entry made under the same protocol."""
     store = tmp_path / "results"
+    # b, c and d take a's collected and annotated dataset (--dataset) instead of making it again: a dataset
+    # collected by anytraj has the benchmark's own data fingerprints (test_a_given_dataset_is_used_as_it_is_or_annotated)
+    collected = tmp_path / "a" / "data" / "tasks.h5"
 
     def bench(name: str, **overrides):
-        cfg = benchmark_config("tiny", results=str(store), **overrides)
+        given = {"dataset": str(collected)} if collected.exists() else {}
+        cfg = benchmark_config("tiny", results=str(store), **given, **overrides)
         out = run_benchmark(cfg, tmp_path / name, progress=False)
         return out, {s["name"]: s for s in out["stages"]}
 
