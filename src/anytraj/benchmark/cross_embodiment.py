@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
+from anytraj.benchmark.pipeline import BenchmarkConfig, benchmark_config, run_benchmark
 from anytraj.data.compose import merge_datasets
 from anytraj.envs.collect import CollectConfig, collect, splits_for
 from anytraj.envs.robosuite.tasks import ROBOTS, TASK_INSTRUCTIONS, VIEW_ONLY_EMBODIMENTS
@@ -120,15 +120,22 @@ def run_cross_embodiment(
     merged = data / f"{cfg.task}-{cfg.target}+{cfg.source}-videos.h5"
     if not merged.exists() or merged.stat().st_mtime < max(source.stat().st_mtime, target.stat().st_mtime):
         merge_datasets([target, source], merged, progress=progress)
-    # Exact ray-cast tracks: no result of this experiment predates them (the mw10 benchmark keeps its pixel ones).
-    bench = benchmark_config(cfg.preset, **{
-        "tracker_params": {"geometry": "ray"}, **cfg.benchmark, "env": ENV, "dataset": str(merged), "tasks": cfg.target_task,
-        "methods": ["atm", "bc"], "ablations": ["videos"], "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
-        "workers": workers, "results": str(results) if results else None})  # fmt: skip
+    bench = experiment_benchmark_config(cfg, merged, results, workers)
     results = run_benchmark(bench, out / "benchmark", command=command, progress=progress)
     store = Path(bench.results) if bench.results else None
     figures = write_attention_maps(cfg, merged, out / "benchmark", store)
     return _with_figures(results, figures, [out / "benchmark"] + ([store] if store else []))
+
+
+def experiment_benchmark_config(
+    cfg: CrossEmbodimentConfig, merged: Path, results: str | Path | None = None, workers: int = 1
+) -> BenchmarkConfig:
+    """The shared benchmark's configuration for the merged dataset: the four methods on the target task."""
+    # Exact ray-cast tracks: no result of this experiment predates them (the mw10 benchmark keeps its pixel ones).
+    return benchmark_config(cfg.preset, **{
+        "tracker_params": {"geometry": "ray"}, **cfg.benchmark, "env": ENV, "dataset": str(merged), "tasks": cfg.target_task,
+        "methods": ["atm", "bc"], "ablations": ["videos"], "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
+        "workers": workers, "results": str(results) if results else None})  # fmt: skip
 
 
 def _with_figures(results: dict, figures: list[dict[str, str]], folders: list[Path]) -> dict:
