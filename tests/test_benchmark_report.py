@@ -183,3 +183,23 @@ def test_headline_says_what_the_table_shows(results):
     assert "the spread over training seeds is not measured" in headline(results)
     del results["methods"]["bc"]
     assert headline(results) is None
+
+
+def test_held_out_action_error_counts_only_the_evaluated_tasks(results, tmp_path):
+    """A dataset with another arm's videos holds their episodes out too; the report's error is the target's."""
+    from anytraj.benchmark.report import evaluated_tasks, offline_on_tasks
+
+    tasks = evaluated_tasks(results)
+    own = {
+        t: {"mse": 0.1 * (i + 1), "mse_static_tracks": 0.5, "frames": 10 * (i + 1)} for i, t in enumerate(sorted(tasks))
+    }
+    everything = {**own, "all": {"mse": 0.9, "mse_static_tracks": 0.9, "frames": 1000}}
+    assert offline_on_tasks(everything, tasks) == everything["all"]  # every task evaluated: the stored mean
+    other = {**own, "Lift-Panda": {"mse": 5.0, "mse_static_tracks": 5.0, "frames": 970}, "all": everything["all"]}
+    frames = sum(r["frames"] for r in own.values())
+    mean = sum(r["mse"] * r["frames"] for r in own.values()) / frames
+    assert offline_on_tasks(other, tasks) == pytest.approx({"mse": mean, "mse_static_tracks": 0.5, "frames": frames})
+    methods = list(results["methods"])
+    with_offline = {**results, "offline_action_mse": {methods[0]: {"0": {"split": "valid", "errors": other}}}}
+    write_report(with_offline, tmp_path)
+    assert f"| {methods[0]} | 1 | {mean:.3f} | 0.500 |" in (tmp_path / "report.md").read_text()

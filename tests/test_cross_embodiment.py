@@ -4,6 +4,7 @@ and the videos ablation it is built from."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,3 +88,54 @@ def test_cross_embodiment_runs_end_to_end_and_each_track_transformer_sees_its_vi
     assert (out / "benchmark" / "report.html").read_text().count("data:image/png;base64,") == 1 + len(figures)
     # a second run is all cached
     assert main(args) == 0
+
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "cross_embodiment"
+
+
+def _stand_in(path: Path, collect_cfg) -> None:
+    """What planning reads of a dataset `collect_cfg` collects (its recorded collection, task, instruction,
+    views and splits), with one short episode in place of the real ones: no simulator runs."""
+    import dataclasses
+
+    from anytraj.envs.robosuite.tasks import TASK_INSTRUCTIONS
+
+    task = collect_cfg.tasks[0]
+    with DatasetWriter(path, env_args={"env_name": "robosuite", "collect": dataclasses.asdict(collect_cfg)}) as writer:
+        obs = {f"{v}_rgb": np.zeros((2, 8, 8, 3), np.uint8) for v in ("agentview", "eye_in_hand")}
+        obs |= {"joint_states": np.zeros((2, 7), np.float32), "gripper_states": np.zeros((2, 2), np.float32)}
+        name = writer.add(Episode(obs=obs, actions=np.zeros((2, 7), np.float32), task=task, seed=0, success=True,
+                                  instruction=TASK_INSTRUCTIONS[task.split("-")[0]], has_actions=False))  # fmt: skip
+        writer.set_mask("valid", [name])
+
+
+def test_the_committed_cross_embodiment_results_are_current_and_extendable(tmp_path):
+    """docs/results/cross_embodiment holds entries and pre-training stages with the fingerprints today's code
+    computes for the default experiment, so `anytraj cross-embodiment --results docs/results/cross_embodiment`
+    on a new machine reuses them and runs only what is missing (it regenerates only the deterministic data)."""
+    from anytraj.benchmark.cross_embodiment import experiment_benchmark_config
+    from anytraj.benchmark.pipeline import plan_benchmark
+    from anytraj.benchmark.store import ResultsStore
+
+    cfg = CrossEmbodimentConfig()
+    source_cfg, target_cfg = collect_configs(cfg)
+    parts = [tmp_path / f"{c.tasks[0]}.h5" for c in (target_cfg, source_cfg)]
+    for path, collect_cfg in zip(parts, (target_cfg, source_cfg), strict=True):
+        _stand_in(path, collect_cfg)
+    merged = tmp_path / "merged.h5"
+    merge_datasets(parts, merged, progress=False)
+    store = ResultsStore(RESULTS)
+    plan = plan_benchmark(experiment_benchmark_config(cfg, merged, RESULTS), tmp_path / "run", store, progress=False)
+
+    stored = [kind for kind in plan.upstream if store.upstream_dir(kind).exists()]
+    assert "track_transformer" in stored
+    for kind in stored:
+        assert store.upstream(kind, plan.upstream[kind].fp) is not None, kind
+    assert store.upstream("track_eval", plan.track_eval.fp) is not None  # the held-out track error
+    planned = {(m.name, seed): (evaluation, offline) for m, seed, _, evaluation, offline in plan.runs}
+    entries = store.entries()
+    assert entries, f"{RESULTS} holds no entry"
+    for entry in entries:
+        evaluation, offline = planned[(entry["method"], int(entry["seed"]))]
+        assert entry["eval_fingerprint"] == evaluation.fp, (entry["method"], entry["seed"])
+        assert entry["offline_fingerprint"] == offline.fp and entry["protocol_fingerprint"] == plan.protocol

@@ -197,9 +197,25 @@ def _mean_std(values: list[float]) -> str:
 OFFLINE_VARIANTS = {"mse": "held-out action MSE", "mse_static_tracks": "with tracks held still"}
 
 
-def _offline_table(offline: dict[str, dict]) -> Table:
-    """Held-out action MSE per method (mean ± std over seeds), and each extra variant a policy reports
-    (e.g. ATM with the tracks held still); "-" where a method has none."""
+def evaluated_tasks(results: dict) -> set[str]:
+    """The tasks the closed loop evaluated, over every method and seed."""
+    return {t for m in results.get("methods", {}).values() for s in m["seeds"].values() for t in s["tasks"]}
+
+
+def offline_on_tasks(errors: dict[str, dict], tasks: set[str]) -> dict[str, float]:
+    """The held-out errors over `tasks` only: errors["all"] when no other task is in it, else the frame-weighted
+    mean of those tasks' rows (a dataset with videos of tasks that are not evaluated, e.g. another arm's)."""
+    if all(task in tasks for task in errors if task != "all") or not any(t in errors for t in tasks):
+        return errors["all"]
+    rows = [errors[t] for t in sorted(tasks) if t in errors]
+    frames = sum(r["frames"] for r in rows)
+    variants = [k for k in rows[0] if k != "frames" and all(k in r for r in rows)]
+    return {**{v: sum(r[v] * r["frames"] for r in rows) / frames for v in variants}, "frames": frames}
+
+
+def _offline_table(offline: dict[str, dict], tasks: set[str]) -> Table:
+    """Held-out action MSE per method (mean ± std over seeds) on the evaluated `tasks`, and each extra variant
+    a policy reports (e.g. ATM with the tracks held still); "-" where a method has none."""
     variants: dict[str, None] = {"mse": None}
     for seeds in offline.values():
         for s in seeds.values():
@@ -207,7 +223,7 @@ def _offline_table(offline: dict[str, dict]) -> Table:
     header = ["method", "seeds"] + [OFFLINE_VARIANTS.get(v, v) for v in variants]
     rows = []
     for method, seeds in offline.items():
-        overall = [s["errors"]["all"] for s in seeds.values()]
+        overall = [offline_on_tasks(s["errors"], tasks) for s in seeds.values()]
         row = [method, str(len(overall))]
         for variant in variants:
             values = [e[variant] for e in overall if variant in e]
@@ -219,7 +235,8 @@ def _offline_table(offline: dict[str, dict]) -> Table:
 OFFLINE_TEXT = ("MSE of the policy's action at the newest frame of each window against the expert's, in normalized action "
                 "units, on held-out action-free episodes (their actions are kept for analysis only). 'Held still': the "
                 "same ATM policy given tracks in which every point stays where it is; the gap is how much it relies "
-                "on the predicted motion.")  # fmt: skip
+                "on the predicted motion. Only the evaluated tasks' held-out episodes count (a dataset may hold videos "
+                "of others, e.g. another arm's).")  # fmt: skip
 
 
 PRETRAINING_TEXT = "Upstream stages other than the track transformer, trained once (seed 0) and shared by every seed."
@@ -362,7 +379,7 @@ def _markdown(results: dict, summary: dict[str, dict]) -> str:
         parts += [_md_table(_track_table(results["track_prediction"])), ""]
     if results.get("offline_action_mse"):
         parts += ["## Held-out action error", "", OFFLINE_TEXT, ""]
-        parts += [_md_table(_offline_table(results["offline_action_mse"])), ""]
+        parts += [_md_table(_offline_table(results["offline_action_mse"], evaluated_tasks(results))), ""]
     if tables := _pretraining_tables(results.get("pretraining") or {}):
         parts += ["## Pre-training stages", "", PRETRAINING_TEXT, ""]
         for stage, description, table, note in tables:
@@ -529,7 +546,7 @@ def _html(results: dict, summary: dict[str, dict], chart: bytes, run_dir: Path, 
         parts.append(_html_table(_track_table(results["track_prediction"])))
     if results.get("offline_action_mse"):
         parts += ["<h2>Held-out action error</h2>", f"<p>{_esc(OFFLINE_TEXT)}</p>"]
-        parts.append(_html_table(_offline_table(results["offline_action_mse"])))
+        parts.append(_html_table(_offline_table(results["offline_action_mse"], evaluated_tasks(results))))
     if tables := _pretraining_tables(results.get("pretraining") or {}):
         parts += ["<h2>Pre-training stages</h2>", f"<p>{_esc(PRETRAINING_TEXT)}</p>"]
         for stage, description, table, note in tables:
