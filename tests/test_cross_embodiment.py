@@ -84,7 +84,9 @@ def test_cross_embodiment_runs_end_to_end_and_each_track_transformer_sees_its_vi
     # ... and the report shows them: linked in report.md, embedded in the self-contained report.html
     figures = json.loads((out / "benchmark" / "results.json").read_text())["figures"]
     assert [f["path"] for f in figures] == [f"attention_{s}.png" for s in ATTENTION_STAGES]
-    assert "(<attention_track_transformer_own_videos.png>)" in (out / "benchmark" / "report.md").read_text()
+    report = (out / "benchmark" / "report.md").read_text()
+    assert "(<attention_track_transformer_own_videos.png>)" in report
+    assert report.startswith("# Benchmark report: cross-embodiment, Lift: Panda videos, UR5e demonstrations")
     assert (out / "benchmark" / "report.html").read_text().count("data:image/png;base64,") == 1 + len(figures)
     # a second run is all cached
     assert main(args) == 0

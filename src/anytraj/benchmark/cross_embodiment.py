@@ -124,7 +124,8 @@ def run_cross_embodiment(
     results = run_benchmark(bench, out / "benchmark", command=command, progress=progress)
     store = Path(bench.results) if bench.results else None
     figures = write_attention_maps(cfg, merged, out / "benchmark", store)
-    return _with_figures(results, figures, [out / "benchmark"] + ([store] if store else []))
+    name = f"cross-embodiment, {cfg.task}: {cfg.source} videos, {cfg.target} demonstrations"
+    return _with_figures(results, figures, [out / "benchmark"] + ([store] if store else []), name)
 
 
 def experiment_benchmark_config(
@@ -138,8 +139,9 @@ def experiment_benchmark_config(
         "workers": workers, "results": str(results) if results else None})  # fmt: skip
 
 
-def _with_figures(results: dict, figures: list[dict[str, str]], folders: list[Path]) -> dict:
-    """The benchmark's results and report in each folder again, with the attention maps in them."""
+def _with_figures(results: dict, figures: list[dict[str, str]], folders: list[Path], name: str) -> dict:
+    """The benchmark's results and report in each folder again, with the attention maps in them and the
+    experiment's name as the report's title."""
     import json
 
     from anytraj.benchmark.report import write_report
@@ -148,9 +150,10 @@ def _with_figures(results: dict, figures: list[dict[str, str]], folders: list[Pa
     for folder in folders:
         written = json.loads((folder / "results.json").read_text())  # its own video links
         written["figures"] = figures
+        written["name"] = name
         write_json_atomic(folder / "results.json", written)
         write_report(written, folder)
-    return {**results, "figures": figures}
+    return {**results, "figures": figures, "name": name}
 
 
 # The three track transformers of the experiment, by what they saw (the paper's appendix compares their attention).
