@@ -187,9 +187,9 @@ def test_headline_says_what_the_table_shows(results):
 
 def test_held_out_action_error_counts_only_the_evaluated_tasks(results, tmp_path):
     """A dataset with another arm's videos holds their episodes out too; the report's error is the target's."""
-    from anytraj.benchmark.report import evaluated_tasks, offline_on_tasks
+    from anytraj.benchmark.report import offline_on_tasks
 
-    tasks = evaluated_tasks(results)
+    tasks = {t for seeds in results["methods"].values() for seed in seeds["seeds"].values() for t in seed["tasks"]}
     own = {
         t: {"mse": 0.1 * (i + 1), "mse_static_tracks": 0.5, "frames": 10 * (i + 1)} for i, t in enumerate(sorted(tasks))
     }

@@ -16,8 +16,13 @@ from anytraj.data.format import Dataset, DatasetWriter, Episode
 from anytraj.envs.collect import splits_for
 
 
-def _dataset(path, task: str, n: int, views=("agentview",), size: int = 8) -> None:
-    with DatasetWriter(path, env_args={"env_name": "robosuite"}) as writer:
+def _dataset(path, task: str, n: int, views=("agentview",), size: int = 8, collect_cfg=None) -> None:
+    """`n` 3-frame episodes of `task`, the first labeled, the last held out; with `collect_cfg`, recorded as
+    that collection made it (what planning reads of a collected dataset, without running the simulator)."""
+    import dataclasses
+
+    env_args = {"env_name": "robosuite"} | ({"collect": dataclasses.asdict(collect_cfg)} if collect_cfg else {})
+    with DatasetWriter(path, env_args=env_args) as writer:
         names = []
         for i in range(n):
             obs = {f"{v}_rgb": np.full((3, size, size, 3), i, np.uint8) for v in views}
@@ -95,22 +100,6 @@ def test_cross_embodiment_runs_end_to_end_and_each_track_transformer_sees_its_vi
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "cross_embodiment"
 
 
-def _stand_in(path: Path, collect_cfg) -> None:
-    """What planning reads of a dataset `collect_cfg` collects (its recorded collection, task, instruction,
-    views and splits), with one short episode in place of the real ones: no simulator runs."""
-    import dataclasses
-
-    from anytraj.envs.robosuite.tasks import TASK_INSTRUCTIONS
-
-    task = collect_cfg.tasks[0]
-    with DatasetWriter(path, env_args={"env_name": "robosuite", "collect": dataclasses.asdict(collect_cfg)}) as writer:
-        obs = {f"{v}_rgb": np.zeros((2, 8, 8, 3), np.uint8) for v in ("agentview", "eye_in_hand")}
-        obs |= {"joint_states": np.zeros((2, 7), np.float32), "gripper_states": np.zeros((2, 2), np.float32)}
-        name = writer.add(Episode(obs=obs, actions=np.zeros((2, 7), np.float32), task=task, seed=0, success=True,
-                                  instruction=TASK_INSTRUCTIONS[task.split("-")[0]], has_actions=False))  # fmt: skip
-        writer.set_mask("valid", [name])
-
-
 def test_the_committed_cross_embodiment_results_are_current_and_extendable(tmp_path):
     """docs/results/cross_embodiment holds entries and pre-training stages with the fingerprints today's code
     computes for the default experiment, so `anytraj cross-embodiment --results docs/results/cross_embodiment`
@@ -123,7 +112,7 @@ def test_the_committed_cross_embodiment_results_are_current_and_extendable(tmp_p
     source_cfg, target_cfg = collect_configs(cfg)
     parts = [tmp_path / f"{c.tasks[0]}.h5" for c in (target_cfg, source_cfg)]
     for path, collect_cfg in zip(parts, (target_cfg, source_cfg), strict=True):
-        _stand_in(path, collect_cfg)
+        _dataset(path, collect_cfg.tasks[0], 1, views=("agentview", "eye_in_hand"), collect_cfg=collect_cfg)
     merged = tmp_path / "merged.h5"
     merge_datasets(parts, merged, progress=False)
     store = ResultsStore(RESULTS)

@@ -197,17 +197,12 @@ def _mean_std(values: list[float]) -> str:
 OFFLINE_VARIANTS = {"mse": "held-out action MSE", "mse_static_tracks": "with tracks held still"}
 
 
-def evaluated_tasks(results: dict) -> set[str]:
-    """The tasks the closed loop evaluated, over every method and seed."""
-    return {t for m in results.get("methods", {}).values() for s in m["seeds"].values() for t in s["tasks"]}
-
-
 def offline_on_tasks(errors: dict[str, dict], tasks: set[str]) -> dict[str, float]:
     """The held-out errors over `tasks` only: errors["all"] when no other task is in it, else the frame-weighted
     mean of those tasks' rows (a dataset with videos of tasks that are not evaluated, e.g. another arm's)."""
-    if all(task in tasks for task in errors if task != "all") or not any(t in errors for t in tasks):
-        return errors["all"]
     rows = [errors[t] for t in sorted(tasks) if t in errors]
+    if not rows or len(rows) == len(errors) - 1:  # none of them, or every task but "all"
+        return errors["all"]
     frames = sum(r["frames"] for r in rows)
     variants = [k for k in rows[0] if k != "frames" and all(k in r for r in rows)]
     return {**{v: sum(r[v] * r["frames"] for r in rows) / frames for v in variants}, "frames": frames}
@@ -379,7 +374,7 @@ def _markdown(results: dict, summary: dict[str, dict]) -> str:
         parts += [_md_table(_track_table(results["track_prediction"])), ""]
     if results.get("offline_action_mse"):
         parts += ["## Held-out action error", "", OFFLINE_TEXT, ""]
-        parts += [_md_table(_offline_table(results["offline_action_mse"], evaluated_tasks(results))), ""]
+        parts += [_md_table(_offline_table(results["offline_action_mse"], set(_all_tasks(summary)))), ""]
     if tables := _pretraining_tables(results.get("pretraining") or {}):
         parts += ["## Pre-training stages", "", PRETRAINING_TEXT, ""]
         for stage, description, table, note in tables:
@@ -546,7 +541,7 @@ def _html(results: dict, summary: dict[str, dict], chart: bytes, run_dir: Path, 
         parts.append(_html_table(_track_table(results["track_prediction"])))
     if results.get("offline_action_mse"):
         parts += ["<h2>Held-out action error</h2>", f"<p>{_esc(OFFLINE_TEXT)}</p>"]
-        parts.append(_html_table(_offline_table(results["offline_action_mse"], evaluated_tasks(results))))
+        parts.append(_html_table(_offline_table(results["offline_action_mse"], set(_all_tasks(summary)))))
     if tables := _pretraining_tables(results.get("pretraining") or {}):
         parts += ["<h2>Pre-training stages</h2>", f"<p>{_esc(PRETRAINING_TEXT)}</p>"]
         for stage, description, table, note in tables:
