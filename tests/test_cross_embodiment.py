@@ -3,6 +3,7 @@ and the videos ablation it is built from."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -95,6 +96,95 @@ def test_cross_embodiment_runs_end_to_end_and_each_track_transformer_sees_its_vi
     assert (out / "benchmark" / "report.html").read_text().count("data:image/png;base64,") == 1 + len(figures)
     # a second run is all cached
     assert main(args) == 0
+
+    # The different-embodiment videos, with the first run as baselines: only atm trains; bc and atm_own_videos
+    # are the first run's, shown with it.
+    gripper = tmp_path / "gripper"
+    assert (
+        main([*args[:2], str(gripper), "--source", "GripperOnly", "--baselines", str(out / "benchmark"), *args[3:]])
+        == 0
+    )
+    theirs = json.loads((out / "benchmark" / "results.json").read_text())
+    ours = json.loads((gripper / "benchmark" / "results.json").read_text())
+    assert list(ours["methods"]) == ["atm", "bc", "atm_own_videos"]
+    assert ours["methods"]["bc"]["seeds"]["0"]["tasks"] == theirs["methods"]["bc"]["seeds"]["0"]["tasks"]
+    videos = [v for m in ("bc", "atm_own_videos") for v in ours["methods"][m]["seeds"]["0"]["videos"]]
+    assert videos and all((gripper / "benchmark" / v).is_file() for v in videos)  # linked where they are
+    assert not (gripper / "benchmark" / "track_transformer_own_videos").exists()
+    config = json.loads((gripper / "benchmark" / "track_transformer" / "last" / "config.json").read_text())
+    assert config["dataset"]["tasks"] == ["Lift-GripperOnly", "Lift-UR5e"]
+    assert [f["path"] for f in ours["figures"]] == [
+        f"attention_{s}.png" for s in ("track_transformer", "track_transformer_own_videos")
+    ]
+    assert (gripper / "benchmark" / "attention_track_transformer_own_videos.png").read_bytes() == (
+        out / "benchmark" / "attention_track_transformer_own_videos.png"
+    ).read_bytes()
+    report = (gripper / "benchmark" / "report.md").read_text()
+    assert report.startswith("# Benchmark report: cross-embodiment, Lift: GripperOnly videos, UR5e demonstrations")
+    assert "bc and atm_own_videos are the Panda experiment's" in report
+    # Why reusing them is sound: the two merged datasets hold the same target episodes, splits and tracks.
+    _assert_same_target_side(
+        out / "data" / "Lift-UR5e+Panda-videos.h5", gripper / "data" / "Lift-UR5e+GripperOnly-videos.h5"
+    )
+
+
+def _assert_same_target_side(a: Path, b: Path) -> None:
+    from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
+
+    with Dataset(a) as da, Dataset(b) as db:
+        target = [d for d in da.demo_names if da.attrs(d)["task"] == "Lift-UR5e"]
+        assert target and target == [d for d in db.demo_names if db.attrs(d)["task"] == "Lift-UR5e"]
+        for split in ("labeled", "valid"):
+            assert [d for d in da.mask(split) if d in target] == [d for d in db.mask(split) if d in target]
+        for demo in target:
+            ea, eb = da.episode(demo), db.episode(demo)
+            assert np.array_equal(ea.actions, eb.actions) and ea.obs.keys() == eb.obs.keys()
+            assert all(np.array_equal(ea.obs[k], eb.obs[k]) for k in ea.obs)
+        views = da.views()
+    with TrackSidecar(sidecar_path(a)) as ta, TrackSidecar(sidecar_path(b)) as tb:
+        for demo in target:
+            for view in views:
+                assert all(
+                    np.array_equal(x, y) for x, y in zip(ta.tracks(demo, view), tb.tracks(demo, view), strict=True)
+                )
+
+
+def test_baselines_must_be_this_experiment_with_another_source(tmp_path):
+    from anytraj.benchmark.cross_embodiment import experiment_benchmark_config, load_baselines, with_baselines
+
+    panda = CrossEmbodimentConfig()
+    seeds = {str(s): {"tasks": {"Lift-UR5e": {"episodes": 20, "successes": 5}}, "videos": [f"entries/bc/seed{s}/v.mp4"]}
+             for s in range(2)}  # fmt: skip
+    theirs = {"name": "cross-embodiment, Lift: Panda videos, UR5e demonstrations", "experiment": dataclasses.asdict(panda),
+              "config": json.loads(json.dumps(experiment_benchmark_config(panda, Path("m.h5")).to_dict())),
+              "methods": {m: {"description": m, "seeds": seeds} for m in ("atm", "bc", "atm_own_videos")}}  # fmt: skip
+    folder = tmp_path / "panda"
+    folder.mkdir()
+
+    def load(results: dict, **changes):
+        (folder / "results.json").write_text(json.dumps(results))
+        cfg = CrossEmbodimentConfig(source="GripperOnly", baselines=str(folder), **changes)
+        return load_baselines(cfg, experiment_benchmark_config(cfg, Path("g.h5")))
+
+    assert load(theirs) == theirs
+    with pytest.raises(ValueError, match=r"labeled: 10 there, 5 here"):
+        load(theirs, labeled=5)
+    with pytest.raises(ValueError, match=r"eval_episodes: 20 there, 4 here"):
+        load(theirs, benchmark={"eval_episodes": 4})
+    with pytest.raises(ValueError, match=r"fewer than 2 finished seeds of \['atm_own_videos'\]"):
+        load(theirs | {"methods": {**theirs["methods"], "atm_own_videos": {"seeds": {"0": seeds["0"]}}}})
+    with pytest.raises(ValueError, match="not the results of a finished"):
+        load({k: v for k, v in theirs.items() if k != "experiment"})
+    with pytest.raises(FileNotFoundError, match=r"no results\.json"):
+        load_baselines(CrossEmbodimentConfig(source="GripperOnly", baselines=str(tmp_path / "none")),
+                       experiment_benchmark_config(panda, Path("g.h5")))  # fmt: skip
+    assert experiment_benchmark_config(CrossEmbodimentConfig(baselines=str(folder)), Path("g.h5")).methods == ["atm"]
+
+    ours = {"methods": {"atm": {"seeds": seeds}}, "notes": []}
+    shown = with_baselines(ours, theirs, folder, tmp_path / "gripper" / "benchmark")
+    assert list(shown["methods"]) == ["atm", "bc", "atm_own_videos"] and ours["methods"].keys() == {"atm"}
+    assert shown["methods"]["bc"]["seeds"]["1"]["videos"] == ["../../panda/entries/bc/seed1/v.mp4"]
+    assert "Panda experiment" in shown["methods"]["bc"]["description"] and len(shown["notes"]) == 1
 
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "cross_embodiment"

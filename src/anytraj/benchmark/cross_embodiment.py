@@ -15,6 +15,10 @@ the same for both arms (robosuite task ids `<Task>-<Robot>`).
 Steps (each cached and resumable in the run folder): collect the source videos and the target
 demonstrations with the scripted experts, merge them (`data.compose`), then the shared benchmark:
 `benchmark --dataset <merged> --tasks <Task>-<target> --methods atm,bc --ablations videos`.
+
+`bc` and `atm_own_videos` never read the source's videos, so they are the same in every experiment with
+this target: with `baselines` (the results folder of one with another source, e.g. the Panda one) an
+experiment trains only `atm` and shows those two from there, checked to share its target data and protocol.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ class CrossEmbodimentConfig:
     preset: str = "cpu"  # the benchmark's scale (training lengths, image size, evaluation episodes)
     seeds: int = 2
     benchmark: dict[str, Any] = field(default_factory=dict)  # further BenchmarkConfig overrides (--set)
+    baselines: str | None = None  # results folder of this experiment with another source: its SOURCE_FREE_METHODS
 
     def __post_init__(self) -> None:
         if self.task not in TASK_INSTRUCTIONS:
@@ -107,41 +112,104 @@ def json_ready(value: Any) -> Any:
     return json.loads(json.dumps(value))
 
 
+# The methods whose inputs hold none of the source's videos: the target's labeled demonstrations, and a track
+# transformer trained on the target's own videos. With the same target data and protocol they are the same
+# computation in every experiment, whatever the source.
+SOURCE_FREE_METHODS = ("bc", "atm_own_videos")
+# Benchmark settings that may differ between two experiments whose source-free methods are the same.
+_NOT_SHARED = ("dataset", "results", "workers", "methods", "ablations")
+
+
 def run_cross_embodiment(
     cfg: CrossEmbodimentConfig, out: str | Path, results: str | Path | None = None, workers: int = 1,
     command: str = "", progress: bool = True,
 ) -> dict:  # fmt: skip
-    """Collect, merge, and run the four methods on the target arm; returns the benchmark's results dict."""
+    """Collect, merge, and run the four methods on the target arm (with `cfg.baselines`: `atm`, and the
+    baselines' source-free methods shown beside it); returns the results dict written to results.json."""
     out = Path(out)
     data = out / "data"
+    merged = data / f"{cfg.task}-{cfg.target}+{cfg.source}-videos.h5"
+    bench = experiment_benchmark_config(cfg, merged, results, workers)
+    baselines = load_baselines(cfg, bench) if cfg.baselines else None  # a bad folder fails before anything runs
     source_cfg, target_cfg = collect_configs(cfg)
     source = _collected(data / f"{cfg.source_task}.h5", source_cfg, workers, progress)
     target = _collected(data / f"{cfg.target_task}.h5", target_cfg, workers, progress)
-    merged = data / f"{cfg.task}-{cfg.target}+{cfg.source}-videos.h5"
     if not merged.exists() or merged.stat().st_mtime < max(source.stat().st_mtime, target.stat().st_mtime):
         merge_datasets([target, source], merged, progress=progress)
-    bench = experiment_benchmark_config(cfg, merged, results, workers)
     results = run_benchmark(bench, out / "benchmark", command=command, progress=progress)
     store = Path(bench.results) if bench.results else None
-    figures = write_attention_maps(cfg, merged, out / "benchmark", store)
+    stages = [s for s in ATTENTION_STAGES if s in _trained_stages(bench)]
+    figures = write_attention_maps(cfg, merged, out / "benchmark", store, stages)
+    if baselines is not None:
+        figures += _baseline_attention(cfg, out / "benchmark", store)
     name = f"cross-embodiment, {cfg.task}: {cfg.source} videos, {cfg.target} demonstrations"
-    return _with_figures(results, figures, [out / "benchmark"] + ([store] if store else []), name)
+    folders = [out / "benchmark"] + ([store] if store else [])
+    experiment = json_ready(dataclasses.asdict(cfg))
+    return _with_figures(results, figures, folders, name, experiment, baselines)
 
 
 def experiment_benchmark_config(
     cfg: CrossEmbodimentConfig, merged: Path, results: str | Path | None = None, workers: int = 1
 ) -> BenchmarkConfig:
-    """The shared benchmark's configuration for the merged dataset: the four methods on the target task."""
+    """The shared benchmark's configuration for the merged dataset: the four methods on the target task
+    (only `atm` when the experiment takes the others from its baselines)."""
     # Exact ray-cast tracks: no result of this experiment predates them (the mw10 benchmark keeps its pixel ones).
+    methods, ablations = (["atm"], []) if cfg.baselines else (["atm", "bc"], ["videos"])
     return benchmark_config(cfg.preset, **{
         "tracker_params": {"geometry": "ray"}, **cfg.benchmark, "env": ENV, "dataset": str(merged), "tasks": cfg.target_task,
-        "methods": ["atm", "bc"], "ablations": ["videos"], "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
+        "methods": methods, "ablations": ablations, "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
         "workers": workers, "results": str(results) if results else None})  # fmt: skip
 
 
-def _with_figures(results: dict, figures: list[dict[str, str]], folders: list[Path], name: str) -> dict:
-    """The benchmark's results and report in each folder again, with the attention maps in them and the
-    experiment's name as the report's title."""
+def _trained_stages(bench: BenchmarkConfig) -> set[str]:
+    from anytraj.benchmark.methods import methods_for
+
+    return {
+        s for m in methods_for(bench) for s in m.upstream_stages(bench.policy_preset, bench.policy_overrides).values()
+    }
+
+
+def load_baselines(cfg: CrossEmbodimentConfig, bench: BenchmarkConfig) -> dict:
+    """The results.json of `cfg.baselines`, checked to be this experiment with another source: the same task,
+    target and benchmark settings (so the same target data, training budget and evaluation), with finished
+    entries of every SOURCE_FREE_METHODS method."""
+    import json
+
+    folder = Path(cfg.baselines)
+    path = folder / "results.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"baselines {folder}: no results.json (expected the results folder of a "
+                                "cross-embodiment run with another source, e.g. docs/results/cross_embodiment)")  # fmt: skip
+    theirs = json.loads(path.read_text())
+    experiment = theirs.get("experiment")
+    if experiment is None or not str(theirs.get("name", "")).startswith("cross-embodiment"):
+        raise ValueError(f"{path}: not the results of a finished `anytraj cross-embodiment` run")
+    same = {"task": cfg.task, "target": cfg.target, "labeled": cfg.labeled, "preset": cfg.preset, "seeds": cfg.seeds}
+    differ = {k: (experiment.get(k), v) for k, v in same.items() if experiment.get(k) != v}
+    ours, recorded = json_ready(bench.to_dict()), theirs.get("config") or {}
+    differ |= {k: (recorded.get(k), ours.get(k)) for k in sorted(set(ours) | set(recorded))
+               if k not in _NOT_SHARED and recorded.get(k) != ours.get(k)}  # fmt: skip
+    if differ:
+        found = ", ".join(f"{k}: {a!r} there, {b!r} here" for k, (a, b) in differ.items())
+        raise ValueError(f"{path}: another experiment ({found}); its {', '.join(SOURCE_FREE_METHODS)} would not "
+                         "be this one's")  # fmt: skip
+    if experiment.get("source") == cfg.source:
+        raise ValueError(f"{path}: the same source ({cfg.source}); the baselines come from another source's run")
+    methods = theirs.get("methods") or {}
+    short = [m for m in SOURCE_FREE_METHODS if len((methods.get(m) or {}).get("seeds") or {}) < cfg.seeds]
+    if short:
+        raise ValueError(
+            f"{path}: fewer than {cfg.seeds} finished seeds of {short}; run that experiment to the end first"
+        )
+    return theirs
+
+
+def _with_figures(
+    results: dict, figures: list[dict[str, str]], folders: list[Path], name: str, experiment: dict,
+    baselines: dict | None = None,
+) -> dict:  # fmt: skip
+    """The benchmark's results and report in each folder again, with the attention maps in them, the
+    experiment's name as the report's title, its settings, and the baselines' methods when it has them."""
     import json
 
     from anytraj.benchmark.report import write_report
@@ -149,11 +217,41 @@ def _with_figures(results: dict, figures: list[dict[str, str]], folders: list[Pa
 
     for folder in folders:
         written = json.loads((folder / "results.json").read_text())  # its own video links
-        written["figures"] = figures
-        written["name"] = name
+        written |= {"figures": figures, "name": name, "experiment": experiment}
+        if baselines is not None:
+            written = with_baselines(written, baselines, Path(experiment["baselines"]), folder)
         write_json_atomic(folder / "results.json", written)
         write_report(written, folder)
-    return {**results, "figures": figures, "name": name}
+        results = written
+    return results
+
+
+def with_baselines(results: dict, baselines: dict, baselines_folder: Path, folder: Path) -> dict:
+    """`results` with the SOURCE_FREE_METHODS of `baselines` (read from `baselines_folder`) after its own
+    methods, their video links made relative to `folder`, and a note saying where they come from."""
+    import copy
+    import os
+
+    results = copy.deepcopy(results)
+    source = baselines["experiment"]["source"]
+    for method in SOURCE_FREE_METHODS:
+        entry = copy.deepcopy(baselines["methods"][method])
+        entry["description"] += (
+            f" (from the {source} experiment, {baselines_folder}: it reads none of the source videos)"
+        )
+        entry["reused_from"] = str(baselines_folder)
+        for seed in entry["seeds"].values():
+            seed["videos"] = [
+                os.path.relpath(baselines_folder.resolve() / v, folder.resolve()) for v in seed.get("videos", [])
+            ]
+        results["methods"][method] = entry
+        if method in (baselines.get("offline_action_mse") or {}):
+            results.setdefault("offline_action_mse", {})[method] = baselines["offline_action_mse"][method]
+    results["notes"] = [*(results.get("notes") or []),
+                        f"{' and '.join(SOURCE_FREE_METHODS)} are the {source} experiment's ({baselines_folder}), not "
+                        "trained again: they read none of the source videos, and that experiment has this one's task, "
+                        "target demonstrations, training budget and evaluation (checked on its results.json)."]  # fmt: skip
+    return results
 
 
 # The three track transformers of the experiment, by what they saw (the paper's appendix compares their attention).
@@ -165,11 +263,12 @@ ATTENTION_STAGES = {
 
 
 def write_attention_maps(
-    cfg: CrossEmbodimentConfig, dataset: Path, run: Path, results: Path | None
+    cfg: CrossEmbodimentConfig, dataset: Path, run: Path, results: Path | None, stages: list[str] | None = None
 ) -> list[dict[str, str]]:
     """Each track transformer's attention (last layer, heads and points averaged) on the same frame of a
     held-out target episode, as `attention_<stage>.png` plus `attention.md` in the run folder (and the
-    results folder, when there is one). Returns them as report figures (title, caption, path)."""
+    results folder, when there is one). Returns them as report figures (title, caption, path).
+    `stages`: those of ATTENTION_STAGES the run trained (default: all)."""
     from anytraj.benchmark.pipeline import upstream_checkpoint
     from anytraj.config_io import write_text_atomic
     from anytraj.data.format import Dataset
@@ -184,19 +283,45 @@ def write_attention_maps(
              "tokens to the image patches, heads and points averaged (`anytraj viz attention`). The paper's appendix "
              "finds it focused on the arm and the objects with the extra videos, dispersed without.", ""]  # fmt: skip
     figures = []
-    for stage, saw in ATTENTION_STAGES.items():
+    for stage in stages if stages is not None else ATTENTION_STAGES:
+        saw = ATTENTION_STAGES[stage]
         png, description = attention_figure(upstream_checkpoint(run, stage), dataset, episode, run / f"attention_{stage}.png",
                                             frame=frame)  # fmt: skip
         lines += [f"## {stage}: trained on {saw}", "", description, "", f"![{stage}]({png.name})", ""]
         figures.append({"title": f"Attention: {stage} (trained on {saw})", "path": png.name,
                         "caption": f"Held-out {cfg.target} episode {episode}, frame {frame}. {description}"})  # fmt: skip
         if results is not None:
-            results.mkdir(parents=True, exist_ok=True)
-            tmp = results / f".{png.name}.tmp"
-            tmp.write_bytes(png.read_bytes())
-            tmp.replace(results / png.name)
+            _copy_atomic(png, results / png.name)
     text = "\n".join(lines)
     if results is not None:
         write_text_atomic(results / "attention.md", text)
     write_text_atomic(run / "attention.md", text)
     return figures
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    tmp.write_bytes(src.read_bytes())
+    tmp.replace(dst)
+
+
+def _baseline_attention(cfg: CrossEmbodimentConfig, run: Path, results: Path | None) -> list[dict[str, str]]:
+    """The baselines' attention map of the track transformer on the target's own videos (the same one this
+    experiment would train), copied beside this experiment's, as a report figure; none when they have none."""
+    folder = Path(cfg.baselines)
+    figures = []
+    for figure in _read_figures(folder):
+        if figure["path"] != "attention_track_transformer_own_videos.png" or not (folder / figure["path"]).is_file():
+            continue
+        for where in [run] + ([results] if results is not None else []):
+            _copy_atomic(folder / figure["path"], where / figure["path"])
+        figures.append({**figure, "caption": f"{figure['caption']} From {folder}: no source videos, so the same "
+                                             "track transformer."})  # fmt: skip
+    return figures
+
+
+def _read_figures(folder: Path) -> list[dict[str, str]]:
+    import json
+
+    return json.loads((folder / "results.json").read_text()).get("figures") or []

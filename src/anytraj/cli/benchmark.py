@@ -60,7 +60,8 @@ def cmd_cross_embodiment(args: argparse.Namespace) -> int:
 
     cfg = CrossEmbodimentConfig(task=args.task, source=args.source, target=args.target,
                                 source_videos=args.source_videos, labeled=args.labeled, preset=args.preset,
-                                seeds=args.seeds, benchmark=parse_params(args.set, "--set"))  # fmt: skip
+                                seeds=args.seeds, benchmark=parse_params(args.set, "--set"),
+                                baselines=str(args.baselines) if args.baselines else None)  # fmt: skip
     results = run_cross_embodiment(cfg, args.out, results=args.results, workers=args.workers,
                                    command=command_line(args.argv), progress=not args.quiet)  # fmt: skip
     _print_results(results, Path(args.out) / "benchmark" / "report.html")
@@ -142,6 +143,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--labeled", type=positive_int, default=10, help="labeled target demonstrations (paper: 10)")
     p.add_argument("--preset", default="cpu", help="the benchmark scale: cpu (default), tiny, paper")
     p.add_argument("--seeds", type=positive_int, default=2)
+    p.add_argument("--baselines", type=Path, default=None, metavar="DIR",
+                   help="the results folder of this experiment with another source (e.g. docs/results/cross_embodiment): "
+                   "train only atm here and show its bc and atm_own_videos, which read no source videos")  # fmt: skip
     p.add_argument("--workers", type=positive_int, default=1, help="processes for collection, annotation, evaluation")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a BenchmarkConfig field")
     p.add_argument("--quiet", action="store_true")
