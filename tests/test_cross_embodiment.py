@@ -187,26 +187,38 @@ def test_baselines_must_be_this_experiment_with_another_source(tmp_path):
     assert "Panda experiment" in shown["methods"]["bc"]["description"] and len(shown["notes"]) == 1
 
 
-RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "cross_embodiment"
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+# (results folder, its experiment): the robot-to-robot run, and the different-embodiment one on top of it
+COMMITTED = {
+    "cross_embodiment": CrossEmbodimentConfig(),
+    "cross_embodiment_gripper": CrossEmbodimentConfig(
+        source="GripperOnly", baselines=str(RESULTS / "cross_embodiment")
+    ),
+}
 
 
-def test_the_committed_cross_embodiment_results_are_current_and_extendable(tmp_path):
-    """docs/results/cross_embodiment holds entries and pre-training stages with the fingerprints today's code
-    computes for the default experiment, so `anytraj cross-embodiment --results docs/results/cross_embodiment`
-    on a new machine reuses them and runs only what is missing (it regenerates only the deterministic data)."""
-    from anytraj.benchmark.cross_embodiment import experiment_benchmark_config
+@pytest.mark.parametrize("folder", list(COMMITTED))
+def test_the_committed_cross_embodiment_results_are_current_and_extendable(tmp_path, folder):
+    """docs/results/<folder> holds entries and pre-training stages with the fingerprints today's code
+    computes for its experiment, so `anytraj cross-embodiment --results docs/results/<folder>` on a new
+    machine reuses them and runs only what is missing (it regenerates only the deterministic data); and the
+    different-embodiment run's baselines pass the checks that let it show them."""
+    from anytraj.benchmark.cross_embodiment import experiment_benchmark_config, load_baselines
     from anytraj.benchmark.pipeline import plan_benchmark
     from anytraj.benchmark.store import ResultsStore
 
-    cfg = CrossEmbodimentConfig()
+    cfg, results = COMMITTED[folder], RESULTS / folder
     source_cfg, target_cfg = collect_configs(cfg)
     parts = [tmp_path / f"{c.tasks[0]}.h5" for c in (target_cfg, source_cfg)]
     for path, collect_cfg in zip(parts, (target_cfg, source_cfg), strict=True):
         _dataset(path, collect_cfg.tasks[0], 1, views=("agentview", "eye_in_hand"), collect_cfg=collect_cfg)
     merged = tmp_path / "merged.h5"
     merge_datasets(parts, merged, progress=False)
-    store = ResultsStore(RESULTS)
-    plan = plan_benchmark(experiment_benchmark_config(cfg, merged, RESULTS), tmp_path / "run", store, progress=False)
+    store = ResultsStore(results)
+    bench = experiment_benchmark_config(cfg, merged, results)
+    if cfg.baselines:
+        load_baselines(cfg, bench)
+    plan = plan_benchmark(bench, tmp_path / "run", store, progress=False)
 
     stored = [kind for kind in plan.upstream if store.upstream_dir(kind).exists()]
     assert "track_transformer" in stored
@@ -215,7 +227,7 @@ def test_the_committed_cross_embodiment_results_are_current_and_extendable(tmp_p
     assert store.upstream("track_eval", plan.track_eval.fp) is not None  # the held-out track error
     planned = {(m.name, seed): (evaluation, offline) for m, seed, _, evaluation, offline in plan.runs}
     entries = store.entries()
-    assert entries, f"{RESULTS} holds no entry"
+    assert entries, f"{results} holds no entry"
     for entry in entries:
         evaluation, offline = planned[(entry["method"], int(entry["seed"]))]
         assert entry["eval_fingerprint"] == evaluation.fp, (entry["method"], entry["seed"])
