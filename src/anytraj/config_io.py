@@ -36,14 +36,18 @@ def dataclass_from_dict(cls: type[T], d: dict[str, Any], check_types: bool = Tru
     return cls(**values)
 
 
-def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write to a temporary file beside `path`, then rename it into place."""
+def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
+    """Write to a temporary file beside `path`, then rename it into place (a reader never sees half a file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
+    tmp.write_bytes(data)
     tmp.replace(path)
     return path
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    return write_bytes_atomic(path, text.encode("utf-8"))
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> Path:

@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from anytraj.benchmark.pipeline import BenchmarkConfig, benchmark_config, run_benchmark
+from anytraj.benchmark.pipeline import BenchmarkConfig, benchmark_config, run_benchmark, upstream_stages
+from anytraj.config_io import write_bytes_atomic
 from anytraj.data.compose import merge_datasets
 from anytraj.envs.collect import CollectConfig, collect, splits_for
 from anytraj.envs.robosuite.tasks import ROBOTS, TASK_INSTRUCTIONS, VIEW_ONLY_EMBODIMENTS
@@ -136,16 +137,16 @@ def run_cross_embodiment(
     target = _collected(data / f"{cfg.target_task}.h5", target_cfg, workers, progress)
     if not merged.exists() or merged.stat().st_mtime < max(source.stat().st_mtime, target.stat().st_mtime):
         merge_datasets([target, source], merged, progress=progress)
-    results = run_benchmark(bench, out / "benchmark", command=command, progress=progress)
+    run_benchmark(bench, out / "benchmark", command=command, progress=progress)
     store = Path(bench.results) if bench.results else None
-    stages = [s for s in ATTENTION_STAGES if s in _trained_stages(bench)]
+    stages = [s for s in ATTENTION_STAGES if s in upstream_stages(bench)]
     figures = write_attention_maps(cfg, merged, out / "benchmark", store, stages)
     if baselines is not None:
-        figures += _baseline_attention(cfg, out / "benchmark", store)
+        figures += _baseline_attention(baselines, Path(cfg.baselines), out / "benchmark", store)
     name = f"cross-embodiment, {cfg.task}: {cfg.source} videos, {cfg.target} demonstrations"
     folders = [out / "benchmark"] + ([store] if store else [])
     experiment = json_ready(dataclasses.asdict(cfg))
-    return _with_figures(results, figures, folders, name, experiment, baselines)
+    return _with_figures(figures, folders, name, experiment, baselines)
 
 
 def experiment_benchmark_config(
@@ -159,14 +160,6 @@ def experiment_benchmark_config(
         "tracker_params": {"geometry": "ray"}, **cfg.benchmark, "env": ENV, "dataset": str(merged), "tasks": cfg.target_task,
         "methods": methods, "ablations": ablations, "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
         "workers": workers, "results": str(results) if results else None})  # fmt: skip
-
-
-def _trained_stages(bench: BenchmarkConfig) -> set[str]:
-    from anytraj.benchmark.methods import methods_for
-
-    return {
-        s for m in methods_for(bench) for s in m.upstream_stages(bench.policy_preset, bench.policy_overrides).values()
-    }
 
 
 def load_baselines(cfg: CrossEmbodimentConfig, bench: BenchmarkConfig) -> dict:
@@ -205,9 +198,8 @@ def load_baselines(cfg: CrossEmbodimentConfig, bench: BenchmarkConfig) -> dict:
 
 
 def _with_figures(
-    results: dict, figures: list[dict[str, str]], folders: list[Path], name: str, experiment: dict,
-    baselines: dict | None = None,
-) -> dict:  # fmt: skip
+    figures: list[dict[str, str]], folders: list[Path], name: str, experiment: dict, baselines: dict | None = None
+) -> dict:
     """The benchmark's results and report in each folder again, with the attention maps in them, the
     experiment's name as the report's title, its settings, and the baselines' methods when it has them."""
     import json
@@ -222,8 +214,7 @@ def _with_figures(
             written = with_baselines(written, baselines, Path(experiment["baselines"]), folder)
         write_json_atomic(folder / "results.json", written)
         write_report(written, folder)
-        results = written
-    return results
+    return written  # the last folder's: the results folder's when there is one
 
 
 def with_baselines(results: dict, baselines: dict, baselines_folder: Path, folder: Path) -> dict:
@@ -291,7 +282,7 @@ def write_attention_maps(
         figures.append({"title": f"Attention: {stage} (trained on {saw})", "path": png.name,
                         "caption": f"Held-out {cfg.target} episode {episode}, frame {frame}. {description}"})  # fmt: skip
         if results is not None:
-            _copy_atomic(png, results / png.name)
+            write_bytes_atomic(results / png.name, png.read_bytes())
     text = "\n".join(lines)
     if results is not None:
         write_text_atomic(results / "attention.md", text)
@@ -299,29 +290,15 @@ def write_attention_maps(
     return figures
 
 
-def _copy_atomic(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.tmp")
-    tmp.write_bytes(src.read_bytes())
-    tmp.replace(dst)
-
-
-def _baseline_attention(cfg: CrossEmbodimentConfig, run: Path, results: Path | None) -> list[dict[str, str]]:
+def _baseline_attention(baselines: dict, folder: Path, run: Path, results: Path | None) -> list[dict[str, str]]:
     """The baselines' attention map of the track transformer on the target's own videos (the same one this
     experiment would train), copied beside this experiment's, as a report figure; none when they have none."""
-    folder = Path(cfg.baselines)
     figures = []
-    for figure in _read_figures(folder):
+    for figure in baselines.get("figures") or []:
         if figure["path"] != "attention_track_transformer_own_videos.png" or not (folder / figure["path"]).is_file():
             continue
         for where in [run] + ([results] if results is not None else []):
-            _copy_atomic(folder / figure["path"], where / figure["path"])
+            write_bytes_atomic(where / figure["path"], (folder / figure["path"]).read_bytes())
         figures.append({**figure, "caption": f"{figure['caption']} From {folder}: no source videos, so the same "
                                              "track transformer."})  # fmt: skip
     return figures
-
-
-def _read_figures(folder: Path) -> list[dict[str, str]]:
-    import json
-
-    return json.loads((folder / "results.json").read_text()).get("figures") or []

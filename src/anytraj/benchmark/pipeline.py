@@ -282,6 +282,12 @@ class Plan:
     protocol: str
 
 
+def upstream_stages(cfg: BenchmarkConfig) -> list[str]:
+    """The upstream stages (track transformers, video models, ...) that `cfg`'s methods need, in first-use order."""
+    needs = (m.upstream_stages(cfg.policy_preset, cfg.policy_overrides).values() for m in methods_for(cfg))
+    return list(dict.fromkeys(s for stages in needs for s in stages))
+
+
 def plan_benchmark(
     cfg: BenchmarkConfig, out: str | Path, store: ResultsStore | None = None, progress: bool = True, log=print
 ) -> Plan:
@@ -290,9 +296,7 @@ def plan_benchmark(
     store = store or ResultsStore(cfg.results or out)
     tasks = cfg.task_list()
     methods = methods_for(cfg)
-    stages = list(
-        dict.fromkeys(s for m in methods for s in m.upstream_stages(cfg.policy_preset, cfg.policy_overrides).values())
-    )
+    stages = upstream_stages(cfg)
     # The annotated dataset is every method's data step (so a method's fingerprints do not depend on which
     # others run beside it); only a benchmark given its track transformer, with no other trained on
     # tracks, skips the annotation.

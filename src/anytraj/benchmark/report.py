@@ -12,13 +12,12 @@ import base64
 import html
 import io
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from anytraj.config_io import write_text_atomic
+from anytraj.config_io import write_bytes_atomic, write_text_atomic
 
 # Aggregate rows of `anytraj eval-tracks`, shown before the per-task rows.
 TRACK_SUMMARY_ROWS = (
@@ -565,21 +564,13 @@ def _html(results: dict, summary: dict[str, dict], chart: bytes, run_dir: Path, 
 # Files
 
 
-def _write_bytes_atomic(path: Path, data: bytes) -> Path:
-    # Same folder, so os.replace is a rename: a reader never sees half a file.
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-    return path
-
-
 def write_report(results: dict, run_dir: str | Path, max_videos: int = 6) -> tuple[Path, Path]:
     """Write run_dir/report.md, run_dir/report.html (self-contained) and run_dir/success.png."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     summary = summarize(results)  # first, so bad counts fail before any file is written
     chart = _chart_png(summary)
-    _write_bytes_atomic(run_dir / "success.png", chart)
+    write_bytes_atomic(run_dir / "success.png", chart)
     md = write_text_atomic(run_dir / "report.md", _markdown(results, summary))
     page = write_text_atomic(run_dir / "report.html", _html(results, summary, chart, run_dir, max_videos))
     return md, page
