@@ -6,12 +6,14 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from anytraj.benchmark.pipeline import ABLATIONS, BenchmarkConfig, benchmark_config, methods_for, run_benchmark
 from anytraj.benchmark.stages import StageRunner
 from anytraj.cli import main
 from anytraj.data.format import Dataset
 from anytraj.policies import load_policy
+from anytraj.training.distributed import DistEnv
 
 
 def quiet(_: str) -> None:
@@ -91,7 +93,47 @@ def test_the_benchmark_annotates_with_the_pixel_geometry_unless_told(tmp_path):
         BenchmarkConfig(tracker_params={"radius": 1})
 
 
-def test_tiny_benchmark_end_to_end(tmp_path, capsys):
+def test_precision_is_part_of_the_protocol(tmp_path):
+    """fp32 (the default) keeps the fingerprints made before precision was pinned; bf16 is another protocol:
+    every stage that trains or infers, and all that builds on it, fingerprints anew; the data does not."""
+    from anytraj.benchmark.pipeline import plan_benchmark
+
+    with pytest.raises(ValueError, match="precision must be one of"):
+        BenchmarkConfig(precision="auto")  # "auto" depends on the machine: not a protocol
+    fp32, bf16 = (plan_benchmark(benchmark_config("tiny", methods=["atm", "bc", "vpt"], precision=p), tmp_path,
+                                 progress=False) for p in ("fp32", "bf16"))  # fmt: skip
+    assert benchmark_config("tiny").precision == "fp32"
+    assert fp32.data.fp == bf16.data.fp and fp32.protocol != bf16.protocol
+    assert "precision" not in fp32.upstream["track_transformer"].config
+    for stage in fp32.upstream:
+        assert fp32.upstream[stage].fp != bf16.upstream[stage].fp, stage
+    for (_, _, *steps32), (_, _, *steps16) in zip(fp32.runs, bf16.runs, strict=True):
+        assert all(a.fp != b.fp for a, b in zip(steps32, steps16, strict=True))
+
+
+def test_pinned_precision_forces_both_and_restores(monkeypatch):
+    import os
+
+    from anytraj.training.precision import inference_precision, pinned_precision, resolve_precision
+
+    monkeypatch.setenv("ANYTRAJ_INFERENCE_PRECISION", "bf16")
+    monkeypatch.delenv("ANYTRAJ_TRAINING_PRECISION", raising=False)
+    with pinned_precision("fp32"):
+        assert inference_precision() == "fp32"
+        assert resolve_precision("auto", torch.nn.Linear(1, 1), None, torch.device("cpu"), DistEnv()) == "fp32"
+        assert resolve_precision("bf16", torch.nn.Linear(1, 1), None, torch.device("cpu"), DistEnv()) == "bf16"
+    assert os.environ["ANYTRAJ_INFERENCE_PRECISION"] == "bf16" and "ANYTRAJ_TRAINING_PRECISION" not in os.environ
+    with pytest.raises(ValueError, match="precision must be one of"), pinned_precision("auto"):
+        pass
+    monkeypatch.setenv("ANYTRAJ_TRAINING_PRECISION", "fp16")
+    with pytest.raises(ValueError, match="ANYTRAJ_TRAINING_PRECISION must be one of"):
+        resolve_precision("auto", torch.nn.Linear(1, 1), None, torch.device("cpu"), DistEnv())
+
+
+def test_tiny_benchmark_end_to_end(tmp_path, capsys, monkeypatch):
+    # forced by hand to bf16 outside: the benchmark's pinned fp32 protocol wins inside, on every CPU kind
+    monkeypatch.setenv("ANYTRAJ_INFERENCE_PRECISION", "bf16")
+    monkeypatch.setenv("ANYTRAJ_TRAINING_PRECISION", "bf16")
     out = tmp_path / "bench"
     rc = main(["benchmark", "--preset", "tiny", "--out", str(out), "--ablations", "track_length,fusion", "--quiet"])
     assert rc == 0
@@ -122,6 +164,11 @@ def test_tiny_benchmark_end_to_end(tmp_path, capsys):
     assert not json.loads((out / "policies" / "seed0" / "atm_early" / "last" / "config.json").read_text())[
         "model_config"
     ]["late_fusion"]
+    assert policy["training"]["precision"] == "fp32"
+    track = json.loads((out / "track_transformer" / "last" / "config.json").read_text())
+    assert track["training"]["precision"] == "fp32" and results["config"]["precision"] == "fp32"
+    entry = json.loads((out / "entries" / "atm" / "seed0" / "entry.json").read_text())
+    assert entry["versions"]["inference_precision"] == "fp32"
 
     # Same command again: every stage is cached and the results are the same.
     cfg = benchmark_config("tiny", ablations=["track_length", "fusion"])

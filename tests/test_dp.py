@@ -134,11 +134,13 @@ def test_acting_denoises_a_chunk_every_action_steps_and_is_repeatable(name, dp_p
 
 
 @pytest.mark.parametrize("name", ["dp", "atm_dp"])
-def test_the_closed_loop_condition_equals_the_training_windows(name, dp_policies, tiny_dataset):
+def test_the_closed_loop_condition_equals_the_training_windows(name, dp_policies, tiny_dataset, monkeypatch):
     """Incremental frame encodings (one frame per step, the first repeated at the start) give the same
     U-Net condition as the training windows built from the dataset, for every step of an episode."""
     from anytraj.policies.atm.track_cache import build_track_cache
 
+    # Both paths at one precision: the closed loop would take bf16 on a CPU with native bf16, the windows fp32.
+    monkeypatch.setenv("ANYTRAJ_INFERENCE_PRECISION", "fp32")
     policy = load_policy(dp_policies[name])
     with Dataset(tiny_dataset) as ds:
         demo = ds.demo_names[0]

@@ -46,6 +46,7 @@ from anytraj.config_io import dataclass_from_dict, write_json_atomic
 from anytraj.envs.factory import DEFAULT_ENV
 from anytraj.policies.upstream import StageBudget
 from anytraj.training.checkpoint import copy_folder
+from anytraj.training.precision import FIXED_PRECISIONS, pinned_precision
 
 
 @dataclass
@@ -115,6 +116,12 @@ class BenchmarkConfig:
     # Track lengths given to the policy in the "track_length" ablation.
     ablation_track_lengths: list[int] = field(default_factory=lambda: [4, 8])
 
+    # -- numerics: part of the protocol --
+    # Training and closed-loop inference of every stage, "fp32" or "bf16" (autocast; a CPU without native
+    # bf16 emulates it, ~10x slower). Pinned rather than chosen per machine ("auto", the interactive default),
+    # so that every CPU kind extends a results folder with the same numerics; bf16 is another protocol.
+    precision: str = "fp32"
+
     # Worker processes for collection, annotation and evaluation.
     workers: int = 2
 
@@ -133,6 +140,8 @@ class BenchmarkConfig:
             raise ValueError(
                 f"labeled_per_task must be in 1..episodes_per_task ({self.episodes_per_task}), got {self.labeled_per_task}"
             )
+        if self.precision not in FIXED_PRECISIONS:
+            raise ValueError(f"BenchmarkConfig.precision must be one of {FIXED_PRECISIONS}, got {self.precision!r}")
         if not isinstance(self.tracker_params, dict):
             raise ValueError(f"BenchmarkConfig.tracker_params must be a dict, got {self.tracker_params!r}")
         from anytraj.tracking.annotate import check_tracker
@@ -328,6 +337,13 @@ def run_benchmark(cfg: BenchmarkConfig, out: str | Path, command: str = "", prog
     store = ResultsStore(cfg.results or out)
     runner = StageRunner(out)
     plan = plan_benchmark(cfg, out, store, progress, runner.log)  # a bad input fails here, before any output
+    with pinned_precision(cfg.precision):  # every stage, and the workers they start
+        return _run_plan(cfg, out, store, runner, plan, command)
+
+
+def _run_plan(
+    cfg: BenchmarkConfig, out: Path, store: ResultsStore, runner: StageRunner, plan: Plan, command: str
+) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "benchmark.json", cfg.to_dict())
     graph = Graph(runner)
@@ -359,7 +375,14 @@ def protocol_fingerprint(cfg: BenchmarkConfig, data: Step) -> str:
               "policy_lr": cfg.policy_lr}  # fmt: skip
     if cfg.policy_overrides:  # only when set: the fingerprints of runs without them stay what they were
         shared["policy_overrides"] = cfg.policy_overrides
-    return fingerprint("protocol", shared, [])
+    return fingerprint("protocol", _with_precision(cfg, shared), [])
+
+
+def _with_precision(cfg: BenchmarkConfig, config: dict[str, Any]) -> dict[str, Any]:
+    """`config` with the protocol's precision when it is not fp32. Every entry committed before precision was
+    pinned ran fp32 (their recorded `inference_precision`), so their fingerprints stay valid; a stage that
+    trains or infers records it, and what builds on it inherits the change through its fingerprint."""
+    return config if cfg.precision == "fp32" else {**config, "precision": cfg.precision}
 
 
 def _data_steps(
@@ -588,7 +611,7 @@ def _registered_step(
     def restore() -> bool:
         return _restore_upstream_checkpoint(store, name, step.fp, files)
 
-    step = Step(name, config, [data], [run_dir], run, restore)
+    step = Step(name, _with_precision(cfg, config), [data], [run_dir], run, restore)
     return step
 
 
@@ -650,7 +673,7 @@ def _track_step(
     def restore() -> bool:
         return _restore_upstream_checkpoint(store, name, step.fp, files)
 
-    step = Step(name, config, [data], [run_dir], run, restore)
+    step = Step(name, _with_precision(cfg, config), [data], [run_dir], run, restore)
     return step
 
 
@@ -743,7 +766,7 @@ def _policy_step(
               "preset": cfg.policy_preset, "max_steps": cfg.policy_max_steps, "batch_size": cfg.policy_batch_size,
               "lr": cfg.policy_lr, "seed": seed}  # fmt: skip
     steps = [data] + [upstream[stage] for stage in sources.values()]
-    return Step(f"seed{seed}/{method.name}/train", config, steps, [run_dir], run)
+    return Step(f"seed{seed}/{method.name}/train", _with_precision(cfg, config), steps, [run_dir], run)
 
 
 def _eval_step(

@@ -247,7 +247,7 @@ def add_train_args(p: argparse.ArgumentParser, defaults: str) -> None:
         "--precision",
         choices=["auto", "fp32", "bf16"],
         default=None,
-        help=f"auto: bf16 where it measures faster, else fp32 {default('precision')}",
+        help=f"auto: bf16 where it measures faster, else fp32; ANYTRAJ_TRAINING_PRECISION fixes auto {default('precision')}",
     )
     p.add_argument(
         "--num-workers",

@@ -6,6 +6,11 @@ forward+backward of a real training batch in each precision (after a tiny warm-u
 fastest of TIMED_REPEATS interleaved passes) and keeps bf16 only when it is clearly faster:
 bf16 costs precision, so a gain inside timing noise is not worth it. A CPU without native bf16
 (no AMX / AVX-512 BF16) gets fp32 without timing: bf16 is emulated there, ~10x slower.
+
+"auto" is for interactive use: what it picks depends on the machine and its load. A comparison pins
+its precision instead (`pinned_precision`, which the benchmark wraps its run in), so that every CPU
+kind computes the same kind of result; `ANYTRAJ_TRAINING_PRECISION` and `ANYTRAJ_INFERENCE_PRECISION`
+force training's "auto" and inference's choice by hand.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +42,9 @@ WARMUP_SAMPLES = 4
 # Timed full-batch passes per precision, interleaved; the fastest counts, so a burst of load
 # from other processes during one pass does not decide.
 TIMED_REPEATS = 2
+FIXED_PRECISIONS = ("fp32", "bf16")
+TRAINING_ENV = "ANYTRAJ_TRAINING_PRECISION"
+INFERENCE_ENV = "ANYTRAJ_INFERENCE_PRECISION"
 
 
 def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
@@ -87,9 +96,13 @@ def measure_step_times(model: nn.Module, batch: dict[str, Any], device: torch.de
 def resolve_precision(
     requested: str, model: nn.Module, batch: dict[str, Any] | None, device: torch.device, env: DistEnv
 ) -> str:
-    """The precision to train with: "fp32" or "bf16". Every rank returns the same choice."""
+    """The precision to train with: "fp32" or "bf16". Every rank returns the same choice. "auto" takes
+    `ANYTRAJ_TRAINING_PRECISION` when it is set (as inside `pinned_precision`)."""
     if requested != "auto":
         return requested
+    forced = _forced(TRAINING_ENV)
+    if forced is not None:
+        return forced
     if device.type == "cuda":
         return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
     if device.type != "cpu" or batch is None:
@@ -130,12 +143,35 @@ def cpu_has_native_bf16() -> bool:
 def inference_precision() -> str:
     """ "bf16" or "fp32" for CPU inference (policies in closed loop, the frozen track transformer's
     predictions): bf16 where the CPU has it natively, else fp32. `ANYTRAJ_INFERENCE_PRECISION` overrides."""
-    forced = os.environ.get("ANYTRAJ_INFERENCE_PRECISION")
+    forced = _forced(INFERENCE_ENV)
     if forced is not None:
-        if forced not in ("bf16", "fp32"):
-            raise ValueError(f"ANYTRAJ_INFERENCE_PRECISION must be bf16 or fp32, got {forced!r}")
         return forced
     return "bf16" if cpu_has_native_bf16() else "fp32"
+
+
+def _forced(variable: str) -> str | None:
+    forced = os.environ.get(variable)
+    if forced is not None and forced not in FIXED_PRECISIONS:
+        raise ValueError(f"{variable} must be one of {FIXED_PRECISIONS}, got {forced!r}")
+    return forced
+
+
+@contextlib.contextmanager
+def pinned_precision(precision: str) -> Iterator[None]:
+    """Training ("auto") and inference both at `precision` inside the block, in this process and in the
+    worker processes it starts (they inherit the environment); the previous values come back after."""
+    if precision not in FIXED_PRECISIONS:
+        raise ValueError(f"precision must be one of {FIXED_PRECISIONS}, got {precision!r}")
+    saved = {name: os.environ.get(name) for name in (TRAINING_ENV, INFERENCE_ENV)}
+    os.environ.update(dict.fromkeys(saved, precision))
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 def inference_autocast() -> contextlib.AbstractContextManager:
