@@ -158,19 +158,44 @@ def _alive(pid: int) -> bool:
     return stat is not None and stat[0] not in ("Z", "X")
 
 
+def _is_task_worker(pid: int) -> bool:
+    """A Ray worker process: Ray titles them "ray::IDLE" or "ray::<task>"."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().startswith(b"ray::")
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def _hold_task_workers(root: int, seconds: float, held: set[int]) -> None:
+    """SIGSTOP every Ray worker under `root`, again and again for `seconds` (one Ray starts meanwhile is
+    held too), adding them to `held`: while they stand, no unit finishes, so the run cannot end first."""
+    deadline = time.monotonic() + seconds
+    while True:
+        for pid in _descendants(root) - held:
+            if _is_task_worker(pid):
+                os.kill(pid, signal.SIGSTOP)
+                held.add(pid)
+        if time.monotonic() >= deadline:
+            return
+        time.sleep(0.02)
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
     ray_session, tiny_dataset, tmp_path, tmp_path_factory, capsys
 ):
     """The first run starts its own Ray instance and is interrupted once it wrote a part; the rerun
-    (in this process, on the module's instance) finishes it."""
+    (in this process, on the module's instance) finishes it. The run's Ray workers are held (SIGSTOP)
+    from the first part until the interrupt has been noticed, so that it cannot finish first however
+    fast the machine: a run that finished before its Ctrl-C would test nothing."""
     out, parts = tmp_path / "data.h5", tmp_path / "data.h5.parts"
     args = ["collect", *TINY_COLLECT, *RAY, "--out", str(out)]
     env = {**os.environ, "RAY_TMPDIR": str(tmp_path_factory.mktemp("ray_cli"))}
     proc = subprocess.Popen([sys.executable, "-m", "anytraj.cli", *args], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, start_new_session=True)  # fmt: skip
     started: set[int] = set()  # the driver's Ray processes: head, raylet, agents, workers
+    held: set[int] = set()
     try:
         # Generous: on a loaded 2-core machine (load 5) starting Ray and the first episode took ~150 s.
         deadline = time.monotonic() + 360
@@ -178,10 +203,17 @@ def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
             assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
             assert time.monotonic() < deadline, "no part file after 360 s"
             started |= _descendants(proc.pid)
-            time.sleep(0.1)
+            time.sleep(0.02)
+        _hold_task_workers(proc.pid, 0.5, held)
         started |= _descendants(proc.pid)
-        assert len(started) >= 4, started
+        assert held and len(started) >= 4, (held, started)
+        assert proc.poll() is None and len(list(parts.glob("*.h5"))) < 4, "the run finished before it was held"
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole foreground group
+        # held until the driver has seen the interrupt (it polls every RAY_WAIT_SECONDS = 1 s)
+        _hold_task_workers(proc.pid, 3.0, held)
+        for pid in held:  # their own SIGINT, pending while they stood, reaches them now
+            if _alive(pid):
+                os.kill(pid, signal.SIGCONT)
         assert proc.wait(timeout=120) == 130, proc.stderr.read().decode()[-3000:]
         assert "run the same command again to resume" in proc.stderr.read().decode()
         deadline = time.monotonic() + 30
@@ -192,7 +224,7 @@ def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-        for pid in started:  # never leave one behind, even when an assertion failed
+        for pid in started | held:  # never leave one behind, even when an assertion failed
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
         proc.stderr.close()
