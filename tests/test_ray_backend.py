@@ -192,8 +192,11 @@ def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
     out, parts = tmp_path / "data.h5", tmp_path / "data.h5.parts"
     args = ["collect", *TINY_COLLECT, *RAY, "--out", str(out)]
     env = {**os.environ, "RAY_TMPDIR": str(tmp_path_factory.mktemp("ray_cli"))}
+    # SIGINT back to its default in the child: a suite started in the background (`make test &`, nohup)
+    # hands its children SIGINT ignored, and the command would then finish despite the Ctrl-C.
     proc = subprocess.Popen([sys.executable, "-m", "anytraj.cli", *args], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, start_new_session=True)  # fmt: skip
+                            stderr=subprocess.PIPE, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     started: set[int] = set()  # the driver's Ray processes: head, raylet, agents, workers
     held: set[int] = set()
     try:
