@@ -6,6 +6,7 @@ dataset live at module level and the module must stay importable without pytest 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -390,6 +391,49 @@ def test_resume_is_bit_identical(tmp_path, error, stop_at, resumes_at):
     kinds = [(h["step"], sorted(k.split("/")[0] for k in h if "/" in k)[0]) for h in cut_log]
     assert len(kinds) == len(set(kinds)) == 24 + 3  # each step's train entry once, a valid entry per epoch
     assert cut_log == full_log
+
+
+class _Unlearnable(ToyDataset):
+    """Targets that no function of x predicts (a fixed random permutation): the validation loss stalls."""
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        item = super().__getitem__(i)
+        return {**item, "y": self.y[(i * 7 + 3) % len(self)]}
+
+
+def test_early_stopping_stops_on_a_stalled_validation_loss_and_resumes_exactly(tmp_path):
+    """Patience 2 at 1 %: validation at epochs 0, 1, 2 without an improvement after the first ends the run
+    after epoch 2 (of a cap of 10); best/ holds the lowest loss; a Ctrl-C and resume stop at the same step."""
+    data, valid = ToyDataset(64), _Unlearnable(24, seed=1)
+    cfg = base_config(tmp_path / "full", epochs=10, lr=1e-7, warmup_epochs=0.0, save_every_steps=5,
+                      early_stop_patience=2)  # fmt: skip
+    reference = fresh_model()
+    full = train(reference, data, valid, cfg)
+    valid_losses = [h["valid/loss"] for h in full.history if "valid/loss" in h]
+    assert full.stopped_early and full.step == 24 and len(valid_losses) == 3
+    assert full.epochs == 3.0 and full.best_metric == min(valid_losses)
+    assert _metrics(tmp_path / "full")[-1]["early_stop"] == 1.0
+    record = json.loads((tmp_path / "full" / "last" / "config.json").read_text())["training"]
+    assert record["stopped_early"] is True
+
+    cut = dataclasses.replace(cfg, out_dir=str(tmp_path / "cut"))
+    with pytest.raises(KeyboardInterrupt):
+        train(fresh_model(), data, valid, cut, on_step=_StopAt(19, KeyboardInterrupt))
+    resumed = fresh_model(seed=5)
+    rest = train(resumed, data, valid, cut, resume=True)
+    assert rest.stopped_early and rest.step == 24
+    _assert_same_weights(resumed, reference)
+    again = train(fresh_model(seed=6), data, valid, cut, resume=True)  # a stopped run stays stopped
+    assert again.stopped_early and again.step == 24
+
+    # a loss that keeps falling by more than 1 % trains to the cap; no validation set, no early stopping
+    learning = train(fresh_model(), data, ToyDataset(24, seed=1), base_config(tmp_path / "learn", epochs=3,
+                                                                              early_stop_patience=2))  # fmt: skip
+    assert not learning.stopped_early and learning.step == 24
+    with pytest.raises(ValueError, match="early_stop_patience needs a validation set"):
+        train(fresh_model(), data, None, base_config(tmp_path / "none", early_stop_patience=2))
+    with pytest.raises(ValueError, match="early_stop_min_delta"):
+        base_config(tmp_path, early_stop_min_delta=1.5)
 
 
 @pytest.mark.parametrize("trial", range(3))

@@ -55,6 +55,12 @@ class TrainConfig:
     log_every: int = 50
     # Validate every this many epochs (and always at the end of training).
     eval_every_epochs: int = 1
+    # Early stopping, the benchmark's budget rule: stop once this many validations in a row have not
+    # lowered the validation loss by early_stop_min_delta (relative) below the last loss that did, so
+    # `epochs` (or max_steps) is a cap. None trains the whole budget. Needs a validation set.
+    early_stop_patience: int | None = None
+    # The relative improvement that counts (0.01: 1 % lower). Any lower loss still replaces best/.
+    early_stop_min_delta: float = 0.01
     # Save the resume point (model + optimizer + schedule + RNG states) every this many steps,
     # besides every epoch end; None saves only at epoch ends.
     save_every_steps: int | None = 1000
@@ -80,7 +86,9 @@ class TrainConfig:
         for name, value in positive.items():
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
-        for name in ("max_steps", "save_every_steps"):
+        if not 0.0 <= self.early_stop_min_delta < 1.0:
+            raise ValueError(f"early_stop_min_delta must be in [0, 1), got {self.early_stop_min_delta}")
+        for name in ("max_steps", "save_every_steps", "early_stop_patience"):
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"{name} must be >= 1 or None, got {value}")

@@ -8,7 +8,8 @@ draw augmentation randomness from (seed, epoch, index) themselves and may define
 `set_epoch(epoch)`, so the loop only makes the sample ORDER deterministic.
 
 Files under cfg.out_dir (written by rank 0 only):
-    best/      lowest validation loss so far (model.safetensors + config.json)
+    best/      lowest validation loss so far (model.safetensors + config.json); what evaluation and
+               downstream stages use when there is a validation set
     last/      the end of the latest epoch
     resume/    the resume point: model.safetensors + config.json + training_state.pt, one
                folder renamed into place so weights and optimizer state can never disagree
@@ -82,6 +83,9 @@ class TrainResult:
     history: list[dict[str, Any]] = field(default_factory=list)  # every log entry of this call
     step: int = 0  # optimizer steps done in total
     precision: str = "fp32"  # what was trained with ("auto" resolved)
+    best_metric: float | None = None  # the lowest validation loss, the one best/ holds
+    stopped_early: bool = False  # the early-stopping rule ended the run before its cap
+    epochs: float = 0.0  # passes over the training set done in total (steps / steps per epoch)
 
 
 @dataclass
@@ -124,6 +128,8 @@ def _train(
     resume: bool,
     on_step: StepCallback | None,
 ) -> TrainResult:
+    if cfg.early_stop_patience is not None and valid_set is None:
+        raise ValueError("early_stop_patience needs a validation set: there is none to stop on")
     env = distributed.detect()
     device = distributed.pick_device(cfg.device, env)
     distributed.init_process_group(env, device)
@@ -282,6 +288,13 @@ class _Loop:
 
     def run(self, state: TrainingState, resume: bool, on_step: StepCallback | None) -> TrainResult:
         self.step, self.best = state.step, state.best_metric
+        # early stopping: the last loss that improved by min_delta, validations since, and whether it stopped
+        stop = state.extra.get("early_stop", {}) if resume else {}
+        self.reference, self.stale, self.stopped = (
+            stop.get("reference"),
+            stop.get("stale", 0),
+            stop.get("stopped", False),
+        )
         self.on_step = on_step
         self.loggers = None
         if self.env.is_main:
@@ -322,7 +335,7 @@ class _Loop:
         self._reset_window()
         try:
             for epoch in range(state.epoch, self.n_epochs):
-                if self.step >= self.total:
+                if self.step >= self.total or self.stopped:
                     break
                 start = state.batch_in_epoch if epoch == state.epoch else 0
                 end = self._train_epoch(epoch, start)
@@ -398,12 +411,35 @@ class _Loop:
                 if self.env.is_main:
                     save_checkpoint(self.out_dir / BEST_DIR, self.model, self._checkpoint_extra(epoch))
                 self.best = loss  # only once saved: an interrupted save must be redone on resume
+            self._update_early_stop(loss, epoch)
         if self.env.is_main:
             save_checkpoint(self.out_dir / LAST_DIR, self.model, self._checkpoint_extra(epoch))
         next_epoch, next_batch = (epoch + 1, 0) if finished else (epoch, end)
         self.point = _Point(self.step, next_epoch, next_batch, capture_rng_states())
         self.entries_at_point = self._entries()  # now including this validation, which is not replayed
         self._save_resume()
+
+    def _update_early_stop(self, loss: float | None, epoch: int) -> None:
+        """Count validations without a min_delta improvement; stop after early_stop_patience of them."""
+        if loss is None or not math.isfinite(loss):
+            self.stale += 1
+        elif self.reference is None or loss < self.reference * (1.0 - self.cfg.early_stop_min_delta):
+            self.reference, self.stale = loss, 0
+        else:
+            self.stale += 1
+        patience = self.cfg.early_stop_patience
+        if patience is not None and self.stale >= patience and self.step < self.total:
+            self.stopped = True
+            entry = {"step": self.step, "epoch": epoch, "early_stop": 1.0}
+            self._record(entry if self.best is None else {**entry, "best/loss": self.best})
+            if self.env.is_main:
+                logger.info(
+                    "early stop after epoch %d: %d validations without a %.0f%% improvement; best loss %.4g",
+                    epoch + 1,
+                    patience,
+                    100 * self.cfg.early_stop_min_delta,
+                    self.best if self.best is not None else math.nan,
+                )
 
     @torch.no_grad()
     def _validate(self) -> dict[str, float]:
@@ -459,6 +495,7 @@ class _Loop:
             "step": self.step,
             "epoch": epoch,
             "precision": self.precision,
+            "stopped_early": self.stopped,
             "world_size": self.env.world_size,
             "valid_metrics": _finite_or_none(valid),
         }
@@ -486,6 +523,7 @@ class _Loop:
                     "precision": self.precision,
                     "sample_order": self.sample_order,
                     "metrics_entries": self.entries_at_point,
+                    "early_stop": {"reference": self.reference, "stale": self.stale, "stopped": self.stopped},
                 },
             )
 
@@ -509,4 +547,7 @@ class _Loop:
             history=self.history,
             step=self.step,
             precision=self.precision,
+            best_metric=self.best,
+            stopped_early=self.stopped,
+            epochs=self.step / self.steps_per_epoch,
         )
