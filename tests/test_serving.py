@@ -303,10 +303,14 @@ def test_bad_requests_get_an_error_reply_and_the_server_goes_on(served_bc):
     with connect(f"ws://127.0.0.1:{port}", compression=None, proxy=None) as ws:  # raw frames
         unpack(ws.recv())  # the metadata
         for frame, kind in [(b"\xc1\x00junk", "malformed"), ("a text frame", "malformed"),
-                            (pack([1, 2, 3]), "request"), (pack({"obs": good}), "request")]:  # fmt: skip
+                            (pack([1, 2, 3]), "request"), (pack({"type": "act"}), "request")]:  # fmt: skip
             ws.send(frame)
             reply = unpack(ws.recv())
             assert reply["type"] == "error" and reply["error"] == kind, reply
+        # a map without a "type" is an observation in openpi's dialect: its errors come as text frames
+        ws.send(pack({"obs": good, "prompt": "reach the goal position"}))
+        reply = json.loads(ws.recv())
+        assert reply["error"] == "observation" and reply["key"] == "agentview_rgb", reply
         ws.send(pack({"type": "reset", "instruction": "reach the goal position"}))
         assert unpack(ws.recv())["type"] == "reset"
         ws.send(pack({"type": "infer", "obs": good, "id": "last"}))

@@ -2,7 +2,7 @@
 
     from anytraj.client import PolicyClient
 
-    with PolicyClient("127.0.0.1", 8000) as policy:
+    with PolicyClient("127.0.0.1", 8000, api_key=None) as policy:  # the server's key, if it has one
         print(policy.metadata["observation"])   # the keys, shapes and dtypes the policy reads
         policy.reset("open the drawer")         # a new episode (clears the policy's frame history)
         while True:
@@ -17,14 +17,14 @@ Wire format (protocol version 1)
 Every message, both ways, is one binary websocket frame holding one msgpack map (strings as
 msgpack str, bytes as msgpack bin). A numpy array travels as the map
 
-    {"__ndarray__": True, "data": <bin: the array's bytes in C order>,
-     "dtype": <numpy dtype string, e.g. "|u1", "<f4">, "shape": [d0, d1, ...]}
+    {b"__ndarray__": True, b"data": <bin: the array's bytes in C order>,
+     b"dtype": <numpy dtype string, e.g. "|u1", "<f4">, b"shape": [d0, d1, ...]}
 
-and a numpy scalar as {"__npgeneric__": True, "data": <the value>, "dtype": "<f4"}; only bool,
-integer and floating dtypes travel (never object arrays: decoding runs no code). This is the
-layout of openpi's `msgpack_numpy`, whose byte-string keys (b"__ndarray__", ...) are read too.
-Decoded arrays are writable copies; a map whose data length does not match its dtype and shape
-is refused.
+and a numpy scalar as {b"__npgeneric__": True, b"data": <the value>, b"dtype": "<f4"}: the
+layout of openpi's `msgpack_numpy`, field names as msgpack bin, so openpi-client reads the
+arrays of a reply; the same names as str are read too. Only bool, integer and floating dtypes
+travel (never object arrays: decoding runs no code). Decoded arrays are writable copies; a map
+whose data length does not match its dtype and shape is refused.
 
 Messages
 --------
@@ -57,15 +57,41 @@ Replies come in request order, one per request. A frame larger than MAX_MESSAGE_
 closes the connection (websocket close code 1009) instead. Each connection is its own episode:
 `reset` starts one (an `infer` before the first `reset` is an error of kind "state"). Observation
 keys the policy does not read are ignored.
+
+openpi's dialect (what openpi-client's `WebsocketClientPolicy` sends)
+--------------------------------------------------------------------
+A map without a "type" is one observation, the keys of the metadata's "observation" plus:
+    "prompt": the instruction (needed on the connection's first observation)
+    "reset": true on the first observation of an episode that keeps the prompt (optional)
+    "extras": true to get the policy's extras (optional)
+An episode starts on the connection's first observation, when "prompt" differs from the
+episode's instruction, and when "reset" is true. openpi-client's `reset()` sends nothing (it only
+drops the `ActionChunkBroker`'s chunk), so a robot loop that repeats a task with the same prompt
+sets `obs["reset"] = True` on the next episode's first observation. The reply:
+    {"type": "action", "actions": (H, A) float32, "episode": 1, "step": 0, "timing": {...}
+     [, "extras": {name: (H, ...)}]}
+Every array in it has the chunk along its first axis, as openpi's `ActionChunkBroker` slices
+them: H = 1 for a policy that decides every step (ATM, BC, ...), Diffusion Policy's executed
+chunk (`action_steps`) otherwise; "step" is the chunk's first step. Run such a policy with
+`ActionChunkBroker(policy, action_horizon=H)`. An error goes back as a text frame holding the
+error map as JSON, which openpi-client raises as a RuntimeError; the connection stays open.
+
+Who may connect
+---------------
+A server started with an API key (`anytraj serve --api-key`, or ANYTRAJ_API_KEY) refuses the
+websocket handshake with HTTP 401 unless it carries the header `Authorization: Api-Key <key>`:
+what `PolicyClient(api_key=...)` and openpi-client's `WebsocketClientPolicy(api_key=...)` send.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 from typing import Any
 
 import msgpack
 import numpy as np
+from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 PROTOCOL_VERSION = 1
@@ -81,11 +107,12 @@ def _encode(obj: Any) -> Any:
     """msgpack's `default` hook: numpy arrays and scalars to their maps."""
     if isinstance(obj, np.ndarray | np.generic) and obj.dtype.kind not in _DTYPE_KINDS:
         raise CodecError(f"numpy dtype {obj.dtype} does not travel (only bool, integer and float arrays)")
+    # byte-string field names, as openpi's msgpack_numpy writes them (and, unlike str ones, reads them back)
     if isinstance(obj, np.ndarray):
-        return {"__ndarray__": True, "data": np.ascontiguousarray(obj).tobytes(), "dtype": obj.dtype.str,
-                "shape": list(obj.shape)}  # fmt: skip
+        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
+                b"shape": list(obj.shape)}  # fmt: skip
     if isinstance(obj, np.generic):
-        return {"__npgeneric__": True, "data": obj.item(), "dtype": obj.dtype.str}
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
     raise TypeError(f"cannot encode {type(obj).__name__} in an anytraj message")
 
 
@@ -148,6 +175,25 @@ def unpack(data: bytes) -> Any:
         raise CodecError(f"not a msgpack message ({type(e).__name__}{': ' + str(e) if str(e) else ''})") from e
 
 
+class _RedactAuthorization(logging.Filter):
+    """Hides the value of an Authorization header that websockets logs at DEBUG ("< Authorization: ...")."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        args = record.args
+        if isinstance(args, tuple) and len(args) == 2 and str(args[0]).lower() == "authorization":
+            record.args = (args[0], "<redacted>")
+        return True
+
+
+def websockets_logger(side: str) -> logging.Logger:
+    """The logger a websocket connection logs through ("client" or "server"): websockets' own, under
+    anytraj, with the API key redacted from the handshake headers it logs at DEBUG."""
+    logger = logging.getLogger(f"anytraj.websockets.{side}")
+    if not any(isinstance(f, _RedactAuthorization) for f in logger.filters):
+        logger.addFilter(_RedactAuthorization())
+    return logger
+
+
 class PolicyServerError(RuntimeError):
     """The server's error reply to a request, with its fields as attributes."""
 
@@ -165,14 +211,23 @@ class PolicyClient:
 
     Safe to share between threads (one request at a time); `timeout` bounds each reply, in seconds."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, timeout: float | None = 30.0) -> None:
+    def __init__(
+        self, host: str = "127.0.0.1", port: int = 8000, *, timeout: float | None = 30.0, api_key: str | None = None
+    ) -> None:
         self.url = f"ws://{host}:{port}"
         self.timeout = timeout
         self._lock = threading.Lock()
+        headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         # no compression (images do not shrink, deflate costs time); no proxy from the environment
-        self._ws = connect(
-            self.url, compression=None, max_size=MAX_MESSAGE_BYTES, proxy=None, open_timeout=timeout, legacy=True
-        )  # fmt: skip - a direct connection: PolicyClient is the context manager
+        try:
+            self._ws = connect(self.url, compression=None, max_size=MAX_MESSAGE_BYTES, proxy=None,
+                               open_timeout=timeout, additional_headers=headers, logger=websockets_logger("client"),
+                               legacy=True)  # fmt: skip
+        except InvalidStatus as e:
+            if e.response.status_code == 401:
+                raise PermissionError(f"{self.url} refused the connection: "
+                                      f"{'wrong API key' if api_key else 'it needs an API key (api_key=...)'}") from None  # fmt: skip
+            raise
         try:
             self.metadata: dict[str, Any] = unpack(self._ws.recv(timeout))
             if not isinstance(self.metadata, dict) or self.metadata.get("type") != "metadata":

@@ -223,6 +223,13 @@ class Policy(nn.Module):
         """One observation (the env's flat dict) -> one action (A,) float32 in the env's range."""
         raise NotImplementedError
 
+    def action_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """(H, A) float32: the action for `obs` followed by those the policy has already planned after
+        it, for a caller that executes them open loop without sending the observations in between
+        (openpi's clients). The plan is then used up: the next call plans again. H = 1 (the default)
+        for a policy that decides every step."""
+        return np.asarray(self.select_action(obs), dtype=np.float32)[None]
+
     def extras(self) -> dict[str, np.ndarray]:
         """Optional things to display after `select_action`, e.g. {"tracks": (V, K, H, 2)}; empty by default."""
         return {}

@@ -4,7 +4,8 @@ from anytraj.serving import PolicyServer, serve_in_thread
 """
 
 from anytraj.serving.observation import ArraySpec, ObservationError, ObservationSpec
-from anytraj.serving.server import PolicyServer, RequestError, ServerThread, policy_metadata, serve_in_thread
+from anytraj.serving.protocol import Request, RequestError
+from anytraj.serving.server import PolicyServer, ServerThread, policy_metadata, serve_in_thread
 from anytraj.serving.session import PolicySession, episode_copy
 
 __all__ = [
@@ -13,6 +14,7 @@ __all__ = [
     "ObservationSpec",
     "PolicyServer",
     "PolicySession",
+    "Request",
     "RequestError",
     "ServerThread",
     "episode_copy",

@@ -1,14 +1,20 @@
-"""A websocket policy server for real robots (`anytraj serve`), in the shape of openpi's.
+"""A websocket policy server for real robots (`anytraj serve`), for anytraj's client and openpi's.
 
     policy = load_policy("runs/atm/last")
     PolicyServer(policy, host="0.0.0.0", port=8000).serve_forever()   # blocks; Ctrl-C stops it
     with serve_in_thread(policy, port=0) as server:                     # in the background (tests,
         PolicyClient("127.0.0.1", server.port)                          # notebooks); a free port
 
-The wire protocol (msgpack maps, the numpy codec, every message and reply) is documented and
-implemented in `anytraj.client`, which robot code imports without torch. On connect the server
-sends the metadata (policy, action width, the observation keys with shapes and dtypes, views,
-versions); then it answers each request with one reply, in order.
+The wire protocol (msgpack maps, the numpy codec, every message and reply) is documented in
+`anytraj.client`, which robot code imports without torch; `serving.protocol` reads requests in
+either dialect (anytraj's typed requests, openpi's bare observations) and shapes the replies. On
+connect the server sends the metadata (policy, action width, the observation keys with shapes
+and dtypes, views, versions); then it answers each request with one reply, in order.
+
+Who may connect: with an `api_key`, the websocket handshake must carry the header
+`Authorization: Api-Key <key>` (what openpi-client sends for its `api_key`); any other is refused
+with HTTP 401 before a connection, a session or any model work exists. The key is compared in
+constant time and never logged.
 
 Concurrency: an asyncio server, one handler per connection; each connection acts on its own
 `PolicySession` (its own episode state over the one shared network, see session.py). Inference
@@ -17,12 +23,15 @@ cores it is given), so the event loop keeps receiving, decoding and checking oth
 requests meanwhile and a reply is always computed from its own connection's state. A request the
 server cannot act on (not msgpack, not a map, an unknown type, an observation with a missing,
 wrong-dtype or wrong-shaped key, an `infer` before `reset`) is answered with an error reply naming
-what was wrong, and the connection and the server go on. `GET /healthz` answers 200 for probes.
+what was wrong, and the connection and the server go on. `GET /healthz` answers 200 for probes
+(without a key: it tells nothing about the policy).
 """
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import hmac
 import http
 import logging
 import threading
@@ -31,28 +40,18 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-from websockets.asyncio.server import Request, Response, ServerConnection, serve
+from websockets.asyncio.server import Request as HTTPRequest
+from websockets.asyncio.server import Response, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 import anytraj
-from anytraj.client import MAX_MESSAGE_BYTES, PROTOCOL_VERSION, CodecError, pack, unpack
+from anytraj.client import MAX_MESSAGE_BYTES, PROTOCOL_VERSION, CodecError, pack, unpack, websockets_logger
 from anytraj.policies.base import Policy
 from anytraj.serving.observation import ObservationError, ObservationSpec
+from anytraj.serving.protocol import Request, RequestError, action_reply, encode, parse
 from anytraj.serving.session import PolicySession
 
 logger = logging.getLogger("anytraj.serving")
-
-
-class RequestError(ValueError):
-    """A request answered with an error reply of `kind` (see the protocol in anytraj.client)."""
-
-    def __init__(self, kind: str, message: str, key: str | None = None, expected: Any = None, got: Any = None):
-        super().__init__(message)
-        self.kind, self.key, self.expected, self.got = kind, key, expected, got
-
-    def reply(self) -> dict[str, Any]:
-        return {"type": "error", "error": self.kind, "message": str(self), "key": self.key,
-                "expected": self.expected, "got": self.got}  # fmt: skip
 
 
 def policy_metadata(policy: Policy, spec: ObservationSpec) -> dict[str, Any]:
@@ -94,13 +93,23 @@ class PolicyServer:
     """Serves one loaded policy to any number of clients; see the module docstring."""
 
     def __init__(
-        self, policy: Policy, host: str = "127.0.0.1", port: int = 8000, *, max_message_bytes: int = MAX_MESSAGE_BYTES
+        self,
+        policy: Policy,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        *,
+        max_message_bytes: int = MAX_MESSAGE_BYTES,
+        api_key: str | None = None,
     ) -> None:
         self.policy = policy  # the template every connection copies its episode state from; never acts
         self.host, self.port, self.max_message_bytes = host, port, max_message_bytes
+        if api_key is not None and not api_key.strip():
+            raise ValueError("api_key must be a non-empty string (or None: anyone who reaches the port may connect)")
+        # the digest of the header a client must send: compared in constant time, whatever its length
+        self._authorization = None if api_key is None else _digest(f"Api-Key {api_key}")
+        self.stats = {"connections": 0, "requests": 0, "errors": 0, "refused": 0}
         self.spec = ObservationSpec.of_policy(policy)
         self.metadata = policy_metadata(policy, self.spec)
-        self.stats = {"connections": 0, "requests": 0, "errors": 0}
         self._executor: ThreadPoolExecutor | None = None
 
     @property
@@ -115,7 +124,7 @@ class PolicyServer:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="anytraj-infer")
         try:
             async with serve(self._handle, self.host, self.port, compression=None, max_size=self.max_message_bytes,
-                             process_request=_health_check) as server:  # fmt: skip
+                             process_request=self._process_request, logger=websockets_logger("server")) as server:  # fmt: skip
                 self.port = server.sockets[0].getsockname()[1]
                 if started is not None:
                     started(self)
@@ -125,8 +134,8 @@ class PolicyServer:
                     await stop.wait()
         finally:
             self._executor.shutdown(wait=True)
-            logger.info("stopped after %(connections)d connections, %(requests)d requests, %(errors)d errors",
-                        self.stats)  # fmt: skip
+            logger.info("stopped after %(connections)d connections (%(refused)d refused), %(requests)d requests, "
+                        "%(errors)d errors", self.stats)  # fmt: skip
 
     def serve_forever(self, started: Callable[[PolicyServer], None] | None = None) -> None:
         """Block serving; Ctrl-C closes every connection, waits for the inference in flight and
@@ -142,13 +151,13 @@ class PolicyServer:
         try:
             await ws.send(pack(self.metadata))
             async for raw in ws:
-                await ws.send(pack(await self._answer(session, raw)))
+                await ws.send(await self._answer(session, raw))
         except ConnectionClosed:
             pass
         finally:
             logger.info("connection from %s closed after %d episodes", peer, session.episode)
 
-    async def _answer(self, session: PolicySession, raw: bytes | str) -> dict[str, Any]:
+    async def _answer(self, session: PolicySession, raw: bytes | str) -> bytes | str:
         self.stats["requests"] += 1
         received = time.perf_counter()
         message: Any = None
@@ -159,11 +168,7 @@ class PolicyServer:
                 message = unpack(raw)
             except CodecError as e:
                 raise RequestError("malformed", str(e)) from e
-            if not isinstance(message, dict) or not isinstance(message.get("type"), str):
-                raise RequestError(
-                    "request", "a request is a msgpack map with a 'type': 'infer', 'reset' or 'metadata'"
-                )
-            reply = await self._dispatch(session, message, received)
+            reply = await self._dispatch(session, parse(message), received)
         except RequestError as e:
             reply = e.reply()
         except Exception as e:  # the policy itself failed: say so, keep serving
@@ -171,47 +176,55 @@ class PolicyServer:
             reply = RequestError("internal", f"{type(e).__name__}: {e}").reply()
         if reply["type"] == "error":
             self.stats["errors"] += 1
-        if isinstance(message, dict) and "id" in message:
-            reply["id"] = message["id"]
-        return reply
+        return encode(reply, message)
 
-    async def _dispatch(self, session: PolicySession, message: dict[str, Any], received: float) -> dict[str, Any]:
-        kind = message["type"]
+    async def _dispatch(self, session: PolicySession, request: Request, received: float) -> dict[str, Any]:
         loop = asyncio.get_running_loop()
-        if kind == "metadata":
+        if request.kind == "metadata":
             return self.metadata
-        if kind == "reset":
-            instruction = message.get("instruction")
-            if not isinstance(instruction, str) or not instruction.strip():
-                raise RequestError("request", "'reset' needs an 'instruction': the task as a non-empty string")
-            await loop.run_in_executor(self._executor, session.reset, instruction)
-            return {"type": "reset", "episode": session.episode, "instruction": instruction}
-        if kind == "infer":
-            if session.instruction is None:
-                raise RequestError("state", "no episode yet: send {'type': 'reset', 'instruction': ...} first")
-            try:
-                obs = self.spec.check(message.get("obs"))
-            except ObservationError as e:
-                raise RequestError("observation", str(e), e.key, e.expected, e.got) from e
+        if request.kind == "reset":
+            await loop.run_in_executor(self._executor, session.reset, request.instruction)
+            return {"type": "reset", "episode": session.episode, "instruction": request.instruction}
+        if request.openpi and request.instruction is None and session.instruction is None:
+            raise RequestError("state", "no episode yet: the first observation of a connection needs a 'prompt' "
+                                        "(the instruction)")  # fmt: skip
+        if not request.openpi and session.instruction is None:
+            raise RequestError("state", "no episode yet: send {'type': 'reset', 'instruction': ...} first")
+        try:
+            obs = self.spec.check(request.obs)
+        except ObservationError as e:
+            raise RequestError("observation", str(e), e.key, e.expected, e.got) from e
 
-            def act() -> tuple[Any, float]:
-                start = time.perf_counter()
-                return session.act(obs, bool(message.get("extras"))), time.perf_counter() - start
+        def act() -> tuple[Any, float]:
+            start = time.perf_counter()
+            if request.openpi:  # a new episode only once the observation is known to be readable
+                session.follow(request.instruction, request.new_episode)
+                chosen = session.act_chunk(obs, request.extras)
+            else:
+                action, step, extras = session.act(obs, request.extras)
+                chosen = action[None], step, extras
+            return chosen, time.perf_counter() - start
 
-            (action, step, extras), seconds = await loop.run_in_executor(self._executor, act)
-            # infer_ms: the policy alone; server_ms: from the frame's arrival (decode, check, queue, policy)
-            timing = {"infer_ms": 1000 * seconds, "server_ms": 1000 * (time.perf_counter() - received)}
-            reply = {"type": "action", "action": action, "episode": session.episode, "step": step, "timing": timing}
-            if message.get("extras"):
-                reply["extras"] = extras
-            return reply
-        raise RequestError("request", f"unknown request type {kind!r}; expected 'infer', 'reset' or 'metadata'")
+        (actions, step, extras), seconds = await loop.run_in_executor(self._executor, act)
+        # infer_ms: the policy alone; server_ms: from the frame's arrival (decode, check, queue, policy)
+        timing = {"infer_ms": 1000 * seconds, "server_ms": 1000 * (time.perf_counter() - received)}
+        return action_reply(request, actions, session.episode, step, timing, extras)
+
+    def _process_request(self, connection: ServerConnection, request: HTTPRequest) -> Response | None:
+        """Before the handshake: answer health probes; refuse a client without the right key (HTTP 401)."""
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        sent = request.headers.get("Authorization", "")
+        if self._authorization is not None and not hmac.compare_digest(_digest(sent), self._authorization):
+            self.stats["refused"] += 1
+            logger.warning("refused a connection from %s: no valid API key", connection.remote_address)
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "a valid 'Authorization: Api-Key <key>' "
+                                                                     "header is required\n")  # fmt: skip
+        return None
 
 
-def _health_check(connection: ServerConnection, request: Request) -> Response | None:
-    if request.path == "/healthz":
-        return connection.respond(http.HTTPStatus.OK, "OK\n")
-    return None
+def _digest(text: str) -> bytes:
+    return hashlib.sha256(text.encode("utf-8", "surrogateescape")).digest()
 
 
 class ServerThread:

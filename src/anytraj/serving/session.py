@@ -12,7 +12,6 @@ A connection's memory is then its history window, a few KB for ATM, not a copy o
 from __future__ import annotations
 
 import copy
-from typing import Any
 
 import numpy as np
 from torch import nn
@@ -47,8 +46,22 @@ class PolicySession:
         self.episode += 1
         self.step = 0
 
-    def act(self, obs: dict[str, np.ndarray], extras: bool = False) -> tuple[np.ndarray, int, dict[str, Any]]:
+    def follow(self, prompt: str | None, new_episode: bool) -> None:
+        """openpi's episodes: a new one on the connection's first observation, on a changed prompt
+        and on the observation's reset flag; otherwise the episode goes on (a first observation
+        without a prompt is the server's to refuse)."""
+        if self.instruction is None or new_episode or (prompt is not None and prompt != self.instruction):
+            self.reset(prompt if prompt is not None else self.instruction)
+
+    def act(self, obs: dict[str, np.ndarray], extras: bool = False) -> tuple[np.ndarray, int, dict]:
         """(action (A,) float32, the step it was chosen at, the policy's extras if asked)."""
         action = np.asarray(self.policy.select_action(obs), dtype=np.float32)
         step, self.step = self.step, self.step + 1
         return action, step, (dict(self.policy.extras()) if extras else {})
+
+    def act_chunk(self, obs: dict[str, np.ndarray], extras: bool = False) -> tuple[np.ndarray, int, dict]:
+        """(actions (H, A) float32: the policy's chunk from this step on (`Policy.action_chunk`), which
+        the client executes without sending the observations in between; its first step; extras)."""
+        actions = np.asarray(self.policy.action_chunk(obs), dtype=np.float32)
+        step, self.step = self.step, self.step + len(actions)
+        return actions, step, (dict(self.policy.extras()) if extras else {})

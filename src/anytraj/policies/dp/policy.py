@@ -226,6 +226,15 @@ class DiffusionPolicy(Policy):
         action = self.action_norm.unnormalize(self._queue.popleft())
         return np.clip(action, -1.0, 1.0)
 
+    def action_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """(H, A): this step's action and the rest of its queued chunk (H <= action_steps); the queue is emptied,
+        so the next call denoises a new chunk from the frames it has seen (one per chunk, for a client that
+        executes the chunk open loop)."""
+        first = self.select_action(obs)
+        rest = [np.clip(self.action_norm.unnormalize(a), -1.0, 1.0) for a in self._queue]
+        self._queue.clear()
+        return np.stack([first, *rest]).astype(np.float32)
+
     def extras(self) -> dict[str, np.ndarray]:
         """{"tracks": (V, K, horizon, 2)} predicted for the newest frame (ATM-DP only)."""
         return {} if self.track_model is None or self.last_tracks is None else {"tracks": self.last_tracks}
