@@ -436,6 +436,35 @@ def test_early_stopping_stops_on_a_stalled_validation_loss_and_resumes_exactly(t
         base_config(tmp_path, early_stop_min_delta=1.5)
 
 
+def test_a_validate_function_selects_best_from_the_saved_weights_without_touching_the_run(tmp_path):
+    """`validate` gets each epoch's last/ folder; best/ is the epoch of its lowest "loss"; what it draws from
+    the global RNGs does not change the training (same weights as a run without validation)."""
+    data = ToyDataset(64)
+    scripted = iter([3.0, 1.0, 2.0])  # epoch 1 is the best
+    seen = []
+
+    def validate(checkpoint: Path) -> dict[str, float]:
+        model, _ = load_checkpoint(checkpoint)
+        seen.append(model.net[0].weight.detach().clone())
+        torch.randn(1000)  # a validation that draws from the global RNG
+        return {"loss": next(scripted), "action_mse": 0.0}
+
+    reference = fresh_model()
+    train(reference, data, None, base_config(tmp_path / "plain"))
+    validated = fresh_model()
+    result = train(validated, data, None, base_config(tmp_path / "validated"), validate=validate)
+    _assert_same_weights(validated, reference)
+    assert len(seen) == 3 and result.best_metric == 1.0
+    best, _ = load_checkpoint(tmp_path / "validated" / "best")
+    assert torch.equal(best.net[0].weight, seen[1])
+    valid = [h for h in result.history if "valid/loss" in h]
+    assert [h["valid/loss"] for h in valid] == [3.0, 1.0, 2.0] and "valid/action_mse" in valid[0]
+    with pytest.raises(ValueError, match="not both"):
+        train(fresh_model(), data, ToyDataset(8), base_config(tmp_path / "x"), validate=validate)
+    with pytest.raises(ValueError, match="returned no 'loss'"):
+        train(fresh_model(), data, None, base_config(tmp_path / "y"), validate=lambda path: {"mse": 1.0})
+
+
 @pytest.mark.parametrize("trial", range(3))
 def test_sigkill_at_a_random_moment_resumes_bit_identically(tmp_path, trial):
     """The training process SIGKILLed at a random moment (seeded per trial) after its first resume point:

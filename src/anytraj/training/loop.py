@@ -72,6 +72,8 @@ BEST_DIR, LAST_DIR, RESUME_DIR = "best", "last", "resume"
 # Called after every optimizer step with (step, that step's metrics incl. "loss"); may raise
 # (a KeyboardInterrupt from here is handled like Ctrl-C).
 StepCallback = Callable[[int, dict[str, float]], None]
+# Validates the weights saved in a checkpoint folder: -> metrics, "loss" among them (lower is better).
+Validator = Callable[[Path], dict[str, float]]
 
 
 @dataclass
@@ -107,16 +109,19 @@ def train(
     resume: bool = False,
     *,
     on_step: StepCallback | None = None,
+    validate: Validator | None = None,
 ) -> TrainResult:
     """Train `model` in place; see the module docstring. Seeds the global RNGs (seed + rank).
 
     `checkpoint_extra` goes into every checkpoint's config.json (normalization stats, dataset
     metadata, env/suite, ...); the loop adds its own record under the key "training".
     `resume=True` continues from out_dir/resume (FileNotFoundError when there is none).
+    `validate`, instead of `valid_set`, validates each due epoch from its saved weights: it gets the
+    last/ folder and returns metrics with a "loss" that best/ and early stopping go by (one process only).
     The caller's global RNG states and torch thread count are restored on return.
     """
     with preserved_global_state():
-        return _train(model, train_set, valid_set, cfg, checkpoint_extra, resume, on_step)
+        return _train(model, train_set, valid_set, cfg, checkpoint_extra, resume, on_step, validate)
 
 
 def _train(
@@ -127,10 +132,15 @@ def _train(
     checkpoint_extra: dict[str, Any] | None,
     resume: bool,
     on_step: StepCallback | None,
+    validate: Validator | None,
 ) -> TrainResult:
-    if cfg.early_stop_patience is not None and valid_set is None:
+    if valid_set is not None and validate is not None:
+        raise ValueError("give a validation set or a validate function, not both")
+    if cfg.early_stop_patience is not None and valid_set is None and validate is None:
         raise ValueError("early_stop_patience needs a validation set: there is none to stop on")
     env = distributed.detect()
+    if validate is not None and env.is_distributed:
+        raise ValueError("a validate function runs in one process: validate with a valid_set under DDP")
     device = distributed.pick_device(cfg.device, env)
     distributed.init_process_group(env, device)
     model_type_of(model)  # fail now, not at the first save, if the model is not registered
@@ -172,7 +182,7 @@ def _train(
             find_unused_parameters=cfg.find_unused_parameters,
         )
     loop = _Loop(cfg, env, device, wrapped, train_set, valid_set, sampler, optimizer, scheduler, total, precision)
-    loop.extra, loop.sample_order = extra, sample_order
+    loop.extra, loop.sample_order, loop.validate = extra, sample_order, validate
     return loop.run(state, resume, on_step)
 
 
@@ -248,6 +258,7 @@ class _Loop:
         self.n_epochs = -(-total_steps // self.steps_per_epoch)
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         self.extra: dict[str, Any] = {}  # the caller's checkpoint_extra
+        self.validate: Validator | None = None  # the caller's, instead of a validation set
         self.sample_order: dict[str, int] = {}  # what a resume must match to replay the order
 
         # Own generators: a DataLoader without one draws its worker base seed from torch's
@@ -401,17 +412,18 @@ class _Loop:
         """Validate when due, save best/last, and move the resume point past this epoch."""
         finished = end == self.steps_per_epoch
         due = (epoch + 1) % self.cfg.eval_every_epochs == 0 or self.step >= self.total
-        if self.valid_loader is not None and due:
-            metrics = self._validate()
+        if (self.valid_loader is not None or self.validate is not None) and due:
+            metrics = self._validate() if self.valid_loader is not None else self._validate_checkpoint(epoch)
             entry = {"step": self.step, "epoch": epoch, **{f"valid/{k}": v for k, v in metrics.items()}}
             self._record(entry)
             self.last_valid = entry
             loss = metrics.get("loss")
-            if loss is not None and math.isfinite(loss) and (self.best is None or loss < self.best):
+            improved = loss is not None and math.isfinite(loss) and (self.best is None or loss < self.best)
+            self._update_early_stop(loss, epoch)
+            if improved:
                 if self.env.is_main:
                     save_checkpoint(self.out_dir / BEST_DIR, self.model, self._checkpoint_extra(epoch))
                 self.best = loss  # only once saved: an interrupted save must be redone on resume
-            self._update_early_stop(loss, epoch)
         if self.env.is_main:
             save_checkpoint(self.out_dir / LAST_DIR, self.model, self._checkpoint_extra(epoch))
         next_epoch, next_batch = (epoch + 1, 0) if finished else (epoch, end)
@@ -440,6 +452,16 @@ class _Loop:
                     100 * self.cfg.early_stop_min_delta,
                     self.best if self.best is not None else math.nan,
                 )
+
+    def _validate_checkpoint(self, epoch: int) -> dict[str, float]:
+        """The caller's validation of this epoch's weights, saved as last/ for it to load (e.g. a policy's
+        held-out action error, computed by the code that evaluates it), isolated from the training RNGs."""
+        save_checkpoint(self.out_dir / LAST_DIR, self.model, self._checkpoint_extra(epoch))
+        with preserved_global_state():
+            metrics = dict(self.validate(self.out_dir / LAST_DIR))
+        if "loss" not in metrics:
+            raise ValueError(f"the validation of {self.out_dir / LAST_DIR} returned no 'loss': {sorted(metrics)}")
+        return metrics
 
     @torch.no_grad()
     def _validate(self) -> dict[str, float]:
