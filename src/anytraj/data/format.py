@@ -42,6 +42,9 @@ SUPPORTED_FORMATS = frozenset({1})
 # Datasets inside sim/ (matched on their last path component) that hold one entry per frame.
 PER_FRAME_SIM_KEYS = frozenset({"extrinsics"})
 
+# sim/ attrs that, with the task, name the simulated model (and so the width of its states).
+SCENE_ATTRS = ("simulator", "model_file", "robot")
+
 # Per-demo attrs every native file must carry.
 DEMO_ATTRS = ("num_samples", "instruction", "task", "success", "seed", "has_actions")
 
@@ -50,7 +53,10 @@ DEMO_ATTRS = ("num_samples", "instruction", "task", "success", "seed", "has_acti
 DISJOINT_SPLITS = (("train", "valid"), ("train", "test"), ("valid", "test"), ("labeled", "action_free"))
 
 _RGB = "_rgb"
-_DEMO_RE = re.compile(r"demo_(\d+)")
+_DEMO_RE = re.compile(r"demo_(0|[1-9][0-9]*)")  # no leading zeros: demo_03 would alias demo_3
+
+# sim/ datasets (matched on their last path component) with a fixed shape: (T, 4, 4) and (3, 3).
+CAMERA_SHAPES = {"extrinsics": (4, 4), "intrinsics": (3, 3)}
 
 
 class DatasetFormatError(ValueError):
@@ -180,6 +186,51 @@ def _check_finite(where: str, key: str, arr: Any) -> None:
         _fail(where, f"{key}: expected finite values, found NaN/inf (first at frame {t})")
 
 
+def _bad_text(value: Any) -> Any:
+    """The first string in an attr value that is not valid UTF-8 (bytes, or the surrogate escapes
+    h5py reads such bytes of a UTF-8 string as), else None."""
+    items = value.ravel().tolist() if isinstance(value, np.ndarray) and value.dtype.kind in "OSU" else [value]
+    for item in items:
+        try:
+            item.decode("utf-8") if isinstance(item, bytes) else item.encode("utf-8") if isinstance(item, str) else None
+        except UnicodeError:
+            return item
+    return None
+
+
+def read_attrs(where: str, obj: h5py.HLObject, prefix: str = "") -> dict[str, Any]:
+    """Every attr of `obj`, refused (naming it) where it cannot be read or holds text that is not UTF-8."""
+    out: dict[str, Any] = {}
+    for key in obj.attrs:
+        try:
+            value = obj.attrs[key]
+        except (OSError, TypeError, ValueError) as e:
+            _fail(where, f"attr '{prefix}{key}' cannot be read ({e})")
+        bad = _bad_text(value)
+        if bad is not None:
+            shown = bytes(bad) if isinstance(bad, bytes) else bad.encode("utf-8", "surrogateescape")
+            _fail(where, f"attr '{prefix}{key}': expected UTF-8 text, found {shown!r}")
+        out[key] = value
+    return out
+
+
+def _check_sim(where: str, T: int, t_source: str, sim: Mapping[str, Any]) -> None:
+    """Camera matrices have their shape and every float array of the scene is finite (NaN extrinsics
+    would project every track to NaN)."""
+    for key, arr in sim.items():
+        name = f"sim/{key}"
+        last = key.rsplit("/", 1)[-1]
+        if last in PER_FRAME_SIM_KEYS:
+            _check_frames(where, name, arr, T, t_source)
+        shape = CAMERA_SHAPES.get(last)
+        if shape is not None:
+            expected = (T, *shape) if last in PER_FRAME_SIM_KEYS else shape
+            if tuple(arr.shape) != expected:
+                _fail(where, f"{name}: expected shape {expected}, found {tuple(arr.shape)}")
+        if arr.dtype.kind == "f":
+            _check_finite(where, name, arr)
+
+
 def _check_arrays(
     where: str,
     T: int,
@@ -225,9 +276,7 @@ def _check_arrays(
             _fail(where, f"states: expected shape (T, S), found {tuple(states.shape)}")
         _check_frames(where, "states", states, T, t_source)
         _check_finite(where, "states", states)
-    for key, arr in sim.items():
-        if key.rsplit("/", 1)[-1] in PER_FRAME_SIM_KEYS:
-            _check_frames(where, f"sim/{key}", arr, T, t_source)
+    _check_sim(where, T, t_source, sim)
 
 
 def validate_episode(ep: Episode, where: str) -> None:
@@ -470,6 +519,32 @@ def _datasets_under(grp: h5py.Group) -> dict[str, h5py.Dataset]:
     return found
 
 
+def check_links(path: Path, file: h5py.File) -> None:
+    """Every soft and external link of `file` must resolve, and an external link only to a file inside
+    `path`'s own folder: HDF5 follows one silently to any file on the machine, and reports one whose
+    target is missing as a missing object."""
+    folder = path.resolve().parent
+
+    def visit(name: str, link: Any) -> str | None:
+        if isinstance(link, h5py.ExternalLink):
+            where = f"external link /{name} -> {link.filename}:{link.path}"
+            target = Path(link.filename)
+            target = (target if target.is_absolute() else folder / target).resolve()
+            if not target.is_relative_to(folder):
+                return f"{where}: points outside the folder {folder} of {path.name}; copy the data into the file"
+            if not target.is_file():
+                return f"{where}: the target file {target} does not exist"
+            if file.get(name) is None:
+                return f"{where}: {link.filename} holds no object {link.path}"
+        if isinstance(link, h5py.SoftLink) and file.get(name) is None:
+            return f"soft link /{name} -> {link.path}: no such object in the file"
+        return None
+
+    problem = file.visititems_links(visit)  # a non-None return stops the walk
+    if problem is not None:
+        _fail(str(path), problem)
+
+
 class Dataset:
     """Read-only view; validates the whole structure on open (without loading all pixels: check
     shapes/dtypes/lengths from metadata; check NaN/inf on the float datasets actions, states and
@@ -500,10 +575,12 @@ class Dataset:
             raise
 
     def _open(self, validate: bool) -> None:
+        if validate:  # before anything is followed
+            check_links(self.path, self._file)
         if not isinstance(self._file.get("data"), h5py.Group):
             _fail(str(self.path), "missing group 'data'")
         self._data: h5py.Group = self._file["data"]
-        attrs = self._data.attrs
+        attrs = read_attrs(f"{self.path} data", self._data)
 
         version = attrs.get("anytraj_format")
         self.format_version: int | None = None
@@ -554,12 +631,15 @@ class Dataset:
     def _validate(self) -> None:
         action_dim, action_demo = None, ""  # every episode with actions must share A
         obs_keys, obs_demo = None, ""  # every episode must hold the same obs keys
+        state_widths: dict[tuple, tuple[int, str]] = {}  # scene -> (S, first demo with it)
         for name in self.demo_names:
-            grp = self._data[name]
             where = self._where(name)
+            if not _DEMO_RE.fullmatch(name):
+                _fail(str(self.path), f"data/{name}: expected episode groups named demo_<int> (e.g. demo_0)")
+            grp = self._data[name]
             if not isinstance(grp, h5py.Group):
                 _fail(where, "expected a group, found a dataset")
-            attrs = {k: grp.attrs[k] for k in DEMO_ATTRS if k in grp.attrs}  # each attr read once
+            attrs = {k: v for k, v in read_attrs(where, grp).items() if k in DEMO_ATTRS}  # each attr read once
             required = DEMO_ATTRS if self.native else ("num_samples",)
             for key in required:
                 if key not in attrs:
@@ -576,7 +656,11 @@ class Dataset:
             states = grp.get("states")
             if states is not None and not isinstance(states, h5py.Dataset):
                 _fail(where, "states: expected a dataset, found a group")
-            sim = _datasets_under(grp["sim"]) if isinstance(grp.get("sim"), h5py.Group) else {}
+            if states is not None:
+                read_attrs(where, states, "states/")
+            sim_group = grp.get("sim")
+            sim_attrs = read_attrs(where, sim_group, "sim/") if isinstance(sim_group, h5py.Group) else {}
+            sim = _datasets_under(sim_group) if isinstance(sim_group, h5py.Group) else {}
             stored = {f"obs/{k}": v for k, v in sorted(obs.items())} | {"actions": actions, "states": states}
             stored |= {f"sim/{k}": v for k, v in sim.items()}
             for key, ds in stored.items():
@@ -594,6 +678,8 @@ class Dataset:
                 has_actions,
                 exact=self.native,
             )
+            if states is not None:
+                self._check_state_width(where, name, states, attrs, sim_attrs, state_widths)
             if obs_keys is None:
                 obs_keys, obs_demo = set(obs), name
             elif set(obs) != obs_keys:
@@ -627,6 +713,9 @@ class Dataset:
                 if not isinstance(ds, h5py.Dataset) or ds.ndim != 1:
                     _fail(where, "expected a 1-D dataset of demo names")
                 check_stored(where, "names", ds)
+                bad = _bad_text(ds[()])
+                if bad is not None:
+                    _fail(where, f"expected demo names (UTF-8 text), found {bytes(bad)!r}")
                 names = self.mask(split)
                 strange = [n for n in names if not isinstance(n, str)]
                 if strange:
@@ -642,6 +731,20 @@ class Dataset:
                 shared = sorted(set(members[a]) & set(members[b]), key=_demo_sort_key)
                 if shared:
                     _fail(f"{self.path} mask/{b}", f"shares demos with mask/{a} (they must be disjoint): {shared}")
+
+    @staticmethod
+    def _check_state_width(
+        where: str, name: str, states: h5py.Dataset, attrs: dict, sim_attrs: dict, seen: dict[tuple, tuple[int, str]]
+    ) -> None:
+        """Episodes of one scene (task, simulator, model, robot) share the width S of their simulator
+        state: it is the model's state size, and a state of another width cannot be restored."""
+        scene = tuple(_py(x) for x in (attrs.get("task"), *(sim_attrs.get(k) for k in SCENE_ATTRS)))
+        S = states.shape[1]
+        first = seen.setdefault(scene, (S, name))
+        if first[0] != S:
+            task = _py(attrs.get("task", ""))
+            msg = f"{first[1]} of the same scene (task {task!r}) has {first[0]}; one scene has one state size"
+            _fail(where, f"states: {S} columns (S), but {msg}")
 
     def _actions_ds(self, grp: h5py.Group) -> h5py.Dataset | None:
         """The actions dataset, or None when absent or empty (action-free video)."""
@@ -762,6 +865,30 @@ class Dataset:
             found = {k[: -len(_RGB)] for k in self._data[name]["obs"] if k.endswith(_RGB)}
             common = found if common is None else common & found
         return sorted(common or ())
+
+    def image_size(self, views: list[str] | None = None, demos: list[str] | None = None) -> int:
+        """The side S of the frames of `views` (default: all) in `demos` (default: all), from their shapes.
+
+        The models read square frames of one size: frames of another size, or not square, are refused
+        here, naming the episode and key (the format itself allows them, and `info` shows them)."""
+        first: tuple[int, str] | None = None
+        for name in self.demo_names if demos is None else demos:
+            obs = self._group(name)["obs"]
+            for view in views or self.views():
+                key = f"obs/{view}_rgb"
+                if f"{view}_rgb" not in obs:
+                    raise DatasetKeyError(f"{self._where(name)}: no obs key {view}_rgb, have {list(obs)}")
+                H, W = obs[f"{view}_rgb"].shape[1:3]
+                if H != W:
+                    _fail(self._where(name), f"{key}: frames are {H}x{W}, expected square frames (models read S x S)")
+                if first is None:
+                    first = (H, f"{name} {key}")
+                elif first[0] != H:
+                    msg = f"expected {first[0]}x{first[0]} as {first[1]} (models read frames of one size)"
+                    _fail(self._where(name), f"{key}: frames are {H}x{W}, {msg}")
+        if first is None:
+            raise DatasetKeyError(f"{self.path}: no episode to read an image size from")
+        return first[0]
 
     def close(self) -> None:
         """Close the file."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from anytraj.data.format import Dataset, libero_import_hint
+from anytraj.data.format import Dataset, DatasetFormatError, libero_import_hint
 
 
 def split_demos(ds: Dataset, split: str) -> list[str]:
@@ -15,7 +15,10 @@ def split_demos(ds: Dataset, split: str) -> list[str]:
         if ds.libero_as_published:
             raise ValueError(libero_import_hint(ds.path))
         raise ValueError(f"{ds.path}: no split {split!r}; it has {ds.splits()} (or use 'all')")
-    return ds.mask(split)
+    names = ds.mask(split)
+    if not names:  # every reader of a named split needs an episode of it
+        raise DatasetFormatError(f"{ds.path} mask/{split}: the split is empty, expected at least one episode")
+    return names
 
 
 def held_out_split(dataset: str | Path) -> str:

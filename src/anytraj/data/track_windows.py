@@ -88,7 +88,8 @@ class TrackWindowDataset(torch.utils.data.Dataset):
             self.tracks: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {
                 (d, v): sidecar.tracks(d, v) for d in demos for v in self.views
             }
-            self.image_size = ds.episode(demos[0], keys=[f"{self.views[0]}_rgb"]).obs[f"{self.views[0]}_rgb"].shape[1:3]
+            side = ds.image_size(self.views, demos)  # square frames of one size, or refused naming the episode
+            self.image_size = (side, side)
         # (demo, view, t) for every frame: the flat sample index.
         self.samples = [(d, v, t) for d in demos for v in self.views for t in range(len(self.tracks[(d, v)][0]))]
         self._file: h5py.File | None = None  # opened lazily, once per worker process

@@ -31,7 +31,7 @@ from typing import Any, NoReturn
 import h5py
 import numpy as np
 
-from anytraj.data.format import Dataset, check_stored, hdf5_reason
+from anytraj.data.format import Dataset, DatasetFormatError, check_links, check_stored, hdf5_reason, read_attrs
 
 SIDECAR_SUFFIX = ".tracks.h5"
 FINGERPRINT_ATTR = "source_fingerprint"
@@ -81,9 +81,13 @@ class TrackSidecar:
         raise SidecarFormatError(f"{self.path}{' ' + where if where else ''}: {msg}")
 
     def _open(self, dataset: Dataset | None) -> None:
+        try:  # before anything is followed; then every attribute must be UTF-8 text where it is text
+            check_links(self.path, self.file)
+            self.attrs = read_attrs(str(self.path), self.file)
+        except DatasetFormatError as e:
+            raise SidecarFormatError(str(e)) from None
         if not isinstance(self.file.get("data"), h5py.Group) or "tracker" not in self.file.attrs:
             self._fail("", "not a track sidecar (expected a 'data' group and a 'tracker' attribute)")
-        self.attrs = dict(self.file.attrs)
         self.tracker = str(_text(self.attrs["tracker"]))
         if "views" not in self.attrs:
             self._fail("", "missing attribute 'views'")
@@ -113,6 +117,14 @@ class TrackSidecar:
 
     def _match(self, dataset: Dataset) -> None:
         """The sidecar must be the one made for `dataset`: its fingerprint, demos and views."""
+        source = self.attrs.get("source")
+        if self.fingerprint is None and source is not None and str(_text(source)) != dataset.path.name:
+            # Without a fingerprint, the file name the sidecar was made from is all that tells datasets apart.
+            self._fail(
+                "",
+                f"attribute 'source' names {_text(source)!r}, not {dataset.path.name!r}, and the sidecar records no "
+                f"'{FINGERPRINT_ATTR}' to show it was made for {dataset.path}; annotate {dataset.path} again",
+            )
         if self.fingerprint is not None and self.fingerprint != dataset.fingerprint():
             self._fail(
                 "",
