@@ -100,6 +100,10 @@ def require_upstream(upstream: dict[str, Path], kind: str, policy: str) -> Path:
             f"policy {policy!r} needs an upstream {kind!r} checkpoint (got {sorted(upstream) or 'none'}); "
             f"`anytraj benchmark` trains it, or pass one with --upstream {kind}=PATH"
         )
-    if not (Path(path) / "model.safetensors").exists():
-        raise FileNotFoundError(f"policy {policy!r}: the {kind!r} checkpoint {path} has no model.safetensors")
+    from anytraj.training.checkpoint import CheckpointError, check_folder
+
+    try:
+        check_folder(path)
+    except CheckpointError as e:
+        raise CheckpointError(f"policy {policy!r}: its upstream {kind!r} checkpoint: {e}") from None
     return Path(path)

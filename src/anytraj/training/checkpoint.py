@@ -43,8 +43,10 @@ TRAINING_STATE_FILE = "training_state.pt"
 RESERVED_KEYS = ("model_type", "model_config", "anytraj_version")
 
 
-class CheckpointError(ValueError):
-    """A checkpoint folder exists but does not describe a loadable model."""
+class CheckpointError(ValueError, FileNotFoundError):
+    """A checkpoint folder that cannot be loaded: missing, a file, without its config.json or weights, or
+    not describing a loadable model. A ValueError (bad input) and a FileNotFoundError (what was missing
+    a checkpoint raised before), so that callers catching either keep working."""
 
 
 # ----------------------------------------------------------------------------- registry
@@ -133,6 +135,42 @@ def atomic_folder(path: str | Path) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _stamps(folder: Path) -> dict[Path, int]:
+    """Every path under `folder` with its modification time (ns)."""
+    return {p: p.lstat().st_mtime_ns for p in folder.rglob("*")} if folder.is_dir() else {}
+
+
+@contextmanager
+def removed_on_failure(folder: str | Path) -> Iterator[Path]:
+    """Run what writes into the run folder `folder`; when it fails, remove what it created there (the
+    folder too, when it made it), never what was there before. A run that saved its resume checkpoint,
+    or was interrupted (Ctrl-C), keeps everything: `--resume` continues it."""
+    folder = Path(folder)
+    made = folder  # the outermost folder this run will create (--out a/b/run when a/ is new: a/)
+    while not made.parent.exists() and made.parent != made:
+        made = made.parent
+    existed, before = folder.exists(), _stamps(folder)
+    try:
+        yield folder
+    except Exception:
+        state = folder / "resume" / TRAINING_STATE_FILE
+        saved = state.exists() and before.get(state) != state.lstat().st_mtime_ns
+        if not saved:
+            _remove_new(made if not existed else folder, existed, before)
+        raise
+
+
+def _remove_new(folder: Path, existed: bool, before: dict[Path, int]) -> None:
+    if not existed:
+        shutil.rmtree(folder, ignore_errors=True)
+        return
+    for path in sorted(set(_stamps(folder)) - set(before), key=lambda p: len(p.parts), reverse=True):
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
 
 
 def copy_folder(source: str | Path, target: str | Path) -> None:
@@ -288,11 +326,7 @@ def save_checkpoint(directory: str | Path, model: nn.Module, extra: dict[str, An
 def read_config(directory: str | Path) -> dict[str, Any]:
     """The parsed config.json of a checkpoint folder, checked for the keys every checkpoint has."""
     directory = Path(directory)
-    if not directory.is_dir():
-        raise FileNotFoundError(f"checkpoint folder {directory} does not exist")
-    for name in (CONFIG_FILE, WEIGHTS_FILE):
-        if not (directory / name).is_file():
-            raise FileNotFoundError(f"checkpoint folder {directory} has no {name}")
+    check_folder(directory)
     try:
         config = json.loads((directory / CONFIG_FILE).read_text())
     except json.JSONDecodeError as e:
@@ -304,6 +338,19 @@ def read_config(directory: str | Path) -> dict[str, Any]:
     config_entry(config, directory / CONFIG_FILE, "model_type", str)
     config_entry(config, directory / CONFIG_FILE, "model_config", dict)
     return config
+
+
+def check_folder(directory: str | Path) -> None:
+    """Raise CheckpointError unless `directory` is a folder holding config.json and model.safetensors."""
+    directory = Path(directory)
+    expected = f"expected a checkpoint folder holding {CONFIG_FILE} and {WEIGHTS_FILE}"
+    if directory.is_file():
+        raise CheckpointError(f"{directory} is a file, {expected} (e.g. runs/tt/best)")
+    if not directory.is_dir():
+        raise CheckpointError(f"checkpoint folder {directory} does not exist ({expected})")
+    missing = [name for name in (CONFIG_FILE, WEIGHTS_FILE) if not (directory / name).is_file()]
+    if missing:
+        raise CheckpointError(f"checkpoint folder {directory} has no {' and no '.join(missing)} ({expected})")
 
 
 _MISSING = object()
@@ -352,7 +399,7 @@ def load_weights(directory: str | Path, model: nn.Module) -> None:
     directory = Path(directory)
     path = directory / WEIGHTS_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint folder {directory} has no {WEIGHTS_FILE}")
+        raise CheckpointError(f"checkpoint folder {directory} has no {WEIGHTS_FILE}")
     try:
         state = safetensors.torch.load_file(str(path))
         with safetensors.safe_open(str(path), framework="pt") as f:
@@ -389,8 +436,8 @@ def load_checkpoint(
 ) -> tuple[nn.Module, dict[str, Any]]:
     """Rebuild the model saved in `directory`; returns (model in eval mode on `device`, config.json).
 
-    Raises FileNotFoundError for a missing folder or file and CheckpointError (a ValueError)
-    for another model type than `expected_type`, a model_config with unknown fields, or
+    Raises CheckpointError (a ValueError and a FileNotFoundError) for a missing folder or file, a file
+    given as the folder, another model type than `expected_type`, a model_config with unknown fields, or
     weights that do not fit the model; every message names the folder.
     """
     directory = Path(directory)

@@ -194,7 +194,7 @@ def load_run_track_transformer(meta: dict[str, Any], path: Path, required: bool)
             f"policy's run folder {run_dir}; only a track transformer inside it is loaded"
         )
     if not (track_dir / WEIGHTS_FILE).exists():
-        raise FileNotFoundError(f"{path}: its track transformer {track_dir} is missing (the run folder should hold it)")
+        raise CheckpointError(f"{path}: its track transformer {track_dir} is missing (the run folder should hold it)")
     track_model, _ = load_track_transformer(track_dir)
     return track_model
 

@@ -339,6 +339,6 @@ def _load_run_video_model(meta: dict[str, Any], path: Path):
         raise CheckpointError(f"{where}: field 'video_model' ({entry!r}) resolves to {folder}, outside the policy's "
                               f"run folder {run_dir}; only a video model inside it is loaded")  # fmt: skip
     if not (folder / WEIGHTS_FILE).exists():
-        raise FileNotFoundError(f"{path}: its video model {folder} is missing (the run folder should hold it)")
+        raise CheckpointError(f"{path}: its video model {folder} is missing (the run folder should hold it)")
     model, _ = load_video_model(folder)
     return model
