@@ -22,7 +22,7 @@ def check_track_training(args: argparse.Namespace, views: list[str] | None, over
     from anytraj.data.format import Dataset
     from anytraj.data.splits import split_demos
     from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
-    from anytraj.models.configuration_track_transformer import config_from_preset
+    from anytraj.models.configuration_track_transformer import PRESETS, TrackTransformerConfig, config_from_preset
 
     with Dataset(args.dataset) as ds, TrackSidecar(sidecar_path(args.dataset), ds) as sidecar:
         views = views or ds.views()
@@ -32,7 +32,13 @@ def check_track_training(args: argparse.Namespace, views: list[str] | None, over
         demos = split_demos(ds, "train")[: args.max_train_episodes]
         demos += ds.mask("valid") if "valid" in ds.splits() else []
         sidecar.check_values(demos, views)
-        image_size = ds.episode(ds.demo_names[0], keys=[f"{views[0]}_rgb"]).obs[f"{views[0]}_rgb"].shape[1]
+        image_size = ds.image_size(views, demos)  # square frames of one size, or refused naming the episode
+    patch = {**PRESETS.get(args.preset, {}), **overrides}.get("patch_size", TrackTransformerConfig.patch_size)
+    if isinstance(patch, int) and patch > 0 and image_size % patch:
+        raise ValueError(
+            f"{args.dataset} obs/{views[0]}_rgb: frames are {image_size} px, expected a multiple of the track "
+            f"transformer's patch_size {patch} (--preset {args.preset} / --set patch_size=...)"
+        )
     try:  # text_dim: MiniLM's; the text encoder is loaded only once training starts
         config_from_preset(args.preset, **{"image_size": image_size, "text_dim": 384, **overrides})
     except (TypeError, ValueError) as e:
@@ -86,12 +92,14 @@ def upstream_checkpoints(args: argparse.Namespace) -> dict[str, Path]:
                 f"--tracks-ckpt {args.tracks_ckpt} and --upstream track_transformer={known} disagree; pass one"
             )
         upstream["track_transformer"] = args.tracks_ckpt
+    from anytraj.training.checkpoint import CheckpointError, check_folder
+
     for kind, path in upstream.items():  # contradictions first, then what exists
-        if not path.is_dir():
-            flag = (
-                "--tracks-ckpt" if kind == "track_transformer" and path == args.tracks_ckpt else f"--upstream {kind}="
-            )
-            raise FileNotFoundError(f"{flag}{'' if flag.endswith('=') else ' '}{path}: no such checkpoint folder")
+        try:
+            check_folder(path)
+        except CheckpointError as e:
+            tracks = kind == "track_transformer" and path == args.tracks_ckpt
+            raise CheckpointError(f"{'--tracks-ckpt' if tracks else f'--upstream {kind}='}: {e}") from None
     return upstream
 
 

@@ -23,9 +23,16 @@ import numpy as np
 
 from anytraj.data.format import Dataset, libero_import_hint
 from anytraj.data.policy_windows import Normalizer, proprio_of
+from anytraj.data.splits import split_demos
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.text.encoder import TextEncoderConfig, embed_instructions
-from anytraj.training.checkpoint import CheckpointError, load_checkpoint, read_config, register_model
+from anytraj.training.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    read_config,
+    register_model,
+    removed_on_failure,
+)
 from anytraj.training.config import TrainConfig
 from anytraj.training.loop import TrainResult, train
 from anytraj.training.rng import preserved_global_state
@@ -140,9 +147,11 @@ def labeled_demos(ds: Dataset, labeled_per_task: int | None) -> list[str]:
     if ds.libero_as_published:  # every demo would count as labeled, on upside-down frames
         raise ValueError(libero_import_hint(ds.path))
     if "labeled" in ds.splits():
-        labeled = ds.mask("labeled")
+        labeled = split_demos(ds, "labeled")  # refuses an empty split
     else:
         labeled = [d for d in ds.demo_names if ds.attrs(d)["has_actions"]]
+        if not labeled:
+            raise ValueError(f"{ds.path}: no action-labeled episode (has_actions) to train a policy on")
     per_task: dict[str, list[str]] = {}
     for demo in labeled:
         per_task.setdefault(str(ds.attrs(demo)["task"]), []).append(demo)
@@ -171,7 +180,7 @@ def training_data(
         episodes = [ds.episode(d, keys=list(needs.proprio_keys)) for d in demos]  # actions + proprio, no images
         actions = np.concatenate([ep.actions for ep in episodes])
         proprio = np.concatenate([proprio_of(ep.obs, needs.proprio_keys) for ep in episodes])
-        image_size = ds.episode(demos[0], keys=[f"{views[0]}_rgb"]).obs[f"{views[0]}_rgb"].shape[1]
+        image_size = ds.image_size(views, demos)  # square frames of one size, or refused naming the episode
         instructions = sorted({ep.instruction for ep in episodes})
         tasks = sorted({ep.task for ep in episodes})
         env_args = json.loads(json.dumps(ds.env_args))
@@ -206,13 +215,17 @@ def train_policy(
     needs = spec.policy_cls.needs(spec.policy_cls.config_class.from_dict(fields))
     upstream = {k: Path(v) for k, v in (upstream or {}).items()}
     out = Path(train_cfg.out_dir)
-    with preserved_global_state():
+    with removed_on_failure(out), preserved_global_state():  # a failed run leaves no half-made run folder
         data = training_data(dataset, needs, out, labeled_per_task, text_cfg, train_cfg.progress, train_cfg.seed)
         shapes = spec.policy_cls.shape_overrides(data)
 
         def make_config(**derived: Any) -> Any:
             # dataset shapes, then what the policy derives (e.g. from its upstream), then the caller's fields
-            return spec.policy_cls.config_class.from_dict({**shapes, **derived, **fields})
+            try:
+                return spec.policy_cls.config_class.from_dict({**shapes, **derived, **fields})
+            except (TypeError, ValueError) as e:  # the fields alone were checked: the dataset's shapes do not fit
+                key = f"obs/{data.views[0]}_rgb"
+                raise ValueError(f"{data.dataset} {key} ({data.image_size} px frames): policy {name!r}: {e}") from e
 
         policy, train_set, extra = spec.policy_cls.build_training(make_config, data, upstream)
         meta = {

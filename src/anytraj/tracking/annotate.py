@@ -123,32 +123,61 @@ def annotate(
     cfg_json = json.dumps(asdict(cfg), sort_keys=True)
 
     parts = out.with_name(out.name + ".parts").resolve()  # absolute, as the dataset: for Ray workers
-    stamp = parts / "config.json"
-    if stamp.exists() and stamp.read_text() != cfg_json:
-        if any(parts.glob("demo_*.h5")):
-            raise ValueError(
-                f"{parts} holds an interrupted annotation with other options; delete it or use the same ones"
-            )
-        stamp.unlink()  # a run that failed before finishing any episode: nothing to resume
-    parts.mkdir(parents=True, exist_ok=True)
-    stamp.write_text(cfg_json)
+    made, tmps = not parts.exists(), set(parts.glob("*.tmp-*"))  # what was there is never removed
+    try:
+        stamp = parts / "config.json"
+        if stamp.exists() and stamp.read_text() != cfg_json:
+            if any(parts.glob("demo_*.h5")):
+                raise ValueError(
+                    f"{parts} holds an interrupted annotation with other options; delete it or use the same ones"
+                )
+            stamp.unlink()  # a run that failed before finishing any episode: nothing to resume
+        parts.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(cfg_json)
 
-    todo = [d for d in demos if not _part_ok(parts / f"{d}.h5", views)]
-    bar = tqdm(
-        total=len(demos),
-        initial=len(demos) - len(todo),
-        desc=f"annotate ({cfg.tracker})",
-        unit="ep",
-        disable=not progress,
-    )
-    # In this process, on spawned workers or as Ray tasks; none outlives this one, however it ends.
-    jobs = [(str(dataset.resolve()), d, cfg_json, str(parts / f"{d}.h5")) for d in todo]
-    for _ in map_unordered(_annotate_episode, jobs, workers=workers, backend=backend, ray_address=ray_address):
-        bar.update(1)
-    bar.close()
-    _merge(out, parts, demos, dataset, cfg, fingerprint)
+        todo = [d for d in demos if not _part_ok(parts / f"{d}.h5", views)]
+        bar = tqdm(
+            total=len(demos),
+            initial=len(demos) - len(todo),
+            desc=f"annotate ({cfg.tracker})",
+            unit="ep",
+            disable=not progress,
+        )
+        # In this process, on spawned workers or as Ray tasks; none outlives this one, however it ends.
+        jobs = [(str(dataset.resolve()), d, cfg_json, str(parts / f"{d}.h5")) for d in todo]
+        for _ in map_unordered(_annotate_episode, jobs, workers=workers, backend=backend, ray_address=ray_address):
+            bar.update(1)
+        bar.close()
+        _merge(out, parts, demos, dataset, cfg, fingerprint)
+    except BaseException as e:
+        _remove_own(parts, made and not isinstance(e, KeyboardInterrupt), tmps)  # Ctrl-C: keep what resumes
+        raise
     shutil.rmtree(parts)
     return out
+
+
+def _remove_own(parts: Path, whole: bool, tmps: set[Path]) -> None:
+    """After a failed run: the parts folder when this run made it (`whole`), else only the temporary
+    files it left (those not in `tmps`, whose writer is gone); finished parts of an earlier run stay."""
+    if whole:
+        shutil.rmtree(parts, ignore_errors=True)
+        return
+    for tmp in set(parts.glob("*.tmp-*")) - tmps:
+        pid = tmp.name.rsplit(".tmp-", 1)[1]
+        if not pid.isdigit() or int(pid) == os.getpid() or not _pid_alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    except OSError:
+        return False
+    return True
 
 
 def check_annotate_args(cfg: AnnotateConfig, workers: int = 1) -> None:

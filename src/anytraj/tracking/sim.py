@@ -270,6 +270,12 @@ class SimTracker(Tracker):
             found = "no states" if states is None else f"{len(states)} states"
             raise ValueError(f"{context.source}: video has {len(video)} frames but the episode has {found}")
         env = self._scene_for(context)
+        width = len(env.get_state())  # the rebuilt model's state size
+        if states.ndim != 2 or states.shape[1] != width:
+            raise ValueError(
+                f"{context.source}: states: expected (T, {width}) simulator states for this scene's model, "
+                f"found {tuple(states.shape)}"
+            )
         if (env.height, env.width) != video.shape[1:3]:
             raise ValueError(
                 f"{context.source}: video is {video.shape[1:3]}, the scene renders {(env.height, env.width)}"

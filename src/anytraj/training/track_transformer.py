@@ -18,7 +18,7 @@ from anytraj.data.track_windows import TrackWindowDataset, WindowConfig
 from anytraj.models import TRACK_TRANSFORMER_TYPE, TrackTransformer
 from anytraj.models.configuration_track_transformer import config_from_preset
 from anytraj.text.encoder import TextEncoderConfig, embed_instructions
-from anytraj.training.checkpoint import load_checkpoint
+from anytraj.training.checkpoint import load_checkpoint, removed_on_failure
 from anytraj.training.config import TrainConfig
 from anytraj.training.loop import TrainResult, train
 from anytraj.training.rng import preserved_global_state
@@ -67,40 +67,41 @@ def train_track_transformer(
         train_demos = train_demos[:max_train_episodes]
         instructions = sorted({str(ds.attrs(d)["instruction"]) for d in ds.demo_names})
         views = views or ds.views()
-        image_size = ds.episode(ds.demo_names[0], keys=[f"{views[0]}_rgb"]).obs[f"{views[0]}_rgb"].shape[1]
-    out = Path(train_cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    embeddings = embed_instructions(instructions, text_cfg, cache_path=out / "text_cache.json")
-    text_dim = len(next(iter(embeddings.values())))
-    model_cfg = config_from_preset(preset, image_size=image_size, text_dim=text_dim, **(model_overrides or {}))
-    window_cfg = window_cfg or WindowConfig(
-        num_points=model_cfg.num_points, horizon=model_cfg.horizon, augment=True, seed=train_cfg.seed
-    )
-    if (window_cfg.num_points, window_cfg.horizon) != (model_cfg.num_points, model_cfg.horizon):
-        raise ValueError(f"window {window_cfg} does not match the model's num_points/horizon")
-    train_set = TrackWindowDataset(dataset, train_demos, embeddings, window_cfg, views=views, tracks=tracks)
-    valid_set = None
-    if valid_demos:
-        valid_window = WindowConfig(**{**asdict(window_cfg), "augment": False})
-        valid_set = TrackWindowDataset(dataset, valid_demos, embeddings, valid_window, views=views, tracks=tracks)
-    with preserved_global_state():  # the caller's RNG is left as it was
-        torch.manual_seed(train_cfg.seed)  # same seed, same initial weights
-        model = TrackTransformer(model_cfg)
-    extra = {
-        "preset": preset,
-        "dataset": {
-            "path": str(dataset),
-            "views": views,
-            "image_size": image_size,
-            "train_episodes": len(train_demos),
-            "valid_episodes": len(valid_demos),
-            "tasks": sorted(set(train_set.tasks.values())),
-        },
-        "text_encoder": asdict(text_cfg),
-        "window": asdict(window_cfg),
-        "train": train_cfg.to_dict(),
-    }
-    return train(model, train_set, valid_set, train_cfg, checkpoint_extra=extra, resume=resume, on_step=on_step)
+        image_size = ds.image_size(views, train_demos + valid_demos)  # square, one size, or refused
+    with removed_on_failure(train_cfg.out_dir):  # a failed run leaves no half-made run folder behind
+        out = Path(train_cfg.out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        embeddings = embed_instructions(instructions, text_cfg, cache_path=out / "text_cache.json")
+        text_dim = len(next(iter(embeddings.values())))
+        model_cfg = config_from_preset(preset, image_size=image_size, text_dim=text_dim, **(model_overrides or {}))
+        window_cfg = window_cfg or WindowConfig(
+            num_points=model_cfg.num_points, horizon=model_cfg.horizon, augment=True, seed=train_cfg.seed
+        )
+        if (window_cfg.num_points, window_cfg.horizon) != (model_cfg.num_points, model_cfg.horizon):
+            raise ValueError(f"window {window_cfg} does not match the model's num_points/horizon")
+        train_set = TrackWindowDataset(dataset, train_demos, embeddings, window_cfg, views=views, tracks=tracks)
+        valid_set = None
+        if valid_demos:
+            valid_window = WindowConfig(**{**asdict(window_cfg), "augment": False})
+            valid_set = TrackWindowDataset(dataset, valid_demos, embeddings, valid_window, views=views, tracks=tracks)
+        with preserved_global_state():  # the caller's RNG is left as it was
+            torch.manual_seed(train_cfg.seed)  # same seed, same initial weights
+            model = TrackTransformer(model_cfg)
+        extra = {
+            "preset": preset,
+            "dataset": {
+                "path": str(dataset),
+                "views": views,
+                "image_size": image_size,
+                "train_episodes": len(train_demos),
+                "valid_episodes": len(valid_demos),
+                "tasks": sorted(set(train_set.tasks.values())),
+            },
+            "text_encoder": asdict(text_cfg),
+            "window": asdict(window_cfg),
+            "train": train_cfg.to_dict(),
+        }
+        return train(model, train_set, valid_set, train_cfg, checkpoint_extra=extra, resume=resume, on_step=on_step)
 
 
 def load_track_transformer(checkpoint: str | Path) -> tuple[TrackTransformer, dict[str, Any]]:
