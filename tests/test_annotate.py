@@ -120,3 +120,48 @@ def test_video_without_instruction_is_rejected_before_writing(tmp_path):
     with pytest.raises(ValueError, match="instruction"):
         import_videos(folder, tmp_path / "out.h5", progress=False)
     assert not (tmp_path / "out.h5").exists()
+
+
+def _fail_on(monkeypatch, demo: str, error: BaseException) -> None:
+    """Make tracking `demo` fail with `error` (after its part's temporary file was created)."""
+    import anytraj.tracking.annotate as module
+    from anytraj.tracking.sampling import sample_and_track as real
+
+    def sample_and_track(tracker, video, context, *args):
+        if f" {demo} " in context.source:
+            raise error
+        return real(tracker, video, context, *args)
+
+    monkeypatch.setattr(module, "sample_and_track", sample_and_track)
+
+
+LK_CFG = AnnotateConfig(tracker="lk", sampling=SamplingConfig(grid_size=4, num_points=8))
+
+
+def test_a_failed_annotate_removes_the_parts_folder_it_made(tiny_dataset, tmp_path, monkeypatch):
+    out = tmp_path / "t.tracks.h5"
+    _fail_on(monkeypatch, "demo_2", ValueError("bad episode"))
+    with pytest.raises(ValueError, match="bad episode"):
+        annotate(tiny_dataset, LK_CFG, out=out, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_failed_annotate_keeps_an_earlier_runs_parts_and_removes_only_its_own_temporaries(
+    tiny_dataset, tmp_path, monkeypatch
+):
+    out = tmp_path / "t.tracks.h5"
+    parts = Path(f"{out}.parts")
+    parts.mkdir()  # as an earlier, interrupted run left it
+    _fail_on(monkeypatch, "demo_2", ValueError("bad episode"))
+    with pytest.raises(ValueError, match="bad episode"):
+        annotate(tiny_dataset, LK_CFG, out=out, progress=False)
+    assert sorted(p.name for p in parts.iterdir()) == ["config.json", "demo_0.h5", "demo_1.h5"]
+    stale = parts / "demo_3.h5.tmp-999999999"  # what another, earlier run left: not this run's to remove
+    stale.write_bytes(b"")
+    _fail_on(monkeypatch, "demo_3", ValueError("bad episode"))
+    with pytest.raises(ValueError, match="bad episode"):
+        annotate(tiny_dataset, LK_CFG, out=out, progress=False)
+    assert sorted(p.name for p in parts.iterdir()) == ["config.json", "demo_0.h5", "demo_1.h5", "demo_2.h5", stale.name]
+    monkeypatch.undo()
+    annotate(tiny_dataset, LK_CFG, out=out, progress=False)  # resumes, and finishes
+    assert out.is_file() and not parts.exists()

@@ -230,3 +230,41 @@ def test_an_atm_policy_without_its_track_transformer_entry_is_refused(bc_checkpo
         load_policy(folder)
     _edit(folder, _set("track_transformer", "../track_transformer"))
     assert load_policy(folder).track_model is not None
+
+
+# ----------------------------------------------------------------------------- unusable folders
+
+
+def test_checkpoint_error_is_a_value_error_and_a_file_not_found_error():
+    error = CheckpointError("runs/tt/best has no config.json")
+    assert isinstance(error, ValueError) and isinstance(error, FileNotFoundError)
+    assert str(error) == "runs/tt/best has no config.json"
+
+
+@pytest.mark.parametrize("remove", ["config.json", "model.safetensors", "both", "folder"])
+def test_every_unusable_checkpoint_folder_raises_checkpoint_error(tmp_path, remove):
+    folder = save_checkpoint(tmp_path / "ckpt", _Tiny(_Config()))
+    if remove == "folder":
+        shutil.rmtree(folder)
+    for name in {"both": ["config.json", "model.safetensors"]}.get(remove, [remove]):
+        (folder / name).unlink(missing_ok=True)
+    expected = {"folder": "does not exist", "both": "no config.json and no model.safetensors"}.get(remove, remove)
+    for load in (read_config, load_checkpoint):
+        with pytest.raises(CheckpointError, match=expected):
+            load(folder)
+
+
+def test_a_file_given_as_checkpoint_folder_says_so(tmp_path):
+    path = tmp_path / "tiny.h5"
+    path.write_bytes(b"\x89HDF")
+    with pytest.raises(CheckpointError, match=r"tiny\.h5 is a file, expected a checkpoint folder holding config\.json"):
+        load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="is a file"):
+        load_policy(path)
+
+
+def test_weights_missing_when_loaded_raise_checkpoint_error(tmp_path):
+    folder = save_checkpoint(tmp_path / "ckpt", _Tiny(_Config()))
+    (folder / "model.safetensors").unlink()
+    with pytest.raises(CheckpointError, match=r"has no model\.safetensors"):
+        load_weights(folder, _Tiny(_Config()))

@@ -674,6 +674,259 @@ for argv, expect in BENCH_ARGVS:
                                 *(["--dataset", str(ws.dataset)] if argv[0] == "tracking" else [])], expect)  # fmt: skip
 
 
+# --- Reliability II: what the external fuzz campaign found accepted, or refused with a traceback ----
+
+
+def frames(size: tuple[int, int], demos: tuple[str, ...] = (D0, D1, D2, "data/demo_3"),
+           views: tuple[str, ...] = ("agentview", "eye_in_hand")) -> Callable[[h5py.File], None]:  # fmt: skip
+    """Replace the frames of `views` in `demos` by black ones of `size` (H, W), the same length."""
+
+    def fn(f: h5py.File) -> None:
+        for demo in demos:
+            for view in views:
+                key = f"{demo}/obs/{view}_rgb"
+                rewrite(f, key, np.zeros((len(f[key]), *size, 3), np.uint8))
+
+    return fn
+
+
+def with_tracks(ws: Workspace, mutate: Callable[[h5py.File], object]) -> Path:
+    """The dataset broken by `mutate`, with its (still matching) sidecar next to it."""
+    ws.tracks  # noqa: B018
+    return edit(ws.dataset, mutate)
+
+
+def train_tracks_on(mutate: Callable[[h5py.File], object]) -> Callable[[Workspace], list[str]]:
+    def build(ws: Workspace) -> list[str]:
+        with_tracks(ws, mutate)
+        return train_tracks(ws, ws.tracks)
+
+    return build
+
+
+def train_policy_on(mutate: Callable[[h5py.File], object], policy: str = "bc") -> Callable[[Workspace], list[str]]:
+    def build(ws: Workspace) -> list[str]:
+        edit(ws.dataset, mutate)
+        return ["train-policy", str(ws.dataset), "--out", ws.out("run"), *TRAIN_POLICY, "--policy", policy]
+
+    return build
+
+
+def empty(split: str) -> Callable[[h5py.File], None]:
+    return lambda f: rewrite(f, f"mask/{split}", np.array([], dtype="S1"))
+
+
+# Episodes whose frames differ in size, and empty splits: a traceback from the training loop before.
+case("train-tracks-one-episode-smaller-frames", train_tracks_on(frames((32, 32), (D1,))),
+     "tiny.h5", "demo_1", "obs/agentview_rgb", "64x64")  # fmt: skip
+case("train-tracks-one-view-smaller-frames", train_tracks_on(frames((32, 32), views=("eye_in_hand",))),
+     "tiny.h5", "demo_0", "obs/eye_in_hand_rgb")  # fmt: skip
+case("train-tracks-last-episode-larger-frames", train_tracks_on(frames((96, 96), ("data/demo_3",))),
+     "tiny.h5", "demo_3", "obs/agentview_rgb")  # fmt: skip
+case("train-policy-labeled-episode-larger-frames", train_policy_on(frames((96, 96), (D2,))),
+     "tiny.h5", "demo_2", "obs/agentview_rgb")  # fmt: skip
+case("train-tracks-empty-train-split", train_tracks_on(empty("train")), "tiny.h5", "mask/train", "empty")
+case("train-tracks-empty-train-split-no-valid",
+     train_tracks_on(lambda f: (empty("train")(f), f.__delitem__("mask/valid"))), "tiny.h5", "mask/train")  # fmt: skip
+case("train-policy-empty-labeled-split", train_policy_on(empty("labeled")), "tiny.h5", "mask/labeled", "empty")
+case("eval-tracks-empty-valid-split",
+     lambda ws: [*eval_tracks(ws, ws.tracks), "--split", "valid"], "tiny.h5", "mask/valid", "empty")  # fmt: skip
+case("eval-offline-empty-valid-split",
+     lambda ws: ["eval-offline", str(ws.policy), str(ws.dataset), "--split", "valid", "--quiet"],
+     "tiny.h5", "mask/valid", "empty")  # fmt: skip
+
+
+# Text that is not UTF-8, episode names that are not demo_<int>, simulator states of the wrong width:
+# raw library text, or a message without the file and episode, before.
+def text_attr(key: str, value: bytes, vlen: bool = False) -> Callable[[h5py.File], None]:
+    """`key` ("group:attr") set to bytes that are not UTF-8: fixed-length, or a UTF-8-tagged string (vlen)."""
+    group, attr = key.split(":")
+
+    def fn(f: h5py.File) -> None:
+        if vlen:
+            f[group].attrs.create(attr, value, dtype=h5py.string_dtype("utf-8"))
+        else:
+            f[group].attrs[attr] = np.bytes_(value)
+
+    return fn
+
+
+def renamed(new: str, old: str = "demo_3") -> Callable[[h5py.File], None]:
+    """Episode `old` renamed to `new`, in data/ and in every split (so that only the name is wrong)."""
+
+    def fn(f: h5py.File) -> None:
+        f.move(f"data/{old}", f"data/{new}")
+        for split in list(f["mask"]):
+            names = list(f["mask"][split][()])
+            if old.encode() in names:
+                rewrite(f, f"mask/{split}", np.array([new.encode() if n == old.encode() else n for n in names]))
+
+    return fn
+
+
+def states_width(S: int, demos: tuple[str, ...]) -> Callable[[h5py.File], None]:
+    def fn(f: h5py.File) -> None:
+        for demo in demos:
+            rewrite(f, f"{demo}/states", np.zeros((len(f[f"{demo}/states"]), S)))
+
+    return fn
+
+
+ALL = (D0, D1, D2, "data/demo_3")
+RELIABILITY_BREAKS: dict[str, tuple[Callable[[h5py.File], object], tuple[str, ...]]] = {
+    "instruction-not-utf8": (text_attr(f"{D1}:instruction", b"\xff\xfepick"), ("demo_1", "instruction", "UTF-8")),
+    "task-not-utf8-vlen": (text_attr(f"{D2}:task", b"re\xe9ch", vlen=True), ("demo_2", "task", "UTF-8")),
+    "extra-demo-attr-not-utf8": (text_attr(f"{D1}:note", b"\x80"), ("demo_1", "note", "UTF-8")),
+    "sim-attr-not-utf8": (text_attr(f"{D2}/sim:cameras", b"agentview=\xff"), ("demo_2", "sim/cameras", "UTF-8")),
+    "states-spec-not-utf8": (text_attr(f"{D1}/states:spec", b"\xc3\x28"), ("demo_1", "states/spec", "UTF-8")),
+    "data-attr-not-utf8": (text_attr("data:anytraj_version", b"0.\xff"), ("data", "anytraj_version", "UTF-8")),
+    "split-name-not-utf8": (lambda f: rewrite(f, "mask/train", np.array([b"demo_0", b"demo_\xff"])), ("mask/train", "UTF-8")),
+    "demo-named-episode": (renamed("episode_3"), ("data/episode_3", "demo_<int>")),
+    "demo-named-demo-x": (renamed("demo_x"), ("data/demo_x", "demo_<int>")),
+    "demo-leading-zero": (renamed("demo_03"), ("data/demo_03", "demo_<int>")),
+    "demo-negative": (renamed("demo_-3"), ("data/demo_-3", "demo_<int>")),
+    "demo-trailing-space": (renamed("demo_3 "), ("data/demo_3 ", "demo_<int>")),
+    "states-one-episode-wider": (states_width(40, (D1,)), ("demo_1", "states", "39")),
+    "states-one-episode-narrower": (states_width(12, ("data/demo_3",)), ("demo_3", "states", "12")),
+    "states-one-column": (states_width(1, (D2,)), ("demo_2", "states")),
+    "extrinsics-nan": (lambda f: f[f"{D1}/sim/agentview/extrinsics"].__setitem__((3, 0, 0), np.nan), ("demo_1", "sim/agentview/extrinsics", "finite")),
+    "extrinsics-inf": (lambda f: f[f"{D2}/sim/eye_in_hand/extrinsics"].__setitem__((0, 2, 3), np.inf), ("demo_2", "sim/eye_in_hand/extrinsics", "finite")),
+    "intrinsics-nan": (lambda f: f[f"{D1}/sim/agentview/intrinsics"].__setitem__((0, 0), np.nan), ("demo_1", "sim/agentview/intrinsics", "finite")),
+    "scene-nan": (lambda f: f[f"{D2}/sim/scene/body_pos"].__setitem__((1, 1), np.nan), ("demo_2", "sim/scene/body_pos", "finite")),
+    "extrinsics-3x4": (lambda f: rewrite(f, f"{D1}/sim/agentview/extrinsics", np.zeros((66, 3, 4))), ("demo_1", "sim/agentview/extrinsics", "(66, 4, 4)")),
+    "intrinsics-4x4": (lambda f: rewrite(f, f"{D2}/sim/agentview/intrinsics", np.eye(4)), ("demo_2", "sim/agentview/intrinsics", "(3, 3)")),
+}  # fmt: skip
+for name, (mutate, expect) in RELIABILITY_BREAKS.items():
+    case(f"dataset-{name}", info(mutate), "tiny.h5", *expect)
+SIM = ["--grid-size", "4", "--num-points", "8", "--quiet"]
+for name in ("instruction-not-utf8", "demo-named-demo-x", "sim-attr-not-utf8", "extrinsics-nan"):
+    mutate, expect = RELIABILITY_BREAKS[name]
+    case(f"annotate-{name}", lambda ws, m=mutate: ["annotate", str(edit(ws.dataset, m)), *SIM], "tiny.h5", *expect)
+case("annotate-sim-states-all-wider", lambda ws: ["annotate", str(edit(ws.dataset, states_width(40, ALL))), *SIM],
+     "tiny.h5", "demo_0", "states", "39")  # fmt: skip
+case("train-tracks-demo-named-demo-x", train_tracks_on(renamed("demo_x")), "tiny.h5", "data/demo_x")
+case("train-policy-instruction-not-utf8", train_policy_on(text_attr(f"{D0}:instruction", b"\xff")),
+     "tiny.h5", "demo_0", "instruction")  # fmt: skip
+
+
+# HDF5 links: a missing target read as "found a group"; one to a file outside the folder followed silently.
+def link(key: str, target: str, path: str = "/x", make: str | None = None) -> Callable[[Workspace], Path]:
+    """Replace `key` of the dataset by an external link to `target`:`path`; `make` (a path relative to the
+    case's folder) first gets a file holding the data that was there as /x."""
+
+    def build(ws: Workspace) -> Path:
+        def fn(f: h5py.File) -> None:
+            if make is not None:
+                with h5py.File(ws.root / make, "w") as g:
+                    f.copy(f[key], g, name="x")
+            del f[key]
+            f[key] = h5py.ExternalLink(target, path)
+
+        return edit(ws.dataset, fn)
+
+    return build
+
+
+def outside(ws: Workspace, name: str = "outside.h5") -> str:
+    return str(ws.root.parent / name)
+
+
+LINK_BREAKS: dict[str, tuple[Callable[[Workspace], Path], tuple[str, ...]]] = {
+    "external-link-missing-file": (link(f"{D1}/obs/ee_pos", "missing.h5"), ("data/demo_1/obs/ee_pos", "missing.h5", "does not exist")),
+    "external-link-missing-object": (link(f"{D1}/states", "part.h5", "/nope", make="part.h5"), ("data/demo_1/states", "part.h5", "/nope")),
+    "external-link-missing-demo-file": (link("data/demo_3", "demos/demo_3.h5"), ("data/demo_3", "demo_3.h5", "does not exist")),
+    "external-link-missing-split-file": (link("mask/train", "splits.h5"), ("mask/train", "splits.h5")),
+    "soft-link-dangling": (lambda ws: edit(ws.dataset, lambda f: (f.__delitem__(f"{D1}/states"), f.__setitem__(f"{D1}/states", h5py.SoftLink("/nowhere")))), ("data/demo_1/states", "/nowhere")),
+    "external-link-outside-absolute": (lambda ws: link(f"{D1}/obs/ee_pos", outside(ws), make="../outside.h5")(ws), ("data/demo_1/obs/ee_pos", "outside.h5", "outside")),
+    "external-link-outside-relative": (link(f"{D2}/actions", "../outside.h5", make="../outside.h5"), ("data/demo_2/actions", "../outside.h5", "outside")),
+    "external-link-outside-whole-demo": (lambda ws: link("data/demo_3", outside(ws, "demo.h5"), make="../demo.h5")(ws), ("data/demo_3", "demo.h5", "outside")),
+    "external-link-to-etc": (link(f"{D1}/obs/ee_pos", "/etc/hostname"), ("data/demo_1/obs/ee_pos", "/etc/hostname", "outside")),
+}  # fmt: skip
+for name, (breaker, expect) in LINK_BREAKS.items():
+    case(f"dataset-{name}", lambda ws, b=breaker: ["info", str(b(ws))], "tiny.h5", *expect)
+case("annotate-external-link-outside",
+     lambda ws: ["annotate", str(LINK_BREAKS["external-link-outside-relative"][0](ws)), *LK], "tiny.h5", "outside")  # fmt: skip
+case("train-policy-external-link-missing",
+     lambda ws: ["train-policy", str(link(f"{D0}/actions", "gone.h5")(ws)), "--out", ws.out("run"), *TRAIN_POLICY],
+     "tiny.h5", "data/demo_0/actions", "gone.h5")  # fmt: skip
+
+
+def sidecar_link(key: str, target: str, make: bool) -> Callable[[Workspace], Path]:
+    def build(ws: Workspace) -> Path:
+        def fn(f: h5py.File) -> None:
+            if make:
+                with h5py.File(ws.root.parent / "tracks.h5", "w") as g:
+                    f.copy(f[key], g, name="x")
+            del f[key]
+            f[key] = h5py.ExternalLink(target, "/x")
+
+        return edit(ws.tracks, fn)
+
+    return build
+
+
+for name, breaker, expect in [
+    ("external-link-outside", sidecar_link(f"{S2}/tracks", "../tracks.h5", True), "outside"),
+    ("external-link-missing", sidecar_link(f"{S0}/vis", "vis.h5", False), "does not exist"),
+]:
+    case(f"sidecar-{name}-viz-tracks", lambda ws, b=breaker: viz_tracks(ws, b(ws)), "tiny.tracks.h5", expect)
+
+
+# Images the models cannot read (odd sizes, not square), and a legacy sidecar of another dataset: accepted.
+case("train-tracks-frames-not-a-patch-multiple", train_tracks_on(frames((60, 60))),
+     "tiny.h5", "obs/agentview_rgb", "patch_size")  # fmt: skip
+case("train-tracks-frames-72px", train_tracks_on(frames((72, 72))), "tiny.h5", "obs/agentview_rgb", "patch_size 16")
+case(
+    "train-tracks-frames-not-square",
+    train_tracks_on(frames((64, 48))),
+    "tiny.h5",
+    "demo_0",
+    "obs/agentview_rgb",
+    "square",
+)
+case("train-tracks-frames-tall", train_tracks_on(frames((80, 64))), "tiny.h5", "demo_0", "square")
+case("train-policy-frames-not-square", train_policy_on(frames((64, 48))), "tiny.h5", "demo_0", "square")
+case("train-policy-atm-frames-not-a-patch-multiple",
+     lambda ws: ["train-policy", str(edit(ws.dataset, frames((60, 60)))), "--out", ws.out("run"), *TRAIN_POLICY,
+                 "--tracks-ckpt", str(ws.tt)],
+     "tiny.h5", "obs/agentview_rgb", "patch_size")  # fmt: skip
+
+
+def legacy_sidecar(source: str, other: bool = True) -> Callable[[Workspace], Path]:
+    """A sidecar written before fingerprints (none recorded), made from `source`, next to tiny.h5 (whose
+    collection seed `other` changes)."""
+
+    def build(ws: Workspace) -> Path:
+        edit(ws.tracks, lambda f: (f.attrs.__delitem__("source_fingerprint"), f.attrs.__setitem__("source", source)))
+        if other:
+            other_dataset(ws)
+        return ws.tracks
+
+    return build
+
+
+for name, breaker in [("legacy-of-another-dataset", legacy_sidecar("mw10.h5")),
+                      ("legacy-of-another-file-same-content", legacy_sidecar("copy.h5", other=False))]:  # fmt: skip
+    for command in ("viz-tracks", "eval-tracks", "train-tracks"):
+        case(f"sidecar-{name}-{command}", lambda ws, b=breaker, r=SIDECAR_COMMANDS[command]: r(ws, b(ws)),
+             "tiny.tracks.h5", "source", "tiny.h5")  # fmt: skip
+
+
+# A dataset file given where a checkpoint folder is expected: "folder ... does not exist" before.
+for command in ("eval-tracks", "viz-predict", "eval", "eval-offline"):
+    run = ckpt_command(command)
+    case(f"ckpt-a-dataset-file-{command}", lambda ws, r=run: r(ws, ws.dataset),
+         "tiny.h5", "is a file", "config.json", "model.safetensors")  # fmt: skip
+case("ckpt-a-dataset-file-train-policy-tracks-ckpt",
+     lambda ws: ["train-policy", str(ws.dataset), "--out", ws.out("run"), *TRAIN_POLICY, "--policy", "atm",
+                 "--tracks-ckpt", str(ws.dataset)],
+     "--tracks-ckpt", "tiny.h5", "is a file")  # fmt: skip
+case("ckpt-a-dataset-file-upstream",
+     lambda ws: ["train-policy", str(ws.dataset), "--out", ws.out("run"), *TRAIN_POLICY, "--policy", "atm",
+                 "--upstream", f"track_transformer={ws.dataset}"],
+     "--upstream track_transformer", "tiny.h5", "is a file")  # fmt: skip
+
+
 # ----------------------------------------------------------------------------- the runner
 
 
@@ -752,3 +1005,41 @@ def test_bad_input_is_refused_cleanly(fuzz: Case, sources, tmp_path, capsys, mon
         assert expected in lines[0], f"{expected!r} not in {lines[0]!r}"
     assert not left, f"the failed run left {left}"
     assert not changed, f"the failed run changed {changed}"
+
+
+# ----------------------------------------------------------------------------- what a failed run leaves
+
+
+def _failing_training(monkeypatch, module: str) -> None:
+    """Training that fails after the run folder was made (text cache and metrics written)."""
+    import importlib
+
+    def train(model, train_set, valid_set, cfg, **_: object) -> None:
+        (Path(cfg.out_dir) / "metrics.jsonl").write_text("{}\n")
+        raise ValueError("the loss diverged")
+
+    monkeypatch.setattr(importlib.import_module(module), "train", train)
+
+
+@pytest.mark.parametrize("command", ["train-tracks", "train-policy"])
+def test_a_failed_training_run_removes_only_what_it_made(command, sources, tmp_path, monkeypatch, capsys):
+    ws = Workspace(tmp_path, sources)
+    _failing_training(monkeypatch, {"train-tracks": "anytraj.training.track_transformer",
+                                    "train-policy": "anytraj.policies.factory"}[command])  # fmt: skip
+
+    def argv(out: Path) -> list[str]:
+        if command == "train-tracks":
+            ws.tracks  # noqa: B018
+            return [*train_tracks(ws, ws.tracks)[:3], str(out), *train_tracks(ws, ws.tracks)[4:]]
+        return ["train-policy", str(ws.dataset), "--out", str(out), *TRAIN_POLICY]
+
+    assert main(argv(tmp_path / "run")) == 2
+    assert "the loss diverged" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+    assert main(argv(tmp_path / "a" / "b" / "run")) == 2  # the parents it made go too
+    assert not (tmp_path / "a").exists()
+    run = tmp_path / "mine"  # a folder that was there keeps what it held
+    (run / "notes").mkdir(parents=True)
+    (run / "notes" / "n.txt").write_text("mine")
+    assert main(argv(run)) == 2
+    assert sorted(str(p.relative_to(run)) for p in run.rglob("*")) == ["notes", "notes/n.txt"]
