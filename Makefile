@@ -61,4 +61,4 @@ benchmark-mw10: $(STAMP)
 	$(BIN)/anytraj benchmark --suite mw10 --seeds 2 --out runs/mw10
 
 clean:
-	rm -rf $(VENV) data/demo runs/demo .pytest_cache .ruff_cache
+	rm -rf $(VENV) .venv-openpi data/demo runs/demo .pytest_cache .ruff_cache

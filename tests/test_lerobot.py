@@ -5,7 +5,12 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
+import re
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import cv2
 import imageio.v2 as imageio
@@ -187,6 +192,43 @@ def test_the_folder_follows_lerobot_v3(lerobot_tiny):
     stats = json.loads((root / "meta/stats.json").read_text())
     assert set(stats["action"]) == {"min", "max", "mean", "std", "count"} and stats["action"]["count"] == [248]
     assert np.array(stats["observation.images.agentview"]["mean"]).shape == (3, 1, 1)
+
+
+# What lerobot-doctor still warns of on an export of scripted Meta-World experts: the data itself,
+# which an export must keep as it is (documented in README.md, "LeRobot datasets").
+INHERENT_WARNINGS = [
+    r"zero variance \(constant value",  # padding of Meta-World's 39-D state, points always visible
+    r"constant dimension\(s\) across ALL episodes",  # the same dimensions, per episode
+    r"of values at (maximum|minimum)",  # the experts' gripper command saturates at +-1
+    r"consecutive identical actions \(frozen\)|of action frozen",  # experts repeat an action while it holds
+    r"shorter than (\d+ frames|chunk_size)|too short",  # experts succeed in 45-105 steps at 80 fps
+    r"episode\(s\) flagged",  # the per-episode summary of the above
+]
+
+
+def test_lerobot_doctor_finds_no_failure_and_only_warnings_about_the_data_itself(lerobot_tiny):
+    """LeRobot's dataset validator (lerobot-doctor 0.2.0, the dev extra) on the tiny export."""
+    export, _ = lerobot_tiny
+    doctor = Path(sys.executable).with_name("lerobot-doctor")
+    done = subprocess.run([str(doctor), "check", str(export.out), "--json"], capture_output=True, text=True,
+                          timeout=120, env={**os.environ, "HF_HUB_OFFLINE": "1"})  # fmt: skip
+    report = json.loads(done.stdout)
+    assert report["codebase_version"] == "v3.0" and report["total_frames"] == 248
+    messages = [(c["name"], m["severity"], m["message"]) for c in report["checks"] for m in c["messages"]]
+    assert not [m for m in messages if m[1] == "FAIL"], messages
+    avoidable = [m for m in messages if m[1] == "WARN" and not any(re.search(p, m[2]) for p in INHERENT_WARNINGS)]
+    assert not avoidable, avoidable
+    # every constant dimension it finds is flagged in info.json, with std 0 (LeRobot's normaliser adds eps)
+    info = json.loads((export.out / "meta/info.json").read_text())
+    stats = json.loads((export.out / "meta/stats.json").read_text())
+    constant = info["anytraj"]["constant_dims"]
+    for _, _, message in messages:
+        if found := re.match(r"(\S+)\[(\d+)\]: zero variance", message):
+            key, dim = found[1], int(found[2])
+            assert dim in constant[key] and stats[key]["std"][dim] == 0, message
+    assert set(constant) >= {"observation.state", "sim_state"}
+    data_columns = pq.read_schema(export.out / "data/chunk-000/file-000.parquet").names
+    assert set(data_columns) <= set(stats), "every data column has its stats"
 
 
 def test_gaps_nan_actions_ordered_splits_and_several_files_round_trip_near_losslessly(tmp_path):

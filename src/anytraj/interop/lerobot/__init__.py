@@ -27,7 +27,7 @@ Features, per frame (N tracked points per view):
     action                         float32 (A,)     NaN rows for an episode that recorded no actions;
                                                     absent when no episode has any
     has_actions                    bool (1,)        the episode's has_actions (False: an action-free video)
-    sim_state                      float64 (S,)     simulator states, when every episode has them; NaN-padded
+    sim_state                      float64 (S,)     simulator states, when every episode has them; zero-padded
                                                     to the widest episode (its own width: anytraj/states_dim)
     observation.tracks.<view>      float32 (2N,)    the sidecar's tracks (N, 2) flattened: x0, y0, x1, y1, ...
     observation.tracks_vis.<view>  bool (N,)        the sidecar's visibility
@@ -41,8 +41,12 @@ comma-joined ("0:2,5:7"), and "train" ("0:N") is added when the dataset has none
 splits (order included) are lists of episode indices in info["anytraj"]["splits"], which import
 reads back.
 
+Every feature but the indices has its stats in stats.json (LeRobot's validator `lerobot-doctor`
+warns of one that has none); a dimension that never changes keeps std 0, which LeRobot's
+normaliser takes (it adds eps), and is listed in info["anytraj"]["constant_dims"] (see stats.py).
+
 What only anytraj reads is kept under "anytraj" in info.json (env_args, state_layout, views, the
-tracker and its parameters, the exact splits) and in `anytraj/...` columns of meta/episodes (demo
+tracker and its parameters, the exact splits, constant_dims) and in `anytraj/...` columns of meta/episodes (demo
 name, task, seed, success, has_actions, states_spec, states_dim, the sim/ group and other episode
 attrs as JSON, and per view the track sampling: queries, grid_queries, kept, query_frame,
 fell_back). HDF5 -> LeRobot -> HDF5 gives back the same dataset and sidecar: every array but the

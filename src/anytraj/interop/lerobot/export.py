@@ -49,7 +49,7 @@ from anytraj.interop.lerobot.layout import (
     next_file,
     ranges,
 )
-from anytraj.interop.lerobot.stats import Moments, dataset_stats, episode_stats, stats_columns
+from anytraj.interop.lerobot.stats import Moments, constant_dims, dataset_stats, episode_stats, stats_columns
 from anytraj.interop.lerobot.tables import fixed_list, task_table
 from anytraj.interop.lerobot.video import VideoConfig, encode_segment, write_video_files
 
@@ -212,7 +212,7 @@ class _Exporter:
         segments_dir.mkdir(parents=True)
         rows: list[dict[str, Any]] = []  # one per episode, for meta/episodes
         segments: dict[str, list[tuple[Path, int]]] = {v: [] for v in self.views}  # view -> (file, frames)
-        moments = {key: Moments(image=ft["dtype"] == "video") for key, ft in self.features.items() if key != SIM_STATE}
+        moments = {key: Moments(image=ft["dtype"] == "video") for key, ft in self.features.items()}
         data_writer: pq.ParquetWriter | None = None
         data_file, data_size, data_files, frames = (0, 0), 0, 0, 0
         schema = arrow_schema(self.features)
@@ -310,7 +310,8 @@ class _Exporter:
         states_dim = 0
         if self.states_width:
             states_dim = ep.states.shape[1]
-            padded = np.full((T, self.states_width), np.nan)
+            # zero-padded, not NaN: LeRobot's tools refuse NaN; the episode's own width is anytraj/states_dim
+            padded = np.zeros((T, self.states_width))
             padded[:, :states_dim] = ep.states
             cols[SIM_STATE] = fixed_list(padded)
         extra: dict[str, Any] = {
@@ -408,8 +409,10 @@ class _Exporter:
         for key in ("data_files_size_in_mb", "video_files_size_in_mb"):
             if float(info[key]).is_integer():
                 info[key] = int(info[key])
+        stats = dataset_stats(moments)
+        info["anytraj"]["constant_dims"] = constant_dims(stats, self.features)
         _write_json(root / INFO_PATH, info)
-        _write_json(root / STATS_PATH, dataset_stats(moments))
+        _write_json(root / STATS_PATH, stats)
 
 
 def _default_fps(env_args: dict) -> int:

@@ -1,6 +1,12 @@
 """LeRobot's feature stats: min, max, mean and std over frames, and the count of frames; images per
 channel, in [0, 1], shape (3, 1, 1). Per episode (its stats/<key>/<stat> columns of meta/episodes)
-and over the dataset (meta/stats.json, accumulated episode by episode)."""
+and over the dataset (meta/stats.json, accumulated episode by episode), for every feature.
+
+A dimension that never changes keeps its true std of 0 (and min == max): LeRobot's normaliser
+divides by `std + eps` (MEAN_STD) and puts eps in place of a zero `max - min` (MIN_MAX), so such a
+dimension normalises to 0 (or -1), not NaN, in float32 and bfloat16 (not in float16, where its eps
+of 1e-8 is 0). The export lists them in info.json under anytraj.constant_dims (`constant_dims`),
+for a policy config that would rather leave them out of its inputs."""
 
 from __future__ import annotations
 
@@ -83,3 +89,15 @@ def _as_stats(lo: np.ndarray, hi: np.ndarray, mean: np.ndarray, std: np.ndarray,
 def _channels(values: np.ndarray) -> np.ndarray:
     """Per-channel image stats as LeRobot stores them: in [0, 1], shape (3, 1, 1)."""
     return (np.asarray(values, dtype=np.float64) / 255.0).reshape(3, 1, 1)
+
+
+def constant_dims(stats: dict[str, dict[str, Any]], features: dict[str, dict[str, Any]]) -> dict[str, list[int]]:
+    """Per numeric feature (not videos), the dimensions whose std over the dataset is 0."""
+    out = {}
+    for key, entry in stats.items():
+        if features.get(key, {}).get("dtype") in ("video", "image"):
+            continue
+        dims = [i for i, (lo, hi) in enumerate(zip(entry["min"], entry["max"], strict=True)) if lo == hi]
+        if dims:
+            out[key] = dims
+    return out
