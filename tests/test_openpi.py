@@ -243,3 +243,30 @@ def test_an_api_key_lets_in_only_clients_that_send_it(bc_policy, openpi, openpi_
     assert "Authorization: <redacted>" in caplog.text  # websockets logged the headers, without the key
     with serve_in_thread(bc_policy) as server, PolicyClient("127.0.0.1", server.port, api_key="any") as client:
         assert client.metadata["policy"] == "bc"  # a server without a key takes any client
+
+
+def test_diffusion_policy_replies_with_its_executed_chunk(tiny_dataset, tiny_train_config, tmp_path):
+    """H = action_steps: the chunk equals the actions the same policy acts locally over its next H steps."""
+    from anytraj.policies import load_policy, train_policy
+    from anytraj.serving import serve_in_thread
+    from anytraj.training.rng import torch_threads
+
+    tiny_dp = {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32, "head_hidden": 64,
+               "unet_width": 16, "step_embed_dim": 16, "dropout": 0.0, "action_steps": 4}  # fmt: skip
+    run = train_policy("dp", tiny_dataset, tiny_train_config(tmp_path / "dp", 2), labeled_per_task=1, overrides=tiny_dp)
+    with torch_threads(1):
+        local = load_policy(run.last_path)
+        served = serve_in_thread(load_policy(run.last_path))
+        with served as server, connect(f"ws://127.0.0.1:{server.port}", proxy=None, max_size=None) as ws:
+            metadata = unpack(ws.recv())
+            replies = []
+            for step in range(2):  # two chunks: the second is denoised from a fresh observation
+                ws.send(pack(_obs(metadata, step) | {"prompt": "reach the goal position"}))
+                replies.append(unpack(ws.recv()))
+        local.reset("reach the goal position")
+        # locally the policy sees every step's observation; the queued actions do not depend on them
+        here = [local.select_action(_obs(metadata, 0)) for _ in range(4)]
+    assert [r["actions"].shape for r in replies] == [(4, 4), (4, 4)]
+    assert [(r["episode"], r["step"]) for r in replies] == [(1, 0), (1, 4)]
+    assert np.array_equal(replies[0]["actions"], np.stack(here))
+    assert np.all(np.abs(replies[1]["actions"]) <= 1)
