@@ -270,3 +270,28 @@ def test_diffusion_policy_replies_with_its_executed_chunk(tiny_dataset, tiny_tra
     assert [(r["episode"], r["step"]) for r in replies] == [(1, 0), (1, 4)]
     assert np.array_equal(replies[0]["actions"], np.stack(here))
     assert np.all(np.abs(replies[1]["actions"]) <= 1)
+
+
+def test_anytraj_serve_takes_its_key_from_the_environment_and_never_prints_it(tiny_policies, tmp_path):
+    command = [sys.executable, "-m", "anytraj.cli", "serve", str(tiny_policies["bc"]), "--port", "0", "--threads", "1"]
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as err:
+        proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=err, text=True,
+                                env={**os.environ, "ANYTRAJ_API_KEY": KEY})  # fmt: skip
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("Ctrl-C stops the server"):
+                break
+        assert lines and lines[-1].startswith("Ctrl-C"), "".join(lines) + log.read_text()
+        port = int(lines[0].rsplit(":", 1)[1])
+        with pytest.raises(PermissionError, match="needs an API key"):
+            PolicyClient("127.0.0.1", port)
+        with PolicyClient("127.0.0.1", port, api_key=KEY) as client:
+            assert client.metadata["policy"] == "bc"
+    finally:
+        proc.kill()
+        proc.wait()
+    printed = "".join(lines) + log.read_text()
+    assert KEY not in printed and "clients need the API key" in printed and "refused a connection" in printed
