@@ -58,8 +58,12 @@ def openpi_python() -> Path:
                 pytest.skip(f"PyPI is unreachable: cannot install {OPENPI_CLIENT} into {venv}")
             pytest.fail(f"pip install {' '.join(OPENPI_PACKAGES)} failed:\n{pip.stdout}\n{pip.stderr}")
         (building / stamp.name).touch()
-        shutil.rmtree(venv, ignore_errors=True)
-        building.rename(venv)  # venvs move: their scripts are not used here, only bin/python
+        if venv.exists() and not stamp.exists():  # left by an interrupted or older install
+            shutil.rmtree(venv, ignore_errors=True)
+        try:
+            building.rename(venv)  # venvs move: their scripts are not used here, only bin/python
+        except OSError:  # another run finished first: use its venv
+            shutil.rmtree(building, ignore_errors=True)
     return venv / "bin" / "python"
 
 
