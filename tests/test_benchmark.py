@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -185,6 +186,35 @@ def test_tiny_benchmark_end_to_end(tmp_path, capsys, monkeypatch):
     )
     assert not skipped["seed0/atm/train"] and not skipped["seed0/bc/eval"] and not skipped["seed0/bc/offline"]
     assert list(changed["methods"]) == ["atm", "bc"]
+
+
+def test_the_converge_budget_selects_on_held_out_data_and_records_where_it_stopped(tmp_path):
+    """budget "converge": epochs as a cap, early stopping, the best checkpoint evaluated, the curve and where
+    each policy stopped stored with its entry; another protocol than "steps"; no held-out split, refused."""
+    from anytraj.benchmark.pipeline import plan_benchmark
+
+    # batches of 32: a few steps per epoch on the tiny data
+    cfg = benchmark_config("tiny", budget="converge", episodes_per_task=4, seeds=1, policy_epochs=3,
+                           policy_batch_size=32, early_stop_patience=1, tracks_max_steps=None, tracks_epochs=2,
+                           tracks_batch_size=32)  # fmt: skip
+    steps = plan_benchmark(replace(cfg, budget="steps"), tmp_path / "plan", progress=False)
+    out = tmp_path / "bench"
+    results = run_benchmark(cfg, out, progress=False)
+    assert results["protocol_fingerprint"] != steps.protocol and results["config"]["budget"] == "converge"
+    for method in ("atm", "bc"):
+        entry = json.loads((out / "entries" / method / "seed0" / "entry.json").read_text())
+        training = entry["training"]
+        assert 1 <= training["epochs"] <= 3 and training["validations"], training
+        assert training["best_valid_loss"] == min(loss for _, loss in training["validations"])
+        assert training["stopped_early"] == (training["epochs"] < 3)
+        assert entry["train_config"]["budget"]["policy_epochs"] == 3
+        assert (out / "entries" / method / "seed0" / "metrics.jsonl").exists()
+        offline = json.loads((out / "evals" / "seed0" / f"{method}.offline.json").read_text())
+        assert offline["errors"]["all"]["mse"] == pytest.approx(training["best_valid_loss"], rel=1e-6)
+    track = json.loads((out / "upstream" / "track_transformer" / "entry.json").read_text())
+    assert track["config"]["train"]["early_stop_patience"] == 1
+    with pytest.raises(ValueError, match="no 'valid' split"):
+        plan_benchmark(replace(cfg, episodes_per_task=3), tmp_path / "x", progress=False)
 
 
 def test_a_given_dataset_is_used_as_it_is_or_annotated(tmp_path, tiny_dataset, tiny_tracks):

@@ -83,6 +83,32 @@ def test_atm_needs_a_track_transformer(tiny_dataset, tiny_train_config, tmp_path
         train_policy("atm", tiny_dataset, tiny_train_config(tmp_path, 1), labeled_per_task=1)
 
 
+def test_held_out_selection_keeps_the_epoch_of_lowest_action_error(tiny_dataset, tmp_path):
+    """--valid-split: every epoch's held-out action error (the offline evaluation's own number) is logged,
+    best/ is the epoch with the lowest, and early stopping may end the run; a split that holds a training
+    episode, or does not exist, is refused before anything is written."""
+    from anytraj.evaluation.policy_offline import offline_action_errors
+    from anytraj.training.config import TrainConfig
+
+    tiny = {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32, "temporal_depth": 1,
+            "temporal_heads": 2, "head_hidden": 64, "frame_history": 2}  # fmt: skip
+    cfg = TrainConfig(out_dir=str(tmp_path / "bc"), epochs=4, batch_size=8, lr=1e-3, warmup_steps=1,
+                      precision="fp32", progress=False, tensorboard=False, early_stop_patience=2)  # fmt: skip
+    result = train_policy("bc", tiny_dataset, cfg, labeled_per_task=1, overrides=tiny,
+                          valid_split="action_free")  # fmt: skip
+    losses = [h["valid/loss"] for h in result.history if "valid/loss" in h]
+    assert 2 <= len(losses) <= 4 and result.best_metric == min(losses)
+    assert result.stopped_early == (len(losses) < 4)
+    best = offline_action_errors(result.best_path, tiny_dataset, "action_free")["all"]["mse"]
+    assert best == pytest.approx(result.best_metric, rel=1e-6)
+    assert json.loads((result.best_path / "config.json").read_text())["validation"]["split"] == "action_free"
+    for split, message in (("train", "holds training episode"), ("nope", "nope")):
+        with pytest.raises(ValueError, match=message):
+            train_policy("bc", tiny_dataset, replace(cfg, out_dir=str(tmp_path / split)), labeled_per_task=1,
+                         overrides=tiny, valid_split=split)  # fmt: skip
+        assert not (tmp_path / split).exists()
+
+
 def test_random_shift_moves_images_and_cached_tracks_together(tiny_dataset):
     with Dataset(tiny_dataset) as ds:
         demos = labeled_demos(ds, 1)[:1]

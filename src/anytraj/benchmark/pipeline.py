@@ -46,6 +46,7 @@ from anytraj.config_io import dataclass_from_dict, write_json_atomic
 from anytraj.envs.factory import DEFAULT_ENV
 from anytraj.policies.upstream import StageBudget
 from anytraj.training.checkpoint import copy_folder
+from anytraj.training.config import TrainConfig
 from anytraj.training.precision import FIXED_PRECISIONS, pinned_precision
 
 
@@ -102,6 +103,19 @@ class BenchmarkConfig:
     policy_batch_size: int = 32
     policy_lr: float = 5e-4
 
+    # -- the training budget rule, one for every method --
+    # "steps": each policy trains policy_max_steps and its last checkpoint is evaluated (the protocol of the
+    # committed results). "converge": each policy trains up to policy_epochs passes over its own training
+    # data, validated after every epoch by its action error on the held-out split, stopped once
+    # early_stop_patience validations in a row have not lowered that error by early_stop_min_delta
+    # (relative), and its best checkpoint is evaluated; the track transformer is stopped by the same rule
+    # on its validation loss (tracks_epochs is its cap). Epochs, not steps: a method with more training
+    # data (VPT's pseudo-labels) or a slower-converging objective (Diffusion Policy) gets what it needs.
+    budget: str = "steps"
+    policy_epochs: int = 100
+    early_stop_patience: int = 5
+    early_stop_min_delta: float = 0.01
+
     # -- closed-loop evaluation --
     seeds: int = 3
     eval_episodes: int = 20
@@ -140,6 +154,13 @@ class BenchmarkConfig:
             raise ValueError(
                 f"labeled_per_task must be in 1..episodes_per_task ({self.episodes_per_task}), got {self.labeled_per_task}"
             )
+        if self.budget not in BUDGETS:
+            raise ValueError(f"BenchmarkConfig.budget must be one of {BUDGETS}, got {self.budget!r}")
+        for name in ("policy_epochs", "early_stop_patience"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"BenchmarkConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.early_stop_min_delta < 1.0:
+            raise ValueError(f"BenchmarkConfig.early_stop_min_delta must be in [0, 1), got {self.early_stop_min_delta}")
         if self.precision not in FIXED_PRECISIONS:
             raise ValueError(f"BenchmarkConfig.precision must be one of {FIXED_PRECISIONS}, got {self.precision!r}")
         if not isinstance(self.tracker_params, dict):
@@ -147,6 +168,17 @@ class BenchmarkConfig:
         from anytraj.tracking.annotate import check_tracker
 
         check_tracker(self.tracker, benchmark_tracker_params(self)[0])  # a bad name or value fails here
+
+    @property
+    def converges(self) -> bool:
+        """Whether stages train by the "converge" budget rule (held-out selection, early stopping)."""
+        return self.budget == "converge"
+
+    def budget_rule(self) -> dict[str, Any]:
+        """The rule as fingerprints record it (only under "converge": "steps" fingerprints stay what they were)."""
+        return {"budget": self.budget, "policy_epochs": self.policy_epochs, "tracks_epochs": self.tracks_epochs,
+                "early_stop_patience": self.early_stop_patience,
+                "early_stop_min_delta": self.early_stop_min_delta}  # fmt: skip
 
     def task_list(self) -> list[str]:
         from anytraj.envs import resolve_tasks
@@ -158,6 +190,8 @@ class BenchmarkConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+
+BUDGETS = ("steps", "converge")
 
 # The tracker parameters every committed benchmark result was annotated with: the sim tracker's "pixel"
 # geometry, from before its exact ray casts (tracking/sim.py). Kept so that the committed results stay
@@ -312,6 +346,10 @@ def plan_benchmark(
     trained_on_tracks = [s for s in stages if s in UPSTREAM_STAGES and not _given_tracks(cfg, s)]
     with_tracks = not cfg.tracks_checkpoint or bool(trained_on_tracks)
     dataset, data, split = _data_steps(cfg, out, tasks, progress, with_tracks=with_tracks)
+    if cfg.converges and split == "all":
+        raise ValueError(f"budget 'converge' chooses checkpoints on held-out episodes, and {dataset} has no "
+                         "'valid' split: collect at least 2 action-free episodes per task (episodes_per_task - "
+                         "labeled_per_task >= 2), or give a dataset with mask/valid")  # fmt: skip
     upstream: dict[str, Step] = {}
     for stage in stages:
         upstream[stage] = _upstream_step(cfg, out, store, dataset, data, stage, progress)
@@ -324,9 +362,9 @@ def plan_benchmark(
     order.sort(key=lambda ms: (methods.index(ms[0]) >= main, ms[1], methods.index(ms[0])))
     runs = []
     for method, seed in order:
-        train = _policy_step(cfg, out, dataset, data, upstream, method, seed, progress)
+        train = _policy_step(cfg, out, dataset, data, upstream, method, seed, split, progress)
         evaluation = _eval_step(cfg, out, store, method, seed, tasks, train, progress, log)
-        offline = _offline_step(out, store, dataset, method, seed, train, split)
+        offline = _offline_step(cfg, out, store, dataset, method, seed, train, split)
         runs.append((method, seed, train, evaluation, offline))
     return Plan(methods, dataset, data, split, upstream, track_eval, runs, protocol_fingerprint(cfg, data))
 
@@ -375,6 +413,9 @@ def protocol_fingerprint(cfg: BenchmarkConfig, data: Step) -> str:
               "policy_lr": cfg.policy_lr}  # fmt: skip
     if cfg.policy_overrides:  # only when set: the fingerprints of runs without them stay what they were
         shared["policy_overrides"] = cfg.policy_overrides
+    if cfg.converges:  # epochs and the stopping rule replace the step count
+        shared.pop("policy_max_steps")
+        shared["budget"] = cfg.budget_rule()
     return fingerprint("protocol", _with_precision(cfg, shared), [])
 
 
@@ -653,10 +694,11 @@ def _track_step(
     run_dir = out / name
     train_cfg = track_train_config(run_dir, epochs=cfg.tracks_epochs, max_steps=cfg.tracks_max_steps,
                                    batch_size=cfg.tracks_batch_size, lr=cfg.tracks_lr,
-                                   warmup_epochs=cfg.tracks_warmup_epochs, seed=0, progress=progress)  # fmt: skip
+                                   warmup_epochs=cfg.tracks_warmup_epochs, seed=0, progress=progress,
+                                   **_early_stop(cfg))  # fmt: skip
     model = config_from_preset(cfg.tracks_preset, **model_overrides).to_dict()  # preset defaults included
     config = {"preset": cfg.tracks_preset, "overrides": model_overrides, "model": model,
-              "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+              "train": _recorded_train_config(train_cfg)}  # fmt: skip
     if video_tasks is not None:  # only then: the other stages' fingerprints stay as they were
         config["video_tasks"] = list(video_tasks)
     files = {"checkpoint": run_dir / "best", "metrics.jsonl": run_dir / "metrics.jsonl"}
@@ -675,6 +717,23 @@ def _track_step(
 
     step = Step(name, _with_precision(cfg, config), [data], [run_dir], run, restore)
     return step
+
+
+def _early_stop(cfg: BenchmarkConfig) -> dict[str, Any]:
+    """TrainConfig fields of the budget rule: early stopping under "converge", none under "steps"."""
+    if not cfg.converges:
+        return {}
+    return {"early_stop_patience": cfg.early_stop_patience, "early_stop_min_delta": cfg.early_stop_min_delta}
+
+
+def _recorded_train_config(train_cfg: TrainConfig) -> dict[str, Any]:
+    """A stage's TrainConfig as its fingerprint records it: without the fields that do not change what it
+    computes, and without early stopping when off (the fields came later: older fingerprints stay valid)."""
+    recorded = {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}
+    if train_cfg.early_stop_patience is None:
+        recorded.pop("early_stop_patience")
+        recorded.pop("early_stop_min_delta")
+    return recorded
 
 
 def _given_tracks(cfg: BenchmarkConfig, stage: str) -> bool:
@@ -742,13 +801,16 @@ def _policy_step(
     upstream: dict[str, Step],
     method: Method,
     seed: int,
+    split: str,
     progress: bool,
 ) -> Step:
     from anytraj.policies import policy_config, policy_train_config, train_policy
 
     run_dir = out / "policies" / f"seed{seed}" / method.name
-    train_cfg = policy_train_config(run_dir, max_steps=cfg.policy_max_steps, batch_size=cfg.policy_batch_size,
-                                    lr=cfg.policy_lr, seed=seed, progress=progress)  # fmt: skip
+    length = {"epochs": cfg.policy_epochs} if cfg.converges else {"max_steps": cfg.policy_max_steps}
+    train_cfg = policy_train_config(run_dir, **length, batch_size=cfg.policy_batch_size, lr=cfg.policy_lr,
+                                    seed=seed, progress=progress, **_early_stop(cfg))  # fmt: skip
+    valid_split = split if cfg.converges else None  # the held-out episodes the checkpoint is chosen on
     overrides = {**cfg.policy_overrides, **dict(method.overrides)}
     sources = method.upstream_stages(cfg.policy_preset, cfg.policy_overrides)  # kind -> stage
     labeled = method.labeled_per_task or cfg.labeled_per_task
@@ -757,7 +819,8 @@ def _policy_step(
         resume = resume and (run_dir / "resume" / "training_state.pt").exists()
         checkpoints = {kind: upstream_checkpoint(out, stage) for kind, stage in sources.items()}
         train_policy(method.policy, dataset, train_cfg, upstream=checkpoints, preset=cfg.policy_preset,
-                     labeled_per_task=labeled, overrides=overrides, resume=resume)  # fmt: skip
+                     labeled_per_task=labeled, overrides=overrides, resume=resume,
+                     valid_split=valid_split)  # fmt: skip
 
     # the resolved model config: a changed preset default re-runs the stage like a changed flag
     model = policy_config(method.policy, cfg.policy_preset, **overrides)
@@ -765,8 +828,16 @@ def _policy_step(
               "overrides": overrides, "labeled_per_task": labeled, "upstream": sources,
               "preset": cfg.policy_preset, "max_steps": cfg.policy_max_steps, "batch_size": cfg.policy_batch_size,
               "lr": cfg.policy_lr, "seed": seed}  # fmt: skip
+    if cfg.converges:
+        config |= {"max_steps": None, "budget": cfg.budget_rule(), "valid_split": split}
     steps = [data] + [upstream[stage] for stage in sources.values()]
     return Step(f"seed{seed}/{method.name}/train", _with_precision(cfg, config), steps, [run_dir], run)
+
+
+def policy_checkpoint(cfg: BenchmarkConfig, out: Path, method: str, seed: int) -> Path:
+    """The checkpoint of (method, seed) that is evaluated: the one chosen on held-out data under the
+    "converge" budget, the last one under "steps"."""
+    return out / "policies" / f"seed{seed}" / method / ("best" if cfg.converges else "last")
 
 
 def _eval_step(
@@ -790,7 +861,7 @@ def _eval_step(
     def run(resume: bool) -> None:
         from anytraj.evaluation.rollout import evaluate, format_results, write_results
 
-        checkpoint = out / "policies" / f"seed{seed}" / method.name / "last"
+        checkpoint = policy_checkpoint(cfg, out, method.name, seed)
         result = evaluate(checkpoint, eval_cfg, workers=cfg.workers, video_dir=videos, progress=progress)
         log(f"{method.name}, seed {seed}:\n{format_results(result)}")
         write_results(result, path)
@@ -806,7 +877,14 @@ def _eval_step(
 
 
 def _offline_step(
-    out: Path, store: ResultsStore, dataset: Path, method: Method, seed: int, train: Step, split: str
+    cfg: BenchmarkConfig,
+    out: Path,
+    store: ResultsStore,
+    dataset: Path,
+    method: Method,
+    seed: int,
+    train: Step,
+    split: str,
 ) -> Step:
     """Held-out action error against the expert (and, for ATM, with the tracks held still)."""
     path = out / "evals" / f"seed{seed}" / f"{method.name}.offline.json"
@@ -814,7 +892,7 @@ def _offline_step(
     def run(resume: bool) -> None:
         from anytraj.evaluation.policy_offline import offline_action_errors
 
-        checkpoint = out / "policies" / f"seed{seed}" / method.name / "last"
+        checkpoint = policy_checkpoint(cfg, out, method.name, seed)
         write_json_atomic(path, {"split": split, "errors": offline_action_errors(checkpoint, dataset, split)})
 
     def restore() -> bool:
@@ -846,9 +924,26 @@ def _store_entry(
         return
     info = _store_info(cfg, method, train, evaluation, offline, data, command)
     evals = out / "evals" / f"seed{seed}"
-    policy_dir = out / "policies" / f"seed{seed}" / method.name / "last"
+    policy_dir = policy_checkpoint(cfg, out, method.name, seed)
+    metrics = policy_dir.parent / "metrics.jsonl"
+    if metrics.exists():
+        info["training"] = training_summary(metrics)
     store.save_entry(method.name, seed, info, evals / f"{method.name}.json", evals / f"{method.name}.offline.json",
-                     evals / f"{method.name}_videos", policy_dir if policy_dir.exists() else None)  # fmt: skip
+                     evals / f"{method.name}_videos", policy_dir if policy_dir.exists() else None,
+                     metrics if metrics.exists() else None)  # fmt: skip
+
+
+def training_summary(metrics: Path) -> dict[str, Any]:
+    """Where a run stopped and why, from its metrics.jsonl: steps, epochs, the validations (epoch, loss), the
+    best one (what was evaluated under the "converge" budget) and whether early stopping ended it."""
+    entries = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+    valid = [(e["epoch"] + 1, e["valid/loss"]) for e in entries if e.get("valid/loss") is not None]
+    best = min(valid, key=lambda v: v[1]) if valid else None
+    steps = max((e["step"] for e in entries), default=0)
+    epochs = max((e["epoch"] + 1 for e in entries if "epoch" in e), default=0)
+    return {"steps": steps, "epochs": epochs, "stopped_early": any(e.get("early_stop") for e in entries),
+            "validations": [list(v) for v in valid], "best_epoch": best[0] if best else None,
+            "best_valid_loss": best[1] if best else None}  # fmt: skip
 
 
 def _store_info(

@@ -21,7 +21,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from anytraj.config_io import write_json_atomic
+from anytraj.config_io import write_bytes_atomic, write_json_atomic
 from anytraj.training.checkpoint import copy_folder
 
 # A policy checkpoint up to this size is stored with its entry (the small presets: ~4 MB).
@@ -73,8 +73,10 @@ class ResultsStore:
         offline_json: Path,
         videos: Path | None,
         policy_dir: Path | None,
+        metrics: Path | None = None,
     ) -> Path:
-        """Write one finished (method, seed): entry.json last, so a torn save is no entry."""
+        """Write one finished (method, seed): entry.json last, so a torn save is no entry. `metrics`: the
+        policy's training curve (metrics.jsonl), kept beside it."""
         folder = self.entry_dir(method, seed)
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "entry.json").unlink(missing_ok=True)
@@ -102,6 +104,8 @@ class ResultsStore:
                 copy_folder(policy_dir.parent / name, folder / name)
         else:
             shutil.rmtree(folder / "policy", ignore_errors=True)
+        if metrics is not None:
+            write_bytes_atomic(folder / "metrics.jsonl", metrics.read_bytes())
         write_json_atomic(folder / "entry.json", {**info, "method": method, "seed": seed, "policy_stored": stored})
         return folder
 

@@ -258,6 +258,19 @@ def add_train_args(p: argparse.ArgumentParser, defaults: str) -> None:
     p.add_argument(
         "--seed", type=non_negative_int, default=None, help=f"initial weights, sample order, dropout {default('seed')}"
     )
+    p.add_argument(
+        "--early-stop-patience",
+        type=positive_int,
+        default=None,
+        help="stop once this many validations in a row have not improved the validation loss by "
+        "--early-stop-min-delta; --epochs becomes a cap (default: off)",
+    )
+    p.add_argument(
+        "--early-stop-min-delta",
+        type=non_negative_float,
+        default=None,
+        help=f"the relative improvement that counts {default('early_stop_min_delta')}",
+    )
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out exactly")
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (opt-in)")
@@ -274,6 +287,8 @@ def train_flags(args: argparse.Namespace) -> dict[str, Any]:
         "precision": args.precision,
         "seed": args.seed,
         "num_workers": args.num_workers,
+        "early_stop_patience": args.early_stop_patience,
+        "early_stop_min_delta": args.early_stop_min_delta,
         "progress": not args.quiet,
         "tensorboard": not args.no_tensorboard,
         "wandb": args.wandb,

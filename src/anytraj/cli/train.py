@@ -116,8 +116,13 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         labeled_per_task=args.labeled_per_task,
         overrides=parse_params(args.set, "--set"),
         resume=args.resume,
+        valid_split=args.valid_split,
     )
-    print(f"trained {name}: {result.step} steps ({result.precision}); policy: {result.last_path}")
+    chosen = result.last_path if result.best_path is None else result.best_path
+    stop = f", stopped early after {result.epochs:g} epochs" if result.stopped_early else ""
+    print(f"trained {name}: {result.step} steps ({result.precision}){stop}; policy: {chosen}")
+    if result.best_path is not None:
+        print(f"held-out action MSE of {chosen.name}/: {result.best_metric:.5f}; last: {result.last_path}")
     return 0
 
 
@@ -163,6 +168,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         help="checkpoint of a stage the policy needs, repeatable (e.g. track_transformer=runs/tt/best)",
     )
     p.add_argument("--labeled-per-task", type=positive_int, default=10)
+    p.add_argument(
+        "--valid-split",
+        default=None,
+        metavar="SPLIT",
+        help="validate every epoch by the held-out action error on this split's episodes (e.g. valid), keep "
+        "the best checkpoint in best/ and allow --early-stop-patience (default: none, last/ is the policy)",
+    )
     p.add_argument("--preset", default="small", help="small (CPU default) or paper")
     p.add_argument(
         "--set", action="append", metavar="FIELD=VALUE", help="override a policy config field (e.g. track_length=8)"

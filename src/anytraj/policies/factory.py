@@ -15,6 +15,7 @@ the paper defines it). Each class is also registered with the checkpoint registr
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -205,11 +206,16 @@ def train_policy(
     text_cfg: TextEncoderConfig | None = None,
     resume: bool = False,
     on_step: Any = None,
+    valid_split: str | None = None,
 ) -> TrainResult:
     """Train policy `name` on the labeled episodes of `dataset`; checkpoints land in `train_cfg.out_dir`.
 
     `upstream` maps the stages the policy needs (see `policy_needs`) to their checkpoints, e.g.
-    {"track_transformer": "runs/tt/best"}. The global RNGs and thread count are as before afterwards."""
+    {"track_transformer": "runs/tt/best"}. With `valid_split`, every due epoch is validated by the policy's
+    held-out action error on that split's episodes (their stored actions; none may be a training episode),
+    computed from the saved checkpoint by the code that evaluates it, and best/ is the epoch with the
+    lowest; early stopping (train_cfg.early_stop_patience) goes by it too. The global RNGs and thread
+    count are as before afterwards."""
     spec = policy_spec(name)
     fields = _config_fields(spec, preset, dict(overrides or {}))
     needs = spec.policy_cls.needs(spec.policy_cls.config_class.from_dict(fields))
@@ -217,6 +223,7 @@ def train_policy(
     out = Path(train_cfg.out_dir)
     with removed_on_failure(out), preserved_global_state():  # a failed run leaves no half-made run folder
         data = training_data(dataset, needs, out, labeled_per_task, text_cfg, train_cfg.progress, train_cfg.seed)
+        validate = None if valid_split is None else held_out_validation(data, valid_split)
         shapes = spec.policy_cls.shape_overrides(data)
 
         def make_config(**derived: Any) -> Any:
@@ -248,7 +255,33 @@ def train_policy(
             "text_encoder": asdict(data.text_cfg),
             **extra,
         }
-        return train(policy, train_set, None, train_cfg, checkpoint_extra=meta, resume=resume, on_step=on_step)
+        if valid_split is not None:
+            meta["validation"] = {"split": valid_split, "metric": "held-out action MSE (normalized units)"}
+        return train(policy, train_set, None, train_cfg, checkpoint_extra=meta, resume=resume, on_step=on_step,
+                     validate=validate)  # fmt: skip
+
+
+def held_out_validation(data: TrainingData, split: str) -> Callable[[Path], dict[str, float]]:
+    """The validation of a policy checkpoint on `split` of its dataset: {"loss": the action MSE over every
+    frame of the split's episodes}, from `load_policy` + `offline_errors`, as the offline evaluation
+    computes it. Refused here, before training, when the split is empty, has no stored actions or shares an
+    episode with the training set."""
+    with Dataset(data.dataset) as ds:
+        demos = split_demos(ds, split)
+        no_actions = [d for d in demos if (actions := ds.episode(d, keys=[]).actions) is None or len(actions) == 0]
+    if no_actions:
+        raise ValueError(f"{data.dataset}: mask/{split} episode data/{no_actions[0]} has no stored actions to "
+                         "validate a policy on")  # fmt: skip
+    shared = sorted(set(demos) & set(data.demos))
+    if shared:
+        raise ValueError(f"{data.dataset}: mask/{split} holds training episode data/{shared[0]}: a held-out split "
+                         "must not")  # fmt: skip
+
+    def validate(checkpoint: Path) -> dict[str, float]:
+        errors, _ = load_policy(checkpoint).offline_errors(data.dataset, demos)
+        return {"loss": float(errors["mse"].mean())}
+
+    return validate
 
 
 def load_policy(path: str | Path) -> Policy:
