@@ -31,7 +31,7 @@ TINY_TT = {"dim": 32, "depth": 1, "heads": 2}
 
 def write_synthetic(path, size=(33, 45), names=("demo_0", "demo_2", "demo_5")) -> str:
     """Three episodes with odd-sized smooth frames, a gap in the demo names, one without actions,
-    states of different widths, sim arrays and attrs, and splits whose order is not the demos'."""
+    states of different widths (robots), sim arrays and attrs, and splits whose order is not the demos'."""
     rng = np.random.default_rng(0)
     H, W = size
     with DatasetWriter(path, env_args={"env_name": "synthetic", "type": "synthetic", "fps": 12}) as writer:
@@ -58,7 +58,8 @@ def write_synthetic(path, size=(33, 45), names=("demo_0", "demo_2", "demo_5")) -
                 states=rng.normal(size=(T, 4 + i)),
                 states_spec="qpos|qvel",
                 sim={"front/intrinsics": np.eye(3), "front/extrinsics": rng.normal(size=(T, 4, 4))},
-                sim_attrs={"simulator": "synthetic", "steps": 7},
+                # a robot each: one scene (task, simulator, robot) has one state width
+                sim_attrs={"simulator": "synthetic", "robot": f"arm{i}", "steps": 7},
             )
             writer.add(episode, name=name)
         writer.set_mask("train", ["demo_5", "demo_0"])

@@ -129,12 +129,14 @@ def test_policy_overfits_a_tiny_batch(name, tiny_dataset, upstream, tmp_path):
     optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
     policy.train()
     first = None
-    for _ in range(150):
-        loss, _ = policy(batch)
-        first = first if first is not None else loss.item()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+    with torch.random.fork_rng():  # the diffusion policies draw noise: the same draws in any test order
+        torch.manual_seed(0)
+        for _ in range(150):
+            loss, _ = policy(batch)
+            first = first if first is not None else loss.item()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
     assert loss.item() < first / 5, (first, loss.item())
 
 

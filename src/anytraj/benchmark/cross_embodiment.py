@@ -180,6 +180,8 @@ def load_baselines(cfg: CrossEmbodimentConfig, bench: BenchmarkConfig) -> dict:
     same = {"task": cfg.task, "target": cfg.target, "labeled": cfg.labeled, "preset": cfg.preset, "seeds": cfg.seeds}
     differ = {k: (experiment.get(k), v) for k, v in same.items() if experiment.get(k) != v}
     ours, recorded = json_ready(bench.to_dict()), theirs.get("config") or {}
+    # a field that results.json lacks came later: that run had its default
+    recorded = {**json_ready(dataclasses.asdict(BenchmarkConfig())), **recorded}
     differ |= {k: (recorded.get(k), ours.get(k)) for k in sorted(set(ours) | set(recorded))
                if k not in _NOT_SHARED and recorded.get(k) != ours.get(k)}  # fmt: skip
     if differ:
