@@ -211,6 +211,10 @@ def test_the_converge_budget_selects_on_held_out_data_and_records_where_it_stopp
         assert (out / "entries" / method / "seed0" / "metrics.jsonl").exists()
         offline = json.loads((out / "evals" / "seed0" / f"{method}.offline.json").read_text())
         assert offline["errors"]["all"]["mse"] == pytest.approx(training["best_valid_loss"], rel=1e-6)
+        assert results["training"][method]["0"] == training
+    report = (out / "report.md").read_text()
+    assert "## Training" in report and "![training curves](training.png)" in report
+    assert (out / "training.png").read_bytes().startswith(b"\x89PNG")
     track = json.loads((out / "upstream" / "track_transformer" / "entry.json").read_text())
     assert track["config"]["train"]["early_stop_patience"] == 1
     with pytest.raises(ValueError, match="no 'valid' split"):

@@ -1022,6 +1022,9 @@ def write_results(
         results["methods"][name] = {"description": chosen[name][min(chosen[name])].get("description", ""),
                                     "policy": chosen[name][min(chosen[name])].get("policy", name), "seeds": seeds}  # fmt: skip
         results["offline_action_mse"][name] = offline
+        training = {str(seed): e["training"] for seed, e in sorted(chosen[name].items()) if e.get("training")}
+        if training:  # where each policy stopped (entries made before this record have none)
+            results.setdefault("training", {})[name] = training
     track_eval = out / "track_eval.json"
     if not track_eval.exists() and (store.upstream_dir("track_eval") / "track_eval.json").exists():
         track_eval = store.upstream_dir("track_eval") / "track_eval.json"

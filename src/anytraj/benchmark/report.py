@@ -188,6 +188,54 @@ def _stage_table(stages: list[dict]) -> Table:
     return ["stage", "wall time", ""], rows
 
 
+TRAINING_TEXT = ("How long each policy trained and where it stopped: after every epoch its action error on the "
+                 "held-out episodes (normalized units), the checkpoint of the lowest evaluated; \"early stop\": that "
+                 "error stopped improving by the budget rule before the epoch cap; \"cap\": it ran to the cap "
+                 "(it may not have converged).")  # fmt: skip
+
+
+def _training_table(training: dict[str, dict[str, dict]]) -> Table:
+    rows = []
+    for method, seeds in training.items():
+        for seed, t in sorted(seeds.items()):
+            best = MISSING if t.get("best_valid_loss") is None else f"{t['best_valid_loss']:.4f}"
+            stop = "early stop" if t.get("stopped_early") else "cap" if t.get("validations") else "fixed steps"
+            rows.append([method, seed, str(t.get("epochs", MISSING)), str(t.get("steps", MISSING)),
+                         str(t.get("best_epoch") or MISSING), best, stop])  # fmt: skip
+    return ["method", "seed", "epochs", "steps", "best epoch", "held-out error (best)", "stopped by"], rows
+
+
+def training_curves_png(training: dict[str, dict[str, dict]]) -> bytes | None:
+    """Held-out error against epochs, a line per (method, seed), the chosen epoch marked; None without curves."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    curves = {
+        (m, s): t["validations"] for m, seeds in training.items() for s, t in seeds.items() if t.get("validations")
+    }
+    if not curves:
+        return None
+    fig = Figure(figsize=(7.0, 4.0))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    colors = {m: f"C{i}" for i, m in enumerate(training)}
+    for (method, seed), points in sorted(curves.items()):
+        epochs, losses = zip(*points, strict=True)
+        style = "-" if seed == min(training[method]) else "--"
+        ax.plot(epochs, losses, style, color=colors[method], label=f"{method} seed {seed}", linewidth=1.2)
+        best = training[method][seed].get("best_epoch")
+        if best is not None:
+            ax.plot([best], [dict(points)[best]], "o", color=colors[method], markersize=4)
+    ax.set_xlabel("epoch (passes over the method's training data)")
+    ax.set_ylabel("held-out action error")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False, fontsize=8)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120, bbox_inches="tight")
+    return buffer.getvalue()
+
+
 def _mean_std(values: list[float]) -> str:
     return f"{np.mean(values):.3f} ± {np.std(values):.3f}" if len(values) > 1 else f"{values[0]:.3f}"
 
@@ -374,6 +422,9 @@ def _markdown(results: dict, summary: dict[str, dict]) -> str:
     if results.get("offline_action_mse"):
         parts += ["## Held-out action error", "", OFFLINE_TEXT, ""]
         parts += [_md_table(_offline_table(results["offline_action_mse"], set(_all_tasks(summary)))), ""]
+    if results.get("training"):
+        parts += ["## Training", "", TRAINING_TEXT, "", _md_table(_training_table(results["training"])), ""]
+        parts += ["![training curves](training.png)", ""] if _has_curves(results) else []
     if tables := _pretraining_tables(results.get("pretraining") or {}):
         parts += ["## Pre-training stages", "", PRETRAINING_TEXT, ""]
         for stage, description, table, note in tables:
@@ -395,6 +446,10 @@ def _markdown(results: dict, summary: dict[str, dict]) -> str:
 
 # ---------------------------------------------------------------------------------------------
 # Chart
+
+
+def _has_curves(results: dict) -> bool:
+    return any(t.get("validations") for seeds in (results.get("training") or {}).values() for t in seeds.values())
 
 
 def success_chart_png(results: dict) -> bytes:
@@ -541,6 +596,15 @@ def _html(results: dict, summary: dict[str, dict], chart: bytes, run_dir: Path, 
     if results.get("offline_action_mse"):
         parts += ["<h2>Held-out action error</h2>", f"<p>{_esc(OFFLINE_TEXT)}</p>"]
         parts.append(_html_table(_offline_table(results["offline_action_mse"], set(_all_tasks(summary)))))
+    if results.get("training"):
+        parts += [
+            "<h2>Training</h2>",
+            f"<p>{_esc(TRAINING_TEXT)}</p>",
+            _html_table(_training_table(results["training"])),
+        ]
+        if curves := training_curves_png(results["training"]):
+            data = base64.b64encode(curves).decode("ascii")
+            parts.append(f'<img class="chart" alt="training curves" src="data:image/png;base64,{data}">')
     if tables := _pretraining_tables(results.get("pretraining") or {}):
         parts += ["<h2>Pre-training stages</h2>", f"<p>{_esc(PRETRAINING_TEXT)}</p>"]
         for stage, description, table, note in tables:
@@ -571,6 +635,8 @@ def write_report(results: dict, run_dir: str | Path, max_videos: int = 6) -> tup
     summary = summarize(results)  # first, so bad counts fail before any file is written
     chart = _chart_png(summary)
     write_bytes_atomic(run_dir / "success.png", chart)
+    if curves := training_curves_png(results.get("training") or {}):
+        write_bytes_atomic(run_dir / "training.png", curves)
     md = write_text_atomic(run_dir / "report.md", _markdown(results, summary))
     page = write_text_atomic(run_dir / "report.html", _html(results, summary, chart, run_dir, max_videos))
     return md, page
