@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
+# The measured inference precisions go to a cache of this session (and its subprocesses), not the user's.
+if not os.environ.get("ANYTRAJ_CACHE_DIR"):
+    os.environ["ANYTRAJ_CACHE_DIR"] = tempfile.mkdtemp(prefix="anytraj-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["ANYTRAJ_CACHE_DIR"], True)
 
 import pytest
 import torch
@@ -50,6 +57,19 @@ def torch_threads_are_left_alone():
     before = torch.get_num_threads()
     yield
     assert torch.get_num_threads() == before, "the test left torch on another thread count"
+
+
+@pytest.fixture
+def native_bf16(monkeypatch, tmp_path):
+    """A CPU with native bf16 (the CPU's flag is the boundary replaced: on a CPU without it bf16 is emulated,
+    slow but exact), an empty cache folder, nothing forced, nothing chosen yet in this process."""
+    from anytraj.training import precision
+
+    monkeypatch.setattr(precision, "cpu_has_native_bf16", lambda: True)
+    monkeypatch.setenv(precision.CACHE_ENV, str(tmp_path))
+    monkeypatch.delenv(precision.INFERENCE_ENV, raising=False)
+    monkeypatch.setattr(precision, "_CHOSEN", {})
+    return tmp_path / precision.INFERENCE_CACHE_FILE
 
 
 # Tiny model sizes for tests that need a trained track transformer and policies (seconds to train).

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -123,6 +124,7 @@ def _episode_actions(policy, tiny_dataset, steps: int = 20) -> np.ndarray:
 @pytest.mark.parametrize("name", ["dp", "atm_dp"])
 def test_acting_denoises_a_chunk_every_action_steps_and_is_repeatable(name, dp_policies, tiny_dataset):
     policy = load_policy(dp_policies[name])
+    policy.precision = "fp32"  # counted below: a measured default would time its first step in both
     calls = []
     sample = policy.sample_chunk
     policy.sample_chunk = lambda cond, generator=None: calls.append(cond) or sample(cond, generator)
@@ -193,3 +195,16 @@ def test_tiny_benchmark_runs_dp_and_atm_dp(tiny_dataset, tiny_tracks, tmp_path):
     for name in ("dp", "atm_dp"):
         assert type(load_policy(tmp_path / "run" / "policies" / "seed0" / name / "last")) is DiffusionPolicy
     assert "atm_dp" in (tmp_path / "run" / "report.md").read_text()
+
+
+@pytest.mark.parametrize("name", ["dp", "atm_dp"])
+def test_the_first_step_measurement_leaves_the_denoising_as_it_was(name, dp_policies, tiny_dataset, native_bf16):
+    """The measured default precision times the first step twice over from the same state (queue, frame
+    history, the sampling generator): the episode's actions are those of the precision chosen, set by hand."""
+    measured = load_policy(dp_policies[name])
+    acted = _episode_actions(measured, tiny_dataset, steps=10)
+    by_hand = load_policy(dp_policies[name])
+    by_hand.precision = measured.precision
+    np.testing.assert_array_equal(_episode_actions(by_hand, tiny_dataset, steps=10), acted)
+    chosen = [e["choice"] for k, e in json.loads(native_bf16.read_text()).items() if "DiffusionPolicy" in k]
+    assert chosen == [measured.precision]

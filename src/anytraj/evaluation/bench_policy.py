@@ -11,22 +11,12 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from anytraj.config_io import write_text_atomic
-from anytraj.models.bench import matmul_peak, median_latency
+from anytraj.models.bench import cpu_description, matmul_peak, median_latency, write_cpu_section
 from anytraj.training.rng import preserved_global_state
 
 
 def _median_ms(fn, repeats: int) -> float:
     return 1e3 * median_latency(fn, repeats)
-
-
-def _cpu() -> str:
-    """The CPU model and whether it computes bf16 natively (it decides the inference precision)."""
-    from anytraj.training.precision import cpu_has_native_bf16
-
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else ""  # fmt: skip
-    return f"{model or 'unknown CPU'} ({'native' if cpu_has_native_bf16() else 'no native'} bf16)"
 
 
 def _flops(fn) -> float:
@@ -184,13 +174,11 @@ def _bench_diffusion_method(
 
 def write_policy_report(result: dict, out: Path, command: str) -> str:
     lines = [
-        "# Closed-loop control step latency",
-        "",
         f"Command: `{command}`  ",
         f"Date: {date.today().isoformat()}  ",
         f"Load average (1 min) when the report was written: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
         "(other jobs on the machine slow these numbers).  ",
-        f"Machine: {platform.machine()}, {_cpu()}, {result['threads']} torch threads, torch {torch.__version__}",
+        f"Machine: {platform.machine()}, {cpu_description()}, {result['threads']} torch threads, torch {torch.__version__}",
         "",
         "One control step of an ATM policy = the track transformer on the newest frame of both views (one batch of 2, "
         "32 grid points each) + the policy + one env step with two 128 px cameras "
@@ -226,7 +214,7 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
     if result.get("diffusion"):
         first = result["diffusion"][0]
         lines += [
-            "## Diffusion Policy and ATM-DP",
+            "### Diffusion Policy and ATM-DP",
             "",
             f"One inference = {first['inference_steps']} DDIM steps of the 1-D U-Net over a chunk of actions, of which "
             f"{first['action_steps']} are executed: the inference runs every {first['action_steps']} control steps. "
@@ -246,6 +234,37 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
                 f"{r['step_ms']:.1f} | {worst:.1f} | {r['total_ms']:.1f} | {1e3 / r['total_ms']:.1f} |"
             )
         lines.append("")
-    text = "\n".join(lines)
-    write_text_atomic(out, text)
-    return text
+    lines += _default_precision_lines(result)
+    return write_cpu_section(out, "Closed-loop control step latency", "\n".join(lines))
+
+
+def _default_precision_lines(result: dict) -> list[str]:
+    """What the default inference precision picks for each model here, by its rule, from this run's medians."""
+    from anytraj.training.precision import BF16_MAX_TIME_RATIO, cpu_has_native_bf16
+
+    timed: dict[tuple[str, str], dict[str, float]] = {}
+    for r in result["rows"]:
+        timed.setdefault((r["preset"], "ATM: TT + policy step"), {})[r["precision"]] = r["step_ms"]
+    for r in result.get("diffusion", []):
+        name = {"dp": "Diffusion Policy", "atm_dp": "ATM-DP"}[r["method"]]
+        timed.setdefault((r["preset"], f"{name}: inference step"), {})[r["precision"]] = (
+            r["track_transformer_ms"] + r["encode_ms"] + r["inference_ms"]
+        )
+    lines = ["### Default inference precision", ""]
+    if not cpu_has_native_bf16():
+        return lines + ["This CPU has no native bf16 (it would be emulated, ~10x slower): every model runs fp32.", ""]
+    if not all({"fp32", "bf16"} <= set(t) for t in timed.values()):
+        return lines + ["Measure both precisions (--precisions fp32,bf16) to see the default's choice.", ""]
+    lines += [
+        f"A policy times its first step in both precisions and keeps bf16 only at <= {BF16_MAX_TIME_RATIO} x the "
+        "fp32 time (`measured_precision`, cached per CPU kind and model in ~/.cache/anytraj/inference_precision.json; "
+        "ANYTRAJ_INFERENCE_PRECISION forces one). The same rule on this run's medians:",
+        "",
+        "| preset | model | fp32 (ms) | bf16 (ms) | bf16 / fp32 | default |",
+        "|---|---|---:|---:|---:|---|",
+    ]
+    for (preset, model), t in timed.items():
+        ratio = t["bf16"] / t["fp32"]
+        choice = "bf16" if ratio <= BF16_MAX_TIME_RATIO else "fp32"
+        lines.append(f"| {preset} | {model} | {t['fp32']:.1f} | {t['bf16']:.1f} | {ratio:.2f} | {choice} |")
+    return lines + [""]

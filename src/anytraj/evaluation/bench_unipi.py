@@ -20,8 +20,8 @@ from pathlib import Path
 import torch
 
 from anytraj.config_io import write_text_atomic
-from anytraj.evaluation.bench_policy import _cpu, _flops, _median_ms
-from anytraj.models.bench import matmul_peak
+from anytraj.evaluation.bench_policy import _flops, _median_ms
+from anytraj.models.bench import cpu_description, matmul_peak
 from anytraj.training.rng import preserved_global_state
 
 # The paper's Table (appendix, V100): TFLOPs and seconds per generation.
@@ -98,7 +98,7 @@ def write_unipi_report(result: dict, out: Path, command: str) -> str:
         f"Date: {date.today().isoformat()}  ",
         f"Load average (1 min) when the report was written: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
         "(other jobs on the machine slow these numbers).  ",
-        f"Machine: {platform.machine()}, {_cpu()}, torch threads: {result['threads']}, torch {torch.__version__}",
+        f"Machine: {platform.machine()}, {cpu_description()}, torch threads: {result['threads']}, torch {torch.__version__}",
         "",
         "A generation is what a method computes for its next guidance: ATM's track transformer on the newest frame "
         "of both views (every control step), UniPi's 7-frame plan (once per episode), UniPi-Replan's frame 8 steps "

@@ -34,6 +34,56 @@ def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
     return 2 * n**3 * repeats / (time.perf_counter() - start)
 
 
+def cpu_description() -> str:
+    """The CPU model, its widest vector unit and whether it computes bf16 natively: what decides which
+    precision is faster. The reports keep one section per description, so CPUs never share a table."""
+    from anytraj.training.precision import cpu_has_native_bf16
+
+    model, flags = "", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and not model:
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    bf16 = "native bf16" if cpu_has_native_bf16() else "no native bf16"
+    return f"{model or platform.processor() or 'unknown CPU'} ({isa}, {bf16})"
+
+
+SECTION_PREFIX = "## On "
+
+
+def write_cpu_section(out: Path, title: str, body: str) -> str:
+    """Write `body` as this CPU's section of the report `out` (`# title`, then one `## On <CPU>` section per
+    CPU kind measured): a section of another CPU stays as it was, this CPU's is replaced. Returns the file."""
+    heading = f"{SECTION_PREFIX}{cpu_description()}"
+    sections: dict[str, str] = {}
+    if Path(out).exists():
+        current = None
+        for line in Path(out).read_text().splitlines():
+            if line.startswith(SECTION_PREFIX):
+                current = line
+                sections[current] = ""
+            elif current is not None:
+                sections[current] += line + "\n"
+    sections[heading] = "\n" + body.strip() + "\n\n"
+    parts = [
+        f"# {title}",
+        "",
+        "One section per CPU kind it was measured on (the precision that wins depends on it).",
+        "",
+    ]
+    for name, text in sections.items():
+        parts.append(name + "\n" + text.rstrip() + "\n")
+    text = "\n".join(parts)
+    write_text_atomic(out, text)
+    return text
+
+
 def median_latency(fn, repeats: int) -> float:
     """Median seconds of `fn()` over `repeats` calls, after 3 warm-up calls."""
     for _ in range(3):
@@ -127,13 +177,11 @@ def train_throughput(preset: str, precision: str, batch_size: int = 64, steps: i
 def write_track_transformer_report(result: dict, out: Path, command: str) -> str:
     peaks = result["peaks_gflops_s"]
     lines = [
-        "# Track transformer compute",
-        "",
         f"Command: `{command}`  ",
         f"Date: {date.today().isoformat()}  ",
         f"Load average (1 min) when the report was written: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
         "(other jobs on the machine slow the throughput numbers).  ",
-        f"Machine: {platform.machine()}, {result['threads']} torch threads, torch {torch.__version__}  ",
+        f"Machine: {platform.machine()}, {cpu_description()}, {result['threads']} torch threads, torch {torch.__version__}  ",
         f"Matmul peak measured in the same run (2048x2048): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s.",
         "",
         "One generation = one `predict` call: images (one per view) + instruction + 32 query points -> 16 future steps. "
@@ -166,6 +214,4 @@ def write_track_transformer_report(result: dict, out: Path, command: str) -> str
             "",
             f"Target (paper preset, two views, bf16, <= 15 ms): **{'met' if ms <= 15 else 'NOT met'}** ({ms:.1f} ms).",
         ]
-    text = "\n".join(lines) + "\n"
-    write_text_atomic(out, text)
-    return text
+    return write_cpu_section(out, "Track transformer compute", "\n".join(lines))

@@ -15,6 +15,7 @@ returns actions in the env's own range.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -25,6 +26,10 @@ from torch import nn
 
 from anytraj.data.policy_windows import PROPRIO_KEYS, Normalizer, proprio_of
 from anytraj.text.encoder import TextEncoder, TextEncoderConfig
+from anytraj.training.precision import forced_inference_precision, measured_precision, model_key
+
+# nn.Module's own attributes: everything else a policy keeps in its __dict__ is episode state.
+_MODULE_ATTRIBUTES = frozenset(vars(nn.Module()))
 
 
 @dataclass(frozen=True)
@@ -82,6 +87,8 @@ class Policy(nn.Module):
         super().__init__()
         # Runtime state set by `setup_runtime` (a plain dict: nothing in it is a parameter or buffer).
         self.runtime: dict[str, Any] = {}
+        self._precision_set: str | None = None  # by hand (`policy.precision = ...`)
+        self._precision_measured: str | None = None  # by `ensure_precision` on the first step
 
     # -- declared needs and training ---------------------------------------------------------
     @classmethod
@@ -218,6 +225,42 @@ class Policy(nn.Module):
     def reset(self, instruction: str) -> None:
         """Start an episode (clear any history); `instruction` is what the robot is told."""
         raise NotImplementedError
+
+    # -- inference precision -----------------------------------------------------------------
+    @property
+    def precision(self) -> str:
+        """ "fp32" or "bf16", what this policy acts in: set by hand, else `ANYTRAJ_INFERENCE_PRECISION`, else
+        the one `ensure_precision` measured faster on this CPU (fp32 before it has)."""
+        return self._precision_set or forced_inference_precision() or self._precision_measured or "fp32"
+
+    @precision.setter
+    def precision(self, value: str | None) -> None:
+        if value not in (None, "fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32', 'bf16' or None (measured), got {value!r}")
+        self._precision_set = value
+
+    def ensure_precision(self, obs: dict[str, np.ndarray]) -> None:
+        """Called by `select_action` before it acts: unless the precision is set or forced, time this step
+        in fp32 and in bf16 (from the same episode state, which is put back, as are the RNGs) and keep
+        the faster, bf16 only when clearly so; once per CPU kind and model (`measured_precision`)."""
+        if self._precision_set or self._precision_measured or forced_inference_precision():
+            return
+        state = {k: v for k, v in vars(self).items() if k not in _MODULE_ATTRIBUTES and k != "runtime"}
+        saved = copy.deepcopy(state)
+
+        def step(precision: str) -> None:  # each timed step on its own copy of the episode state
+            vars(self).update(copy.deepcopy(saved), _precision_set=precision)
+            self.select_action(obs)
+
+        modules = {
+            k: getattr(v, "config", type(v).__name__) for k, v in self.runtime.items() if isinstance(v, nn.Module)
+        }
+        shapes = {k: np.shape(v) for k, v in sorted(obs.items())}
+        try:
+            choice = measured_precision(type(self).__name__, model_key(self.config, modules, shapes), step)
+        finally:
+            vars(self).update(state)  # the untouched originals
+        self._precision_measured = choice
 
     def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """One observation (the env's flat dict) -> one action (A,) float32 in the env's range."""

@@ -7,6 +7,11 @@ fastest of TIMED_REPEATS interleaved passes) and keeps bf16 only when it is clea
 bf16 costs precision, so a gain inside timing noise is not worth it. A CPU without native bf16
 (no AMX / AVX-512 BF16) gets fp32 without timing: bf16 is emulated there, ~10x slower.
 
+Inference is chosen the same way, per model (`measured_precision`): on a CPU with native bf16 the
+first inference of a model is timed in both precisions and bf16 kept only when clearly faster (the
+`small` models are overhead-bound and slower in bf16, the paper presets compute-bound and ~2x faster);
+the choice is cached on disk per CPU kind, torch version and model, so a machine decides once.
+
 "auto" is for interactive use: what it picks depends on the machine and its load. A comparison pins
 its precision instead (`pinned_precision`, which the benchmark wraps its run in), so that every CPU
 kind computes the same kind of result; `ANYTRAJ_TRAINING_PRECISION` and `ANYTRAJ_INFERENCE_PRECISION`
@@ -17,11 +22,13 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
+import json
 import logging
 import math
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +52,11 @@ TIMED_REPEATS = 2
 FIXED_PRECISIONS = ("fp32", "bf16")
 TRAINING_ENV = "ANYTRAJ_TRAINING_PRECISION"
 INFERENCE_ENV = "ANYTRAJ_INFERENCE_PRECISION"
+# Where the measured inference choices are kept (a cache: deleting it only costs a re-measurement).
+CACHE_ENV = "ANYTRAJ_CACHE_DIR"
+INFERENCE_CACHE_FILE = "inference_precision.json"
+# Timed inferences per precision, interleaved, after one untimed warm-up each; the fastest counts.
+INFERENCE_TIMED_REPEATS = 3
 
 
 def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:
@@ -141,12 +153,111 @@ def cpu_has_native_bf16() -> bool:
 
 
 def inference_precision() -> str:
-    """ "bf16" or "fp32" for CPU inference (policies in closed loop, the frozen track transformer's
-    predictions): bf16 where the CPU has it natively, else fp32. `ANYTRAJ_INFERENCE_PRECISION` overrides."""
+    """What inference runs in without a model to measure: the forced `ANYTRAJ_INFERENCE_PRECISION`, "fp32"
+    on a CPU without native bf16, else "auto" (each model measured: `measured_precision`)."""
     forced = _forced(INFERENCE_ENV)
     if forced is not None:
         return forced
-    return "bf16" if cpu_has_native_bf16() else "fp32"
+    return "auto" if cpu_has_native_bf16() else "fp32"
+
+
+def forced_inference_precision() -> str | None:
+    """`ANYTRAJ_INFERENCE_PRECISION` ("fp32" or "bf16") when set, else None."""
+    return _forced(INFERENCE_ENV)
+
+
+@functools.cache
+def cpu_kind() -> str:
+    """The CPU model and a digest of its instruction-set flags: "AMD EPYC" names CPUs with and without
+    AVX-512, whose best precision differs."""
+    model, flags = "unknown CPU", ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and model == "unknown CPU":
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = " ".join(sorted(value.split()))
+    except OSError:
+        pass
+    return f"{model} [{hashlib.sha1(flags.encode()).hexdigest()[:8]}]"
+
+
+def model_key(*parts: Any) -> str:
+    """A short stable digest of configs and shapes (anything JSON can print, dataclasses included)."""
+    import dataclasses
+
+    def plain(x: Any) -> Any:
+        return dataclasses.asdict(x) if dataclasses.is_dataclass(x) and not isinstance(x, type) else str(x)
+
+    text = json.dumps(parts, sort_keys=True, default=plain)
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+# (cache key) -> choice, for this process: a model measured once is not re-read from disk every step.
+_CHOSEN: dict[str, str] = {}
+
+
+def inference_cache_path() -> Path:
+    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "anytraj") / INFERENCE_CACHE_FILE
+
+
+def _read_cache(path: Path) -> dict[str, Any]:
+    try:
+        cached = json.loads(path.read_text())
+    except (OSError, ValueError):  # absent or unreadable: a cache, so measure again
+        return {}
+    return cached if isinstance(cached, dict) else {}
+
+
+def measured_precision(name: str, key: str, run: Callable[[str], Any]) -> str:
+    """ "fp32" or "bf16" for inference of model `name` (configuration digest `key`): the forced precision,
+    fp32 on a CPU without native bf16, else the faster of the two by timing `run(precision)` (one
+    inference, without side effects, in that precision), bf16 only at <= BF16_MAX_TIME_RATIO of fp32.
+    Measured once per CPU kind, torch version and model; kept in `inference_cache_path()`."""
+    forced = _forced(INFERENCE_ENV)
+    if forced is not None:
+        return forced
+    if not cpu_has_native_bf16():
+        return "fp32"
+    full_key = f"{cpu_kind()} | torch {torch.__version__} | {name} {key}"
+    if full_key in _CHOSEN:
+        return _CHOSEN[full_key]
+    path = inference_cache_path()
+    entry = _read_cache(path).get(full_key)
+    if not (isinstance(entry, dict) and entry.get("choice") in FIXED_PRECISIONS):
+        times = _time_inference(run)
+        choice = "bf16" if times["bf16"] <= BF16_MAX_TIME_RATIO * times["fp32"] else "fp32"
+        entry = {"choice": choice, "fp32_ms": round(1e3 * times["fp32"], 3), "bf16_ms": round(1e3 * times["bf16"], 3),
+                 "rule": f"bf16 only at <= {BF16_MAX_TIME_RATIO} x the fp32 time", "measured": time.strftime("%Y-%m-%d")}  # fmt: skip
+        from anytraj.config_io import write_json_atomic
+
+        cached = _read_cache(path)  # again: another process may have added its models meanwhile
+        cached[full_key] = entry
+        try:
+            write_json_atomic(path, cached)
+        except OSError as error:  # a read-only home only costs a re-measurement next time
+            logger.warning("could not keep the inference precision in %s: %s", path, error)
+    logger.info("inference precision of %s -> %s (one inference: fp32 %.1f ms, bf16 %.1f ms; %s)", name,
+                entry["choice"], entry["fp32_ms"], entry["bf16_ms"], entry.get("rule", ""))  # fmt: skip
+    _CHOSEN[full_key] = entry["choice"]
+    return entry["choice"]
+
+
+def _time_inference(run: Callable[[str], Any]) -> dict[str, float]:
+    rng = capture_rng_states()
+    try:
+        for p in FIXED_PRECISIONS:  # warm-up: library init and kernel selection
+            run(p)
+        times = {p: math.inf for p in FIXED_PRECISIONS}
+        for _ in range(INFERENCE_TIMED_REPEATS):
+            for p in FIXED_PRECISIONS:
+                start = time.perf_counter()
+                run(p)
+                times[p] = min(times[p], time.perf_counter() - start)
+        return times
+    finally:
+        restore_rng_states(rng)
 
 
 def _forced(variable: str) -> str | None:
@@ -172,8 +283,3 @@ def pinned_precision(precision: str) -> Iterator[None]:
                 os.environ.pop(name, None)
             else:
                 os.environ[name] = value
-
-
-def inference_autocast() -> contextlib.AbstractContextManager:
-    """CPU autocast at `inference_precision()`."""
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=inference_precision() == "bf16")

@@ -25,7 +25,6 @@ from anytraj.policies.atm.modeling_atm import TrackPolicy
 from anytraj.policies.atm.track_cache import build_track_cache, predict_grid_tracks
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.training.checkpoint import copy_folder
-from anytraj.training.precision import inference_precision
 
 TRACK_MODEL_DIR = "track_transformer"
 NUM_POINTS = 32  # the fixed grid per view (paper)
@@ -38,8 +37,6 @@ class ATMPolicy(TrackPolicy, Policy):
 
     def __init__(self, config: TrackPolicyConfig) -> None:
         super().__init__(config)
-        # bf16 where the CPU has it natively (measured faster there, docs/benchmarks/policy.md), else fp32
-        self.precision = inference_precision()
         self._history: deque = deque(maxlen=config.frame_history)
         self._text: np.ndarray | None = None
         self.last_tracks: np.ndarray | None = None  # (V, K, horizon, 2) predicted for the newest frame
@@ -92,7 +89,7 @@ class ATMPolicy(TrackPolicy, Policy):
             return np.zeros((len(self.views), cfg.num_points, cfg.track_horizon, 2), dtype=np.float32)
         frames = np.stack([obs[f"{v}_rgb"] for v in self.views])  # (V, H, W, 3): one batch of V
         # All views share the instruction; predict_grid_tracks runs them as one batch.
-        return predict_grid_tracks(self.track_model, frames, self._text, cfg.num_points)  # (V, K, H, 2)
+        return predict_grid_tracks(self.track_model, frames, self._text, cfg.num_points, precision=self.precision)
 
     @torch.no_grad()
     def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -102,6 +99,7 @@ class ATMPolicy(TrackPolicy, Policy):
         if self._text is None:
             raise RuntimeError("call policy.reset(instruction) at the start of every episode")
         self.check_views(obs)
+        self.ensure_precision(obs)  # the first step: fp32 or bf16, whichever is faster here
         images = np.stack([obs[f"{v}_rgb"] for v in self.views]).astype(np.float32) / 255.0  # (V, H, W, 3)
         raw_tracks = self._frame_tracks(obs)  # (V, K, H_track, 2)
         self.last_tracks = raw_tracks

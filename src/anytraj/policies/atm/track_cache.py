@@ -15,23 +15,37 @@ from tqdm.auto import tqdm
 
 from anytraj.data.format import Dataset
 from anytraj.tracking.sampling import fixed_policy_grid
-from anytraj.training.precision import inference_autocast
+from anytraj.training.precision import autocast, measured_precision, model_key
 
 
 @torch.no_grad()
 def predict_grid_tracks(
-    model: torch.nn.Module, frames: np.ndarray, text_emb: np.ndarray, num_points: int = 32, batch_size: int = 64
+    model: torch.nn.Module,
+    frames: np.ndarray,
+    text_emb: np.ndarray,
+    num_points: int = 32,
+    batch_size: int = 64,
+    precision: str | None = None,
 ) -> np.ndarray:
-    """(T, H, W, 3) uint8 frames of one view -> (T, K, horizon, 2) predicted tracks of the fixed grid."""
+    """(T, H, W, 3) uint8 frames of one view -> (T, K, horizon, 2) predicted tracks of the fixed grid.
+
+    `precision` None: the one measured faster for this model and batch size (`measured_precision`, on the
+    first batch; the others follow it)."""
     grid = torch.from_numpy(fixed_policy_grid(num_points).astype(np.float32))  # (K, 2)
     text = torch.from_numpy(np.asarray(text_emb, dtype=np.float32))
+
+    def predict(p: str, chunk: torch.Tensor) -> torch.Tensor:
+        B = len(chunk)
+        with autocast(p, chunk.device):
+            return model.predict(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
+
     out = []
     for start in range(0, len(frames), batch_size):
         chunk = torch.from_numpy(frames[start : start + batch_size]).permute(0, 3, 1, 2).float() / 255.0
-        B = len(chunk)
-        with inference_autocast():  # bf16 where the CPU has it natively
-            pred = model.predict(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
-        out.append(pred.float().numpy())
+        if precision is None:
+            key = model_key(getattr(model, "config", None), tuple(chunk.shape), num_points)
+            precision = measured_precision("track_transformer", key, lambda p, chunk=chunk: predict(p, chunk))
+        out.append(predict(precision, chunk).float().numpy())
     return np.concatenate(out).astype(np.float32)
 
 

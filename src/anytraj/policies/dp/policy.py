@@ -32,7 +32,6 @@ from anytraj.policies.atm.track_cache import build_track_cache, predict_grid_tra
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.policies.dp.configuration_dp import DiffusionPolicyConfig
 from anytraj.policies.dp.modeling_dp import DiffusionPolicyNet, ema_decay, ema_update
-from anytraj.training.precision import inference_precision
 
 
 class ChunkWindowDataset(PolicyWindowDataset):
@@ -76,7 +75,6 @@ class DiffusionPolicy(Policy):
         self.ema = copy.deepcopy(self.net).requires_grad_(False) if config.use_ema else None
         self.register_buffer("ema_step", torch.zeros((), dtype=torch.long))  # EMA updates so far
         self.train_scheduler, self.sample_scheduler = _schedulers(config)
-        self.precision = inference_precision()
         self._history: deque = deque(maxlen=config.frame_history)
         self._queue: deque = deque()
         self._text: np.ndarray | None = None
@@ -189,7 +187,8 @@ class DiffusionPolicy(Policy):
         if self.track_model is None:
             return np.zeros((len(self.views), c.num_points, c.track_horizon, 2), dtype=np.float32)
         frames = np.stack([obs[f"{v}_rgb"] for v in self.views])  # (V, H, W, 3)
-        return predict_grid_tracks(self.track_model, frames, self._text, c.num_points)  # (V, K, H_track, 2)
+        tracks = predict_grid_tracks(self.track_model, frames, self._text, c.num_points, precision=self.precision)
+        return tracks  # (V, K, H_track, 2)
 
     @torch.no_grad()
     def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -197,6 +196,7 @@ class DiffusionPolicy(Policy):
         if self._text is None:
             raise RuntimeError("call policy.reset(instruction) at the start of every episode")
         self.check_views(obs)
+        self.ensure_precision(obs)  # the first step: fp32 or bf16, whichever is faster here
         net = self.acting_net
         images = np.stack([obs[f"{v}_rgb"] for v in self.views]).astype(np.float32) / 255.0  # (V, H, W, 3)
         raw_tracks = self._frame_tracks(obs)

@@ -42,7 +42,6 @@ from anytraj.policies.unipi.video_model import (
 )
 from anytraj.policies.upstream import require_upstream
 from anytraj.training.checkpoint import copy_folder
-from anytraj.training.precision import inference_precision
 
 VIDEO_MODEL_DIR = "video_model"
 
@@ -92,7 +91,6 @@ class UniPiPolicy(Policy):
         super().__init__()
         self.config = config
         self.net = GoalConditionedNet(config)
-        self.precision = inference_precision()
         self._history: deque = deque(maxlen=config.frame_history)  # (images (1, V, 3, S, S), proprio (1, P))
         self._encodings: deque = deque(maxlen=config.frame_history)  # (1, Dt) each, with the goal below
         self._text: np.ndarray | None = None
@@ -238,6 +236,7 @@ class UniPiPolicy(Policy):
         if self._text is None:
             raise RuntimeError("call policy.reset(instruction) at the start of every episode")
         self.check_views(obs)
+        self.ensure_precision(obs)  # the first step: fp32 or bf16, whichever is faster here
         c = self.config
         if c.replan and self.step % c.replan_every == 0:
             self.plan = self.propose(obs)

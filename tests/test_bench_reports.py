@@ -1,0 +1,34 @@
+"""The benchmark reports keep one section per CPU kind: numbers of different CPUs never share a table."""
+
+from __future__ import annotations
+
+from anytraj.models.bench import SECTION_PREFIX, cpu_description, write_cpu_section
+
+OTHER_CPU = f"{SECTION_PREFIX}Some Other CPU (AVX2, no native bf16)"
+
+
+def test_a_run_replaces_its_own_cpu_section_and_keeps_the_others(tmp_path):
+    out = tmp_path / "report.md"
+    out.write_text(f"# Latency\n\nintro\n\n{OTHER_CPU}\n\nCommand: `old`\n\n| a |\n|---|\n| 1 |\n")
+    write_cpu_section(out, "Latency", "Command: `first`\n\n### Sub\n\n| b |\n|---|\n| 2 |")
+    text = write_cpu_section(out, "Latency", "Command: `second`\n\n| c |\n|---|\n| 3 |")
+    assert text == out.read_text() and text.startswith("# Latency\n")
+    here = f"{SECTION_PREFIX}{cpu_description()}"
+    assert text.count(here) == 1 and text.count(OTHER_CPU) == 1
+    assert "Command: `old`" in text and "| 1 |" in text  # the other CPU's numbers as they were
+    assert "Command: `second`" in text and "`first`" not in text and "### Sub" not in text
+    assert text.index(OTHER_CPU) < text.index(here)  # sections keep their order; a new CPU is appended
+
+
+def test_the_policy_report_shows_the_default_precision_per_model(tmp_path):
+    from anytraj.evaluation.bench_policy import bench_policy, write_policy_report
+    from anytraj.training.precision import cpu_has_native_bf16
+
+    result = bench_policy(presets=("small",), repeats=1)
+    text = write_policy_report(result, tmp_path / "policy.md", command="anytraj bench policy")
+    assert cpu_description() in text and "### Default inference precision" in text
+    if cpu_has_native_bf16():
+        table = text[text.index("| preset | model | fp32 (ms)") :]
+        assert table.count("| small |") == 3  # ATM's step, Diffusion Policy's and ATM-DP's inference step
+    else:
+        assert "every model runs fp32" in text
