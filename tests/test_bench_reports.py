@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from anytraj.models.bench import SECTION_PREFIX, cpu_description, write_cpu_section
 
 OTHER_CPU = f"{SECTION_PREFIX}Some Other CPU (AVX2, no native bf16)"
@@ -32,3 +34,29 @@ def test_the_policy_report_shows_the_default_precision_per_model(tmp_path):
         assert table.count("| small |") == 3  # ATM's step, Diffusion Policy's and ATM-DP's inference step
     else:
         assert "every model runs fp32" in text
+
+
+def test_bench_training_times_data_compute_and_the_loop(tiny_dataset, tiny_tracks, tmp_path):
+    from anytraj.cli import main
+
+    out = tmp_path / "training.md"
+    assert main(["bench", "training", "--dataset", tiny_dataset, "--models", "bc,track_transformer", "--steps", "1",
+                 "--out", str(out)]) == 0  # fmt: skip
+    text = out.read_text()
+    assert f"{SECTION_PREFIX}{cpu_description()}" in text and "precision fp32" in text
+    rows = [line for line in text.splitlines() if line.startswith(("| bc |", "| track_transformer |"))]
+    assert len(rows) == 2
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        gflop, data, compute, training = (float(c.replace(",", "")) for c in cells[3:7])
+        assert gflop > 0 and data > 0 and compute > 0 and training > 0
+
+
+def test_bench_training_refuses_unknown_models_and_missing_data(tiny_dataset, tmp_path):
+    from anytraj.cli import main
+
+    with pytest.raises(SystemExit, match=r"--models takes atm, bc, track_transformer, got \['dp'\]"):
+        main(["bench", "training", "--dataset", tiny_dataset, "--models", "dp"])
+    with pytest.raises(SystemExit, match=r"missing\.h5 does not exist"):
+        main(["bench", "training", "--dataset", str(tmp_path / "missing.h5"), "--out", str(tmp_path / "t.md")])
+    assert not (tmp_path / "t.md").exists()

@@ -1,4 +1,4 @@
-"""Measurement commands: bench collect | tracking | tracks | policy | unipi (reports under docs/benchmarks/)."""
+"""Measurement commands: bench collect | tracking | tracks | policy | unipi | training (reports under docs/benchmarks/)."""
 
 from __future__ import annotations
 
@@ -50,6 +50,24 @@ def cmd_bench_policy(args: argparse.Namespace) -> int:
         raise SystemExit(f"anytraj bench policy: --precisions takes fp32 and/or bf16, got {bad}")
     result = bench_policy(repeats=args.repeats, precisions=precisions)
     print(write_policy_report(result, args.out, command=command_line(args.argv)))
+    return 0
+
+
+def cmd_bench_training(args: argparse.Namespace) -> int:
+    from anytraj.evaluation.bench_training import MODELS, bench_dataset, bench_training, write_training_report
+    from anytraj.training.precision import cpu_has_native_bf16
+
+    models = tuple(name_list(args.models, "--models"))
+    bad = sorted(set(models) - set(MODELS))
+    if bad:
+        raise SystemExit(f"anytraj bench training: --models takes {', '.join(MODELS)}, got {bad}")
+    if args.precision == "bf16" and not cpu_has_native_bf16():
+        raise SystemExit("anytraj bench training: this CPU has no native bf16 (it would be emulated, ~10x slower)")
+    if args.dataset is not None and not args.dataset.exists():
+        raise SystemExit(f"anytraj bench training: --dataset {args.dataset} does not exist")
+    dataset = args.dataset or bench_dataset(args.data_dir)
+    result = bench_training(dataset, models, steps=args.steps, num_workers=args.num_workers, precision=args.precision)
+    print(write_training_report(result, args.out, command=command_line(args.argv)))
     return 0
 
 
@@ -117,3 +135,16 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/unipi.md"))
     p.set_defaults(func=cmd_bench_unipi)
+
+    p = bench.add_parser(
+        "training", help="training samples/s of the small ATM, BC and track transformer: data, compute, loop, MFU"
+    )
+    p.add_argument("--dataset", type=Path, default=None,
+                   help="a dataset with a tracks sidecar (default: a small one made once under --data-dir)")  # fmt: skip
+    p.add_argument("--data-dir", type=Path, default=Path("runs/bench_training"))
+    p.add_argument("--models", default=",".join(("atm", "bc", "track_transformer")))
+    p.add_argument("--steps", type=positive_int, default=8, help="timed steps per measurement")
+    p.add_argument("--num-workers", type=int, default=0, help="DataLoader workers (0: load in the main process)")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/training.md"))
+    p.set_defaults(func=cmd_bench_training)

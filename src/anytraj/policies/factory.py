@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from anytraj.data.format import Dataset, libero_import_hint
 from anytraj.data.policy_windows import Normalizer, proprio_of
@@ -216,49 +217,70 @@ def train_policy(
     computed from the saved checkpoint by the code that evaluates it, and best/ is the epoch with the
     lowest; early stopping (train_cfg.early_stop_patience) goes by it too. The global RNGs and thread
     count are as before afterwards."""
+    out = Path(train_cfg.out_dir)
+    with removed_on_failure(out), preserved_global_state():  # a failed run leaves no half-made run folder
+        policy, train_set, meta, validate = prepare_policy_training(
+            name, dataset, train_cfg, upstream, preset, labeled_per_task, overrides, text_cfg, valid_split
+        )
+        return train(policy, train_set, None, train_cfg, checkpoint_extra=meta, resume=resume, on_step=on_step,
+                     validate=validate)  # fmt: skip
+
+
+def prepare_policy_training(
+    name: str,
+    dataset: str | Path,
+    train_cfg: TrainConfig,
+    upstream: dict[str, str | Path] | None = None,
+    preset: str | None = "small",
+    labeled_per_task: int | None = 10,
+    overrides: dict[str, Any] | None = None,
+    text_cfg: TextEncoderConfig | None = None,
+    valid_split: str | None = None,
+) -> tuple[Policy, torch.utils.data.Dataset, dict[str, Any], Callable[[Path], dict[str, float]] | None]:
+    """(the untrained policy, its training set, its config.json entries, its held-out validation) of
+    `train_policy`, which trains them (and `anytraj bench training`, which times them). Writes the text
+    cache into `train_cfg.out_dir`."""
     spec = policy_spec(name)
     fields = _config_fields(spec, preset, dict(overrides or {}))
     needs = spec.policy_cls.needs(spec.policy_cls.config_class.from_dict(fields))
     upstream = {k: Path(v) for k, v in (upstream or {}).items()}
     out = Path(train_cfg.out_dir)
-    with removed_on_failure(out), preserved_global_state():  # a failed run leaves no half-made run folder
-        data = training_data(dataset, needs, out, labeled_per_task, text_cfg, train_cfg.progress, train_cfg.seed)
-        validate = None if valid_split is None else held_out_validation(data, valid_split)
-        shapes = spec.policy_cls.shape_overrides(data)
+    data = training_data(dataset, needs, out, labeled_per_task, text_cfg, train_cfg.progress, train_cfg.seed)
+    validate = None if valid_split is None else held_out_validation(data, valid_split)
+    shapes = spec.policy_cls.shape_overrides(data)
 
-        def make_config(**derived: Any) -> Any:
-            # dataset shapes, then what the policy derives (e.g. from its upstream), then the caller's fields
-            try:
-                return spec.policy_cls.config_class.from_dict({**shapes, **derived, **fields})
-            except (TypeError, ValueError) as e:  # the fields alone were checked: the dataset's shapes do not fit
-                key = f"obs/{data.views[0]}_rgb"
-                raise ValueError(f"{data.dataset} {key} ({data.image_size} px frames): policy {name!r}: {e}") from e
+    def make_config(**derived: Any) -> Any:
+        # dataset shapes, then what the policy derives (e.g. from its upstream), then the caller's fields
+        try:
+            return spec.policy_cls.config_class.from_dict({**shapes, **derived, **fields})
+        except (TypeError, ValueError) as e:  # the fields alone were checked: the dataset's shapes do not fit
+            key = f"obs/{data.views[0]}_rgb"
+            raise ValueError(f"{data.dataset} {key} ({data.image_size} px frames): policy {name!r}: {e}") from e
 
-        policy, train_set, extra = spec.policy_cls.build_training(make_config, data, upstream)
-        meta = {
-            "policy": name,
-            "method": name,
-            "preset": preset,
-            "normalization": {
-                "actions": data.action_norm.to_dict(),
-                "proprio": data.proprio_norm.to_dict(),
-                "proprio_keys": list(data.proprio_keys),
-            },
-            "views": data.views,
-            "env": data.env_args,
-            "dataset": {
-                "path": str(data.dataset),
-                "tasks": data.tasks,
-                "labeled_per_task": labeled_per_task,
-                "episodes": len(data.demos),
-            },
-            "text_encoder": asdict(data.text_cfg),
-            **extra,
-        }
-        if valid_split is not None:
-            meta["validation"] = {"split": valid_split, "metric": "held-out action MSE (normalized units)"}
-        return train(policy, train_set, None, train_cfg, checkpoint_extra=meta, resume=resume, on_step=on_step,
-                     validate=validate)  # fmt: skip
+    policy, train_set, extra = spec.policy_cls.build_training(make_config, data, upstream)
+    meta = {
+        "policy": name,
+        "method": name,
+        "preset": preset,
+        "normalization": {
+            "actions": data.action_norm.to_dict(),
+            "proprio": data.proprio_norm.to_dict(),
+            "proprio_keys": list(data.proprio_keys),
+        },
+        "views": data.views,
+        "env": data.env_args,
+        "dataset": {
+            "path": str(data.dataset),
+            "tasks": data.tasks,
+            "labeled_per_task": labeled_per_task,
+            "episodes": len(data.demos),
+        },
+        "text_encoder": asdict(data.text_cfg),
+        **extra,
+    }
+    if valid_split is not None:
+        meta["validation"] = {"split": valid_split, "metric": "held-out action MSE (normalized units)"}
+    return policy, train_set, meta, validate
 
 
 def held_out_validation(data: TrainingData, split: str) -> Callable[[Path], dict[str, float]]:

@@ -53,6 +53,27 @@ def train_track_transformer(
 ) -> TrainResult:
     """Fit a track transformer; checkpoints land in `train_cfg.out_dir` ("best", "last"). With `tasks`,
     only those tasks' videos train and validate it (e.g. one arm's, in a dataset of two)."""
+    with removed_on_failure(train_cfg.out_dir):  # a failed run leaves no half-made run folder behind
+        model, train_set, valid_set, extra = prepare_track_training(
+            dataset, train_cfg, preset, model_overrides, window_cfg, text_cfg, views, tracks, max_train_episodes, tasks
+        )
+        return train(model, train_set, valid_set, train_cfg, checkpoint_extra=extra, resume=resume, on_step=on_step)
+
+
+def prepare_track_training(
+    dataset: str | Path,
+    train_cfg: TrainConfig,
+    preset: str = "small",
+    model_overrides: dict[str, Any] | None = None,
+    window_cfg: WindowConfig | None = None,
+    text_cfg: TextEncoderConfig | None = None,
+    views: list[str] | None = None,
+    tracks: str | Path | None = None,
+    max_train_episodes: int | None = None,
+    tasks: list[str] | None = None,
+) -> tuple[TrackTransformer, TrackWindowDataset, TrackWindowDataset | None, dict[str, Any]]:
+    """(the untrained model, its training and validation windows, the checkpoint's extra config) of
+    `train_track_transformer`, which trains them (and `anytraj bench training`, which times them)."""
     dataset = Path(dataset)
     text_cfg = text_cfg or TextEncoderConfig()
     with Dataset(dataset) as ds:
@@ -68,40 +89,39 @@ def train_track_transformer(
         instructions = sorted({str(ds.attrs(d)["instruction"]) for d in ds.demo_names})
         views = views or ds.views()
         image_size = ds.image_size(views, train_demos + valid_demos)  # square, one size, or refused
-    with removed_on_failure(train_cfg.out_dir):  # a failed run leaves no half-made run folder behind
-        out = Path(train_cfg.out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        embeddings = embed_instructions(instructions, text_cfg, cache_path=out / "text_cache.json")
-        text_dim = len(next(iter(embeddings.values())))
-        model_cfg = config_from_preset(preset, image_size=image_size, text_dim=text_dim, **(model_overrides or {}))
-        window_cfg = window_cfg or WindowConfig(
-            num_points=model_cfg.num_points, horizon=model_cfg.horizon, augment=True, seed=train_cfg.seed
-        )
-        if (window_cfg.num_points, window_cfg.horizon) != (model_cfg.num_points, model_cfg.horizon):
-            raise ValueError(f"window {window_cfg} does not match the model's num_points/horizon")
-        train_set = TrackWindowDataset(dataset, train_demos, embeddings, window_cfg, views=views, tracks=tracks)
-        valid_set = None
-        if valid_demos:
-            valid_window = WindowConfig(**{**asdict(window_cfg), "augment": False})
-            valid_set = TrackWindowDataset(dataset, valid_demos, embeddings, valid_window, views=views, tracks=tracks)
-        with preserved_global_state():  # the caller's RNG is left as it was
-            torch.manual_seed(train_cfg.seed)  # same seed, same initial weights
-            model = TrackTransformer(model_cfg)
-        extra = {
-            "preset": preset,
-            "dataset": {
-                "path": str(dataset),
-                "views": views,
-                "image_size": image_size,
-                "train_episodes": len(train_demos),
-                "valid_episodes": len(valid_demos),
-                "tasks": sorted(set(train_set.tasks.values())),
-            },
-            "text_encoder": asdict(text_cfg),
-            "window": asdict(window_cfg),
-            "train": train_cfg.to_dict(),
-        }
-        return train(model, train_set, valid_set, train_cfg, checkpoint_extra=extra, resume=resume, on_step=on_step)
+    out = Path(train_cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    embeddings = embed_instructions(instructions, text_cfg, cache_path=out / "text_cache.json")
+    text_dim = len(next(iter(embeddings.values())))
+    model_cfg = config_from_preset(preset, image_size=image_size, text_dim=text_dim, **(model_overrides or {}))
+    window_cfg = window_cfg or WindowConfig(
+        num_points=model_cfg.num_points, horizon=model_cfg.horizon, augment=True, seed=train_cfg.seed
+    )
+    if (window_cfg.num_points, window_cfg.horizon) != (model_cfg.num_points, model_cfg.horizon):
+        raise ValueError(f"window {window_cfg} does not match the model's num_points/horizon")
+    train_set = TrackWindowDataset(dataset, train_demos, embeddings, window_cfg, views=views, tracks=tracks)
+    valid_set = None
+    if valid_demos:
+        valid_window = WindowConfig(**{**asdict(window_cfg), "augment": False})
+        valid_set = TrackWindowDataset(dataset, valid_demos, embeddings, valid_window, views=views, tracks=tracks)
+    with preserved_global_state():  # the caller's RNG is left as it was
+        torch.manual_seed(train_cfg.seed)  # same seed, same initial weights
+        model = TrackTransformer(model_cfg)
+    extra = {
+        "preset": preset,
+        "dataset": {
+            "path": str(dataset),
+            "views": views,
+            "image_size": image_size,
+            "train_episodes": len(train_demos),
+            "valid_episodes": len(valid_demos),
+            "tasks": sorted(set(train_set.tasks.values())),
+        },
+        "text_encoder": asdict(text_cfg),
+        "window": asdict(window_cfg),
+        "train": train_cfg.to_dict(),
+    }
+    return model, train_set, valid_set, extra
 
 
 def load_track_transformer(checkpoint: str | Path) -> tuple[TrackTransformer, dict[str, Any]]:
