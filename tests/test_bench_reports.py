@@ -29,6 +29,7 @@ def test_the_policy_report_shows_the_default_precision_per_model(tmp_path):
     result = bench_policy(presets=("small",), repeats=1)
     text = write_policy_report(result, tmp_path / "policy.md", command="anytraj bench policy")
     assert cpu_description() in text and "### Default inference precision" in text
+    assert "### Where the small step's time goes (fp32)" in text and "| `aten::" in text
     if cpu_has_native_bf16():
         table = text[text.index("| preset | model | fp32 (ms)") :]
         assert table.count("| small |") == 3  # ATM's step, Diffusion Policy's and ATM-DP's inference step

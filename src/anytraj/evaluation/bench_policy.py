@@ -109,7 +109,8 @@ def _bench_preset(
 
         tt_ms, full_ms, step_ms = timed(track_transformer), timed(policy_full), timed(policy_step)
         peak = peaks[precision]
-        rows.append({"preset": name, "precision": precision, "track_transformer_ms": tt_ms,
+        profile = _profile(lambda: (track_transformer(), policy_step()), bf16, repeats) if name == "small" else []
+        rows.append({"preset": name, "precision": precision, "track_transformer_ms": tt_ms, "profile": profile,
                      "policy_full_ms": full_ms, "policy_ms": step_ms, "env_ms": env_ms,
                      "step_ms": tt_ms + step_ms, "total_ms": tt_ms + step_ms + env_ms,
                      "tt_peak_share": flops["track_transformer"] / (tt_ms / 1e3) / peak,
@@ -117,6 +118,25 @@ def _bench_preset(
                      "flops": flops, "tt_params": tt.num_parameters(), "policy_params": policy.num_parameters(),
                      "frames": F})  # fmt: skip
     return rows
+
+
+def _profile(step, bf16: bool, repeats: int, top: int = 10) -> list[dict]:
+    """The operators that take the most time in `step` (self CPU time per step), for a model too small to be
+    compute-bound: where its time goes besides the matmuls."""
+    from torch.profiler import ProfilerActivity, profile
+
+    def run() -> None:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            step()
+
+    run()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(repeats):
+            run()
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events)
+    return [{"op": e.key, "ms": e.self_cpu_time_total / 1e3 / repeats, "share": e.self_cpu_time_total / total,
+             "calls": e.count / repeats} for e in events[:top]]  # fmt: skip
 
 
 def _bench_diffusion(
@@ -211,6 +231,16 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
                 f"{f['track_transformer'] / 1e9:.3f} | {f['policy_incremental'] / 1e9:.3f} | {f['policy_full'] / 1e9:.3f} |"
             )
     lines += ["", "A BC policy skips the track transformer column.", ""]
+    for r in result["rows"]:
+        if r.get("profile"):
+            lines += [f"### Where the small step's time goes ({r['precision']})", "",
+                      "torch's profiler over the TT + policy step: the operators with the most self CPU time per step "
+                      "(profiled, so ~10-30 % slower than the medians above).", "",
+                      "| operator | ms per step | share | calls per step |", "|---|---:|---:|---:|"]  # fmt: skip
+            lines += [
+                f"| `{e['op']}` | {e['ms']:.2f} | {100 * e['share']:.0f} % | {e['calls']:.0f} |" for e in r["profile"]
+            ]
+            lines.append("")
     if result.get("diffusion"):
         first = result["diffusion"][0]
         lines += [
