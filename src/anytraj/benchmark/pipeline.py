@@ -728,12 +728,8 @@ def _early_stop(cfg: BenchmarkConfig) -> dict[str, Any]:
 
 def _recorded_train_config(train_cfg: TrainConfig) -> dict[str, Any]:
     """A stage's TrainConfig as its fingerprint records it: without the fields that do not change what it
-    computes, and without early stopping when off (the fields came later: older fingerprints stay valid)."""
-    recorded = {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}
-    if train_cfg.early_stop_patience is None:
-        recorded.pop("early_stop_patience")
-        recorded.pop("early_stop_min_delta")
-    return recorded
+    computes (`to_dict` already leaves out early stopping when off)."""
+    return {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}
 
 
 def _given_tracks(cfg: BenchmarkConfig, stage: str) -> bool:

@@ -102,8 +102,12 @@ class TrainConfig:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
 
     def to_dict(self) -> dict[str, Any]:
+        """As recorded in checkpoints and stage fingerprints. Early stopping is left out while off: its fields
+        came after results were committed, whose fingerprints must stay valid (from_dict fills them in)."""
         d = dataclasses.asdict(self)
         d["betas"] = list(self.betas)
+        if self.early_stop_patience is None:
+            del d["early_stop_patience"], d["early_stop_min_delta"]
         return d
 
     @classmethod
