@@ -257,8 +257,13 @@ def _ray_map(fn, jobs, workers, initializer, initargs, address) -> Iterator[Any]
                 yield result
     finally:
         if not local:
-            for ref in pending:  # on a cluster: end the tasks now, not when Ray notices the driver is gone
-                ray.cancel(ref, force=True)
+            # On a cluster or in the caller's session: stop the tasks now, not when Ray notices the driver is
+            # gone. Not force=True: it kills the worker, Ray retries the task as a system failure, and a retry
+            # that completes meanwhile aborts the driver in Ray 2.60 ("Tried to complete task that was not
+            # pending", seen once in a full test run: the process died with exit 1). A plain cancel interrupts
+            # the task inside its worker and completes it once.
+            for ref in pending:
+                ray.cancel(ref, force=False)
         if started:
             # A local instance: every process of it ends (no cancel first: cancelling tasks that a Ctrl-C
             # already interrupted can abort the driver in Ray 2.60); a cluster: this driver disconnects.
