@@ -8,9 +8,10 @@ bf16 costs precision, so a gain inside timing noise is not worth it. A CPU witho
 (no AMX / AVX-512 BF16) gets fp32 without timing: bf16 is emulated there, ~10x slower.
 
 Inference is chosen the same way, per model (`measured_precision`): on a CPU with native bf16 the
-first inference of a model is timed in both precisions and bf16 kept only when clearly faster (the
-`small` models are overhead-bound and slower in bf16, the paper presets compute-bound and ~2x faster);
-the choice is cached on disk per CPU kind, torch version and model, so a machine decides once.
+first inference of a model is timed in both precisions and bf16 kept only when clearly faster (on an
+AVX-512 EPYC the small Diffusion Policy is overhead-bound and 1.4x slower in bf16, ATM's step and the
+paper presets 1.3-2x faster: docs/benchmarks/policy.md); the choice is cached on disk per CPU kind,
+torch version and model, so a machine decides once.
 
 "auto" is for interactive use: what it picks depends on the machine and its load. A comparison pins
 its precision instead (`pinned_precision`, which the benchmark wraps its run in), so that every CPU
