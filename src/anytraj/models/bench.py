@@ -37,18 +37,9 @@ def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
 def cpu_description() -> str:
     """The CPU model, its widest vector unit and whether it computes bf16 natively: what decides which
     precision is faster. The reports keep one section per description, so CPUs never share a table."""
-    from anytraj.training.precision import cpu_has_native_bf16
+    from anytraj.training.precision import cpu_has_native_bf16, cpu_info
 
-    model, flags = "", set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and not model:
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = set(value.split())
-    except OSError:
-        pass
+    model, flags = cpu_info()
     isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
     bf16 = "native bf16" if cpu_has_native_bf16() else "no native bf16"
     return f"{model or platform.processor() or 'unknown CPU'} ({isa}, {bf16})"

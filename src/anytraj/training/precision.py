@@ -146,11 +146,23 @@ def cpu_has_native_bf16() -> bool:
     """Whether this CPU computes bf16 matmuls in hardware (AMX or AVX-512 BF16). Without it (measured on an
     AMD EPYC without AVX-512: a 3136 x 128 x 512 Linear took 52 ms in bf16 autocast vs 5 ms in fp32) bf16 is
     emulated and ~10x slower than fp32."""
+    return bool({"amx_bf16", "avx512_bf16"} & cpu_info()[1])
+
+
+@functools.cache
+def cpu_info() -> tuple[str, frozenset[str]]:
+    """(the CPU's model name, its instruction-set flags) from /proc/cpuinfo; ("", empty) where it is unreadable."""
+    model, flags = "", frozenset()
     try:
-        flags = Path("/proc/cpuinfo").read_text()
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and not model:
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = frozenset(value.split())
     except OSError:
-        return False
-    return any(flag in flags.split() for flag in ("amx_bf16", "avx512_bf16"))
+        pass
+    return model, flags
 
 
 def inference_precision() -> str:
@@ -171,17 +183,8 @@ def forced_inference_precision() -> str | None:
 def cpu_kind() -> str:
     """The CPU model and a digest of its instruction-set flags: "AMD EPYC" names CPUs with and without
     AVX-512, whose best precision differs."""
-    model, flags = "unknown CPU", ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and model == "unknown CPU":
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = " ".join(sorted(value.split()))
-    except OSError:
-        pass
-    return f"{model} [{hashlib.sha1(flags.encode()).hexdigest()[:8]}]"
+    model, flags = cpu_info()
+    return f"{model or 'unknown CPU'} [{hashlib.sha1(' '.join(sorted(flags)).encode()).hexdigest()[:8]}]"
 
 
 def model_key(*parts: Any) -> str:
