@@ -4,7 +4,9 @@ Each model is built as its training command builds it (`prepare_policy_training`
 `prepare_track_training`) on a real dataset, then timed three ways at batch B:
 - data: the DataLoader alone (window reading, augmentation, collation), as training loads it;
 - compute: forward + backward + gradient clipping + AdamW on one fixed batch (no loading);
-- training: the real loop (`train`) for a few steps, timed step to step after a warm-up.
+- training: the real loop (`train`) for a few steps, timed step to step after a warm-up, twice: with
+  loading inline on the main thread (ANYTRAJ_PREFETCH=0, as before the prefetch thread) and with
+  the loop's default prefetch thread (`training/prefetch.py`): the before and after of one run.
 FLOPs per sample (matmuls and convolutions of forward + backward, as torch counts them) against the
 matmul peak measured in the same run give the model FLOP utilisation (MFU). When training is far
 below compute, loading is what to move off the main thread; when compute is far below the peak,
@@ -18,6 +20,7 @@ import os
 import platform
 import tempfile
 import time
+from contextlib import contextmanager
 from datetime import date
 from pathlib import Path
 from typing import Any
@@ -96,6 +99,7 @@ def _time_model(model: torch.nn.Module, train_set, cfg, steps: int) -> dict[str,
     from anytraj.training.loop import train
     from anytraj.training.optim import make_optimizer
     from anytraj.training.precision import autocast
+    from anytraj.training.prefetch import prefetch_depth
 
     B, cpu = cfg.batch_size, torch.device("cpu")
     loader = DataLoader(train_set, batch_size=B, shuffle=True, num_workers=cfg.num_workers, drop_last=True,
@@ -130,12 +134,28 @@ def _time_model(model: torch.nn.Module, train_set, cfg, steps: int) -> dict[str,
         step()
     compute_s = (time.perf_counter() - start) / steps
 
-    model.load_state_dict(initial)  # the loop trains from the weights it was built with
-    stamps: list[float] = []
-    train(model, train_set, None, cfg, on_step=lambda *_: stamps.append(time.perf_counter()))
-    training_s = (stamps[-1] - stamps[1]) / (len(stamps) - 2)  # after two warm-up steps
+    loops = {}
+    for name, depth in (("inline", "0"), ("prefetch", str(prefetch_depth()))):  # before / after the thread
+        model.load_state_dict(initial)  # the loop trains from the weights it was built with
+        stamps: list[float] = []
+        with _env("ANYTRAJ_PREFETCH", depth):
+            train(model, train_set, None, cfg, on_step=lambda *_, s=stamps: s.append(time.perf_counter()))
+        loops[name] = B / ((stamps[-1] - stamps[1]) / (len(stamps) - 2))  # after two warm-up steps
     return {"flops_per_sample": flops / B, "data_samples_per_s": B / data_s, "compute_samples_per_s": B / compute_s,
-            "training_samples_per_s": B / training_s}  # fmt: skip
+            "inline_samples_per_s": loops["inline"], "training_samples_per_s": loops["prefetch"]}  # fmt: skip
+
+
+@contextmanager
+def _env(name: str, value: str):
+    saved = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if saved is None:
+            del os.environ[name]
+        else:
+            os.environ[name] = saved
 
 
 def write_training_report(result: dict, out: Path, command: str) -> str:
@@ -156,16 +176,20 @@ def write_training_report(result: dict, out: Path, command: str) -> str:
         f"(2048x2048: {peaks}).",
         "",
         "| model | batch | training samples | GFLOP / sample | data (samples/s) | compute (samples/s) "
-        "| training (samples/s) | MFU compute | MFU training | loading's share of a step |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| training, inline loading (samples/s) | training, prefetch thread (samples/s) | speed-up "
+        "| MFU compute | MFU training | loading's share of an inline step |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["rows"]:
-        share = max(0.0, 1 - r["training_samples_per_s"] / r["compute_samples_per_s"])
+        share = max(0.0, 1 - r["inline_samples_per_s"] / r["compute_samples_per_s"])
         lines.append(
             f"| {r['model']} | {r['batch_size']} | {r['train_samples']:,} | {r['flops_per_sample'] / 1e9:.3f} | "
-            f"{r['data_samples_per_s']:.0f} | {r['compute_samples_per_s']:.0f} | {r['training_samples_per_s']:.0f} | "
+            f"{r['data_samples_per_s']:.0f} | {r['compute_samples_per_s']:.0f} | {r['inline_samples_per_s']:.0f} | "
+            f"{r['training_samples_per_s']:.0f} | {r['training_samples_per_s'] / r['inline_samples_per_s']:.2f}x | "
             f"{100 * r['mfu_compute']:.0f} % | {100 * r['mfu_training']:.0f} % | {100 * share:.0f} % |"
         )
-    lines += ["", "Loading's share = 1 - training / compute: the part of a step the model waits for its batch "
-              "(loading runs on the main thread with 0 workers).", ""]  # fmt: skip
+    lines += ["", "Loading's share = 1 - inline training / compute: the part of a step the model waits for its batch "
+              "when loading runs on the main thread. The prefetch thread (the default; ANYTRAJ_PREFETCH=0 turns it off) "
+              "overlaps it with the step's kernels; on 2 cores it still takes CPU time from them, so the loop stays "
+              "below compute alone. MFU training is the prefetch loop's.", ""]  # fmt: skip
     return write_cpu_section(out, "Training throughput", "\n".join(lines))
