@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from anytraj.config_io import write_bytes_atomic, write_text_atomic
+from anytraj.atomic import write_bytes_atomic, write_text_atomic
+from anytraj.benchmark.health import FAILED_MARK, failed_methods
 
 # Aggregate rows of `anytraj eval-tracks`, shown before the per-task rows.
 TRACK_SUMMARY_ROWS = (
@@ -284,6 +285,61 @@ OFFLINE_TEXT = ("MSE of the policy's action at the newest frame of each window a
 PRETRAINING_TEXT = "Upstream stages other than the track transformer, trained once (seed 0) and shared by every seed."
 
 
+HEALTH_TEXT = (
+    f"Each baseline's checks on held-out data, declared by its plug-in: does it do what its method is for "
+    f"before its success is compared? {FAILED_MARK} marks a method with a failed check in every table of "
+    f"this report: its numbers are not evidence for or against tracks. Measured and bar: means over seeds; "
+    f"'not measured': the entries hold no measurement for that check (e.g. made before it existed)."
+)
+
+
+def _health_table(health: dict[str, dict]) -> Table:
+    rows = []
+    for method, h in health.items():
+        seeds = list(h.get("seeds", {}).values())
+        for i, check in enumerate(seeds[0] if seeds else []):
+            per_seed = [s[i] for s in seeds if i < len(s)]
+            values = [c["value"] for c in per_seed if c.get("value") is not None]
+            bars = [c["bar"] for c in per_seed if c.get("bar") is not None]
+            outcomes = [c.get("passed") for c in per_seed]
+            measured = [o for o in outcomes if o is not None]
+            if not measured:
+                result = "not measured"
+            elif all(measured):
+                result = "pass" + (
+                    f" ({len(measured)} of {len(outcomes)} seeds measured)" if len(measured) < len(outcomes) else ""
+                )
+            else:
+                failed = sum(not o for o in measured)
+                result = "FAIL" + (f" ({failed} of {len(measured)} seeds)" if len(measured) > 1 else "")
+            rows.append([method, check["check"], _number(values), _number(bars), result])
+    return ["method", "check", "measured", "bar", "result"], rows
+
+
+def _number(values: list[float]) -> str:
+    if not values:
+        return MISSING
+    mean = float(np.mean(values))
+    return f"{mean:.4g}"
+
+
+def marked(results: dict) -> dict:
+    """A copy of `results` in which a method that failed a health check is named "<method> †": every table, the
+    chart and the sentences then mark it."""
+    failed = failed_methods(results)
+    if not failed:
+        return results
+
+    def rename(d: dict | None) -> dict | None:
+        return None if d is None else {f"{k} {FAILED_MARK}" if k in failed else k: v for k, v in d.items()}
+
+    out = dict(results)
+    for key in ("methods", "offline_action_mse", "training"):
+        if results.get(key) is not None:
+            out[key] = rename(results[key])
+    return out
+
+
 def _value(value: Any) -> str:
     if isinstance(value, float):
         return f"{value:.3f}"
@@ -422,6 +478,8 @@ def _markdown(results: dict, summary: dict[str, dict]) -> str:
     if results.get("offline_action_mse"):
         parts += ["## Held-out action error", "", OFFLINE_TEXT, ""]
         parts += [_md_table(_offline_table(results["offline_action_mse"], set(_all_tasks(summary)))), ""]
+    if results.get("health"):
+        parts += ["## Baseline health", "", HEALTH_TEXT, "", _md_table(_health_table(results["health"])), ""]
     if results.get("training"):
         parts += ["## Training", "", TRAINING_TEXT, "", _md_table(_training_table(results["training"])), ""]
         parts += ["![training curves](training.png)", ""] if _has_curves(results) else []
@@ -596,6 +654,12 @@ def _html(results: dict, summary: dict[str, dict], chart: bytes, run_dir: Path, 
     if results.get("offline_action_mse"):
         parts += ["<h2>Held-out action error</h2>", f"<p>{_esc(OFFLINE_TEXT)}</p>"]
         parts.append(_html_table(_offline_table(results["offline_action_mse"], set(_all_tasks(summary)))))
+    if results.get("health"):
+        parts += [
+            "<h2>Baseline health</h2>",
+            f"<p>{_esc(HEALTH_TEXT)}</p>",
+            _html_table(_health_table(results["health"])),
+        ]
     if results.get("training"):
         parts += [
             "<h2>Training</h2>",
@@ -632,6 +696,7 @@ def write_report(results: dict, run_dir: str | Path, max_videos: int = 6) -> tup
     """Write run_dir/report.md, run_dir/report.html (self-contained) and run_dir/success.png."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    results = marked(results)  # a failed health check marks its method everywhere
     summary = summarize(results)  # first, so bad counts fail before any file is written
     chart = _chart_png(summary)
     write_bytes_atomic(run_dir / "success.png", chart)

@@ -5,12 +5,14 @@ from anytraj.policies.atm.configuration_atm import PRESETS
 from anytraj.policies.factory import register_policy
 from anytraj.policies.r3m import pretrain
 from anytraj.policies.r3m.configuration_r3m import R3MConfig, R3MPolicyConfig
+from anytraj.policies.r3m.health import r3m_health
 from anytraj.policies.r3m.modeling_r3m import R3MModel, ResNetEncoder
 from anytraj.policies.r3m.policy import UPSTREAM_KIND, R3MPolicy
 from anytraj.policies.upstream import UpstreamStage, register_upstream
 
 register_policy("r3m", R3MPolicy, presets=PRESETS, fixed={"bc_mode": True},
-                description="R3M-finetune: BC with an R3M-pre-trained ResNet encoder (in-domain), fine-tuned")  # fmt: skip
+                description="R3M-finetune: BC with an R3M-pre-trained ResNet encoder (in-domain), fine-tuned",
+                health=r3m_health)  # fmt: skip
 register_upstream(UpstreamStage(
     kind=UPSTREAM_KIND,
     description="R3M's image encoder, pre-trained in-domain (no Ego4D weights offline) on every training video: "

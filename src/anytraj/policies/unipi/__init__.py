@@ -7,16 +7,19 @@ from functools import partial
 from anytraj.policies.factory import register_policy
 from anytraj.policies.unipi import video_model
 from anytraj.policies.unipi.configuration_unipi import PRESETS, UniPiPolicyConfig, VideoModelConfig
+from anytraj.policies.unipi.health import unipi_health
 from anytraj.policies.unipi.modeling_unipi import GoalConditionedNet, VideoDiffusionModel
 from anytraj.policies.unipi.policy import UniPiPolicy
 from anytraj.policies.upstream import UpstreamStage, register_upstream
 
 register_policy("unipi", UniPiPolicy, model_type="unipi_policy", presets=PRESETS, fixed={"replan": False},
                 description="UniPi: a video diffusion model's 7-frame plan from the first frame, followed open loop "
-                            "by a goal-conditioned policy (sub-goal i until done)")  # fmt: skip
+                            "by a goal-conditioned policy (sub-goal i until done)",
+                health=partial(unipi_health, kind=video_model.PLAN_KIND))  # fmt: skip
 register_policy("unipi_replan", UniPiPolicy, model_type="unipi_policy", presets=PRESETS, fixed={"replan": True},
                 description="UniPi-Replan: the video model predicts the frame 8 steps ahead every 8 steps; "
-                            "the same goal-conditioned policy follows it")  # fmt: skip
+                            "the same goal-conditioned policy follows it",
+                health=partial(unipi_health, kind=video_model.REPLAN_KIND))  # fmt: skip
 for _kind, _what in ((video_model.PLAN_KIND, "7 frames spaced evenly to the episode end"),
                      (video_model.REPLAN_KIND, "the frame 8 steps ahead")):  # fmt: skip
     register_upstream(UpstreamStage(

@@ -6,11 +6,13 @@ from anytraj.policies.factory import register_policy
 from anytraj.policies.upstream import UpstreamStage, register_upstream
 from anytraj.policies.vpt import idm
 from anytraj.policies.vpt.configuration_vpt import InverseDynamicsConfig
+from anytraj.policies.vpt.health import vpt_health
 from anytraj.policies.vpt.modeling_vpt import InverseDynamicsModel
 from anytraj.policies.vpt.policy import UPSTREAM_KIND, VPTPolicy
 
 register_policy("vpt", VPTPolicy, presets=PRESETS, fixed={"bc_mode": True},
-                description="VPT: BC on labeled + IDM-pseudo-labeled videos (the same network and budget as BC)")  # fmt: skip
+                description="VPT: BC on labeled + IDM-pseudo-labeled videos (the same network and budget as BC)",
+                health=vpt_health)  # fmt: skip
 register_upstream(UpstreamStage(
     kind=UPSTREAM_KIND,
     description="VPT's inverse dynamics model: trained on the labeled episodes, pseudo-labels the action-free "
