@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from anytraj.config_io import write_text_atomic
+from anytraj.atomic import write_text_atomic
 from anytraj.envs import make, resolve_tasks
 from anytraj.envs.libero.env import SUITE_MAX_STEPS
 

@@ -156,12 +156,14 @@ def test_a_failed_annotate_keeps_an_earlier_runs_parts_and_removes_only_its_own_
     with pytest.raises(ValueError, match="bad episode"):
         annotate(tiny_dataset, LK_CFG, out=out, progress=False)
     assert sorted(p.name for p in parts.iterdir()) == ["config.json", "demo_0.h5", "demo_1.h5"]
-    stale = parts / "demo_3.h5.tmp-999999999"  # what another, earlier run left: not this run's to remove
+    stale = parts / ".demo_3.h5.tmp-999999999-0badc0de"  # what an earlier run left: not this run's to remove
     stale.write_bytes(b"")
     _fail_on(monkeypatch, "demo_3", ValueError("bad episode"))
     with pytest.raises(ValueError, match="bad episode"):
         annotate(tiny_dataset, LK_CFG, out=out, progress=False)
-    assert sorted(p.name for p in parts.iterdir()) == ["config.json", "demo_0.h5", "demo_1.h5", "demo_2.h5", stale.name]
+    assert sorted(p.name for p in parts.iterdir()) == sorted(
+        ["config.json", "demo_0.h5", "demo_1.h5", "demo_2.h5", stale.name]
+    )
     monkeypatch.undo()
     annotate(tiny_dataset, LK_CFG, out=out, progress=False)  # resumes, and finishes
     assert out.is_file() and not parts.exists()

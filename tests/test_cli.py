@@ -15,7 +15,7 @@ COMMANDS = [
     ["tasks"], ["collect"], ["info"], ["annotate"], ["import-videos"], ["train-tracks"], ["train-policy"],
     ["eval"], ["eval-offline"], ["eval-tracks"], ["benchmark"], ["cross-embodiment"], ["viz"], ["viz", "tracks"], ["viz", "predict"],
     ["viz", "attention"], ["bench"], ["bench", "collect"], ["bench", "tracking"], ["bench", "tracks"],
-    ["bench", "policy"], ["bench", "unipi"], ["bench", "training"], ["export-lerobot"], ["import-lerobot"], ["import-libero"], ["serve"],
+    ["bench", "policy"], ["bench", "unipi"], ["bench", "training"], ["export-lerobot"], ["import-lerobot"], ["import-libero"], ["serve"], ["report"],
 ]  # fmt: skip
 
 
@@ -121,14 +121,16 @@ def test_tasks_lists_one_env_when_asked(capsys):
     assert "--env 'nope': unknown simulator" in capsys.readouterr().err
 
 
-def test_a_suite_with_a_customary_budget_sets_the_benchmark_horizon():
-    from anytraj.cli.benchmark import suite_horizon
+def test_a_suite_with_a_customary_budget_sets_the_benchmark_horizon(tiny_dataset):
+    """Resolved by the API itself, so that Python and the command line evaluate with the same budget."""
+    from anytraj.benchmark.pipeline import benchmark_config
 
-    assert suite_horizon("cpu", {"env": "libero", "suite": "libero_goal"}) == 300
-    assert suite_horizon("cpu", {"env": "libero", "suite": "libero_10"}) == 520
-    assert suite_horizon("cpu", {"env": "libero", "suite": "libero_goal", "horizon": 50}) is None  # --set wins
-    assert suite_horizon("tiny", {"env": "libero", "suite": "libero_goal"}) is None  # the preset sets one
-    assert suite_horizon("cpu", {"suite": "mw10"}) is None  # Meta-World: the preset's 200
+    assert benchmark_config("cpu", env="libero", suite="libero_goal").horizon == 300
+    assert benchmark_config("cpu", env="libero", suite="libero_10").horizon == 520
+    assert benchmark_config("cpu", env="libero", suite="libero_goal", horizon=50).horizon == 50  # --set wins
+    assert benchmark_config("tiny", env="libero", suite="libero_goal").horizon == 5  # the preset sets one
+    assert benchmark_config("cpu", suite="mw10").horizon == 200  # Meta-World: the default
+    assert benchmark_config("tiny", dataset=tiny_dataset).env == "metaworld"  # a dataset names its simulator
 
 
 def test_a_missing_libero_install_stops_the_benchmark_before_it_writes(tmp_path, monkeypatch, capsys):

@@ -19,6 +19,7 @@ PACKAGE = SRC / "anytraj"
 # Bottom up. viz sits with evaluation, which draws its rollout videos with it; viz itself imports
 # nothing above layer 2 (`viz predict` loads a track transformer), so it could sit as low as 2.
 LAYERS: dict[str, int] = {
+    "atomic": 0,
     "config_io": 0,
     "workers": 0,
     "client": 0,

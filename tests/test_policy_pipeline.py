@@ -25,7 +25,7 @@ def policies(tiny_policies):
 
 def test_run_folder_is_self_contained(policies):
     meta = json.loads((policies["atm"] / "config.json").read_text())
-    assert meta["policy"] == meta["method"] == "atm" and meta["track_transformer"] == "../track_transformer"
+    assert meta["policy"] == "atm" and "method" not in meta and meta["track_transformer"] == "../track_transformer"
     assert (policies["atm"].parent / "track_transformer" / "model.safetensors").exists()
     assert json.loads((policies["bc"] / "config.json").read_text())["track_transformer"] is None
     assert set(meta["normalization"]) >= {"actions", "proprio"}

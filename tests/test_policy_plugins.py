@@ -34,13 +34,10 @@ from anytraj.policies.factory import training_data
 from anytraj.training.config import TrainConfig
 from anytraj.training.track_transformer import train_track_transformer
 
-# Tiny widths per registered policy, so that every one trains in seconds; a policy added to the
-# package without an entry here trains at its "small" preset.
-TINY = {
-    "atm": {"spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32, "temporal_depth": 1,
-            "temporal_heads": 2, "head_hidden": 64, "frame_history": 2, "dropout": 0.0},
-}  # fmt: skip
-TINY["bc"] = TINY["vpt"] = TINY["r3m"] = TINY["unipi"] = TINY["unipi_replan"] = TINY["atm"]
+
+def tiny_preset(name: str) -> str:
+    """Each policy's own "tiny" preset (trains in seconds); a policy that has none trains at "small"."""
+    return "tiny" if "tiny" in policy_spec(name).presets else "small"
 
 
 def _cfg(out: Path, steps: int) -> TrainConfig:
@@ -77,11 +74,11 @@ def test_config_defaults_and_needs(name):
     assert isinstance(make_policy(name, "small"), Policy)
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 @pytest.mark.parametrize("name", available_policies())
 def test_policy_trains_reloads_in_a_fresh_process_and_acts(name, tiny_dataset, upstream, tmp_path):
     result = train_policy(name, tiny_dataset, _cfg(tmp_path / name, 3), upstream=upstream, labeled_per_task=1,
-                          overrides=TINY.get(name, {}))  # fmt: skip
+                          preset=tiny_preset(name))  # fmt: skip
     policy = load_policy(result.last_path)
     assert policy.policy_type == name and not policy.training
     env = make("metaworld", "reach", image_size=64)
@@ -110,11 +107,11 @@ def test_policy_trains_reloads_in_a_fresh_process_and_acts(name, tiny_dataset, u
     np.testing.assert_allclose(np.array(json.loads(proc.stdout.strip().splitlines()[-1])), actions, atol=1e-6)
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 @pytest.mark.parametrize("name", available_policies())
 def test_policy_overfits_a_tiny_batch(name, tiny_dataset, upstream, tmp_path):
     spec = policy_spec(name)
-    fields = {**spec.presets.get("small", {}), **spec.fixed, **TINY.get(name, {})}
+    fields = {**spec.presets.get(tiny_preset(name), {}), **spec.fixed}
     needs = spec.policy_cls.needs(spec.policy_cls.config_class.from_dict(fields))
     data = training_data(tiny_dataset, needs, tmp_path, labeled_per_task=1, progress=False)
     shapes = spec.policy_cls.shape_overrides(data)
@@ -216,7 +213,7 @@ def constant_policy():
     unregister_policy("constant")
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_a_toy_policy_runs_the_tiny_benchmark(constant_policy, tmp_path):
     cfg = benchmark_config("tiny", methods=["constant", "bc"], seeds=1)
     results = run_benchmark(cfg, tmp_path / "bench", progress=False)

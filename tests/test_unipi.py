@@ -239,6 +239,7 @@ def test_the_ema_follows_diffusers_decay_and_the_export_samples_with_it():
                                model.sample(batch["cond"], batch["text_emb"], generator=generator().manual_seed(0)))  # fmt: skip
 
 
+@pytest.mark.e2e
 def test_training_is_seeded(videos, tmp_path):
     """The same seed trains the same weights (initialization, clip starts, noise, steps, text dropout); another
     seed does not."""
@@ -364,6 +365,36 @@ def test_the_check_scores_the_generated_and_the_copied_frame_against_the_true_on
         np.testing.assert_allclose(check[f"{name}_mse_per_frame"], errors.numpy(), rtol=1e-5)
         assert math.isclose(check[f"{name}_mse"], float(errors.mean()), rel_tol=1e-5)
     assert check["copy_mse_per_frame"][-1] > check["copy_mse_per_frame"][0]  # the scene changes over the episode
+
+
+@pytest.mark.parametrize("kind", [video_model.PLAN_KIND, video_model.REPLAN_KIND])
+def test_the_health_check_fails_a_video_model_that_outputs_noise(kind, videos, stages, monkeypatch):
+    """The held-out check of a real trained video model whose sampler is replaced by uniform noise: its plans
+    score worse than copying the condition frame, so UniPi's health check fails it (and passes the trained one
+    when it beats copying)."""
+    from anytraj.policies.health import HealthInputs
+    from anytraj.policies.unipi.health import unipi_health
+
+    model, _ = video_model.load_video_model(stages[kind][0])
+    with Dataset(videos) as ds:
+        held_out = held_out_videos(ds)
+        texts = {str(ds.attrs(d)["instruction"]): np.full(384, i, np.float32) for i, d in enumerate(held_out)}
+
+    def checked(m) -> bool | None:
+        check = video_model.generation_check(m, videos, held_out, texts, seed=3)
+        metrics = {"held-out generation MSE": check["generated_mse"],
+                   "held-out MSE, copying the condition frame": check["copy_mse"]}  # fmt: skip
+        return unipi_health(HealthInputs("unipi", 0, {}, {kind: {"metrics": metrics}}), kind=kind)[0].passed
+
+    trained = video_model.generation_check(model, videos, held_out, texts, seed=3)
+    assert checked(model) is (trained["generated_mse"] < trained["copy_mse"])
+    frames = model.config.num_frames
+
+    def noise(cond, text_emb, steps=None, guidance_scale=None, generator=None):
+        return torch.rand(cond.shape[0], frames, *cond.shape[1:], generator=generator)
+
+    monkeypatch.setattr(model, "sample", noise)
+    assert checked(model) is False
 
 
 # -- the goal-conditioned policy ------------------------------------------------------------------------
@@ -601,7 +632,7 @@ def test_stage_fingerprints_follow_the_pretraining_budget(tmp_path):
     assert cpu["preset"] == "small" and cpu["model"]["image_size"] == 32 and cpu["kind"] == "plan"
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_tiny_benchmark_runs_unipi_and_unipi_replan_and_restores_their_stages(videos, tmp_path):
     store = tmp_path / "results"
     methods = ["unipi", "unipi_replan"]
@@ -641,6 +672,7 @@ def test_tiny_benchmark_runs_unipi_and_unipi_replan_and_restores_their_stages(vi
     assert set(again["methods"]["unipi_replan"]["seeds"]) == {"0", "1"}
 
 
+@pytest.mark.e2e
 def test_the_computation_table_compares_atm_unipi_and_unipi_replan(tmp_path):
     from anytraj.evaluation.bench_unipi import PAPER_V100, bench_unipi, write_unipi_report
 

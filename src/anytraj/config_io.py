@@ -1,12 +1,9 @@
-"""Shared helpers: config dataclasses from JSON dicts, and atomic text writes."""
+"""Shared helper: config dataclasses from JSON dicts (atomic writes live in anytraj.atomic)."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 import typing
-from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -34,21 +31,3 @@ def dataclass_from_dict(cls: type[T], d: dict[str, Any], check_types: bool = Tru
             value = float(value) if want is float else value
         values[name] = value
     return cls(**values)
-
-
-def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
-    """Write to a temporary file beside `path`, then rename it into place (a reader never sees half a file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-    return path
-
-
-def write_text_atomic(path: str | Path, text: str) -> Path:
-    return write_bytes_atomic(path, text.encode("utf-8"))
-
-
-def write_json_atomic(path: str | Path, obj: Any) -> Path:
-    return write_text_atomic(path, json.dumps(obj, indent=1))

@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from anytraj.atomic import write_bytes_atomic
 from anytraj.benchmark.pipeline import BenchmarkConfig, benchmark_config, run_benchmark, upstream_stages
-from anytraj.config_io import write_bytes_atomic
 from anytraj.data.compose import merge_datasets
 from anytraj.envs.collect import CollectConfig, collect, splits_for
 from anytraj.envs.robosuite.tasks import ROBOTS, TASK_INSTRUCTIONS, VIEW_ONLY_EMBODIMENTS
@@ -206,8 +206,8 @@ def _with_figures(
     experiment's name as the report's title, its settings, and the baselines' methods when it has them."""
     import json
 
+    from anytraj.atomic import write_json_atomic
     from anytraj.benchmark.report import write_report
-    from anytraj.config_io import write_json_atomic
 
     for folder in folders:
         written = json.loads((folder / "results.json").read_text())  # its own video links
@@ -262,8 +262,8 @@ def write_attention_maps(
     held-out target episode, as `attention_<stage>.png` plus `attention.md` in the run folder (and the
     results folder, when there is one). Returns them as report figures (title, caption, path).
     `stages`: those of ATTENTION_STAGES the run trained (default: all)."""
+    from anytraj.atomic import write_text_atomic
     from anytraj.benchmark.pipeline import upstream_checkpoint
-    from anytraj.config_io import write_text_atomic
     from anytraj.data.format import Dataset
     from anytraj.viz.attention import attention_figure
 

@@ -39,13 +39,14 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from anytraj.atomic import copy_folder, write_json_atomic
+from anytraj.benchmark.health import assemble_health
 from anytraj.benchmark.methods import ABLATIONS, Method, method_by_name, methods_for
-from anytraj.benchmark.stages import StageRunner, fingerprint
+from anytraj.benchmark.stages import FINGERPRINT_SCHEMA, StageRunner, fingerprint
 from anytraj.benchmark.store import MAX_STORED_CHECKPOINT_BYTES, ResultsStore
-from anytraj.config_io import dataclass_from_dict, write_json_atomic
+from anytraj.config_io import dataclass_from_dict
 from anytraj.envs.factory import DEFAULT_ENV
 from anytraj.policies.upstream import StageBudget
-from anytraj.training.checkpoint import copy_folder
 from anytraj.training.config import TrainConfig
 from anytraj.training.precision import FIXED_PRECISIONS, pinned_precision
 
@@ -208,7 +209,7 @@ def benchmark_tracker_params(cfg: BenchmarkConfig) -> tuple[dict[str, Any], dict
 
 
 # Scales. "cpu" (the defaults) is what fits this 2-core machine for mw10; "demo" is `make demo`'s
-# ATM vs BC on four tasks in ~10 minutes (README: "What the demo shows"); "tiny" is the end-to-end
+# ATM vs BC on four tasks in ~10 minutes (docs/getting-started.md: "What the demo shows"); "tiny" is the end-to-end
 # test (seconds per stage, numbers meaningless); "paper" is the paper's training lengths, for a GPU.
 PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {},
@@ -258,10 +259,27 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def benchmark_config(preset: str = "cpu", **overrides: Any) -> BenchmarkConfig:
-    """A scale preset with `overrides` applied, e.g. `benchmark_config("demo", seeds=2)`."""
+    """A scale preset with `overrides` applied, e.g. `benchmark_config("demo", seeds=2)`, resolved as the command
+    line resolves it: a given dataset names its simulator (unless `env` is given), and a suite's customary episode
+    budget (LIBERO's libero_goal: 300) is the horizon unless `horizon` or the preset sets one."""
     if preset not in PRESETS:
         raise ValueError(f"unknown benchmark preset {preset!r}; presets: {sorted(PRESETS)}")
-    return dataclass_from_dict(BenchmarkConfig, {**PRESETS[preset], **overrides})
+    fields = {**PRESETS[preset], **overrides}
+    if overrides.get("dataset") and "env" not in overrides and Path(overrides["dataset"]).is_file():
+        from anytraj.data.format import Dataset
+        from anytraj.envs import env_name_of
+
+        with Dataset(
+            overrides["dataset"]
+        ) as ds:  # e.g. import-libero's files name "libero" (a missing one: the run says so)
+            fields["env"] = env_name_of(ds.env_args)
+    if "horizon" not in fields and overrides.get("suite"):
+        from anytraj.envs import env_spec
+
+        budget = (env_spec(fields.get("env", DEFAULT_ENV)).suite_horizons or {}).get(overrides["suite"])
+        if budget is not None:
+            fields["horizon"] = budget
+    return dataclass_from_dict(BenchmarkConfig, fields)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1006,6 +1024,12 @@ def write_results(
         results["notes"].append(
             f"Entries of the results folder made under another protocol are not shown: {', '.join(left_out)}."
         )
+    stale_schema = store.schema_mismatches()
+    if stale_schema:
+        results["notes"].append(
+            f"Entries fingerprinted under another schema than this code's ({FINGERPRINT_SCHEMA}) can never match a "
+            f"configuration and are re-made when asked for: {', '.join(stale_schema)}."
+        )
     for name in order:
         seeds, offline = {}, {}
         for seed, entry in sorted(chosen[name].items()):
@@ -1033,6 +1057,7 @@ def write_results(
         for stage in e["train_config"].get("upstream", {}).values()
     }
     results["pretraining"] = _stage_summaries(store, dict(upstream or {}), used)
+    results["health"] = assemble_health(results, store)  # also each entry's health.json
     write_json_atomic(store.root / "results.json", results)
     write_report(results, store.root)
     if store.root.resolve() != out.resolve():  # the run folder gets the same, video links pointing into the store

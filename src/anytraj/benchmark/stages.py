@@ -22,12 +22,21 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from anytraj.config_io import write_json_atomic
+from anytraj.atomic import write_json_atomic
+
+# The layout of what `fingerprint` hashes. Bump it with any change that moves configuration between stages or
+# fields, or renames them: every fingerprint changes with it, and entries stored under another schema are named
+# as such (ResultsStore.schema_mismatches, the report's notes) instead of being silently orphaned. Schema 1 is
+# hashed without the field, so the entries committed before it existed stay current.
+FINGERPRINT_SCHEMA = 1
 
 
-def fingerprint(name: str, config: dict[str, Any], upstream: list[str]) -> str:
+def fingerprint(name: str, config: dict[str, Any], upstream: list[str], schema: int = FINGERPRINT_SCHEMA) -> str:
     """Hash of what a stage's output depends on: its name, its configuration and its inputs' fingerprints."""
-    blob = json.dumps({"name": name, "config": config, "upstream": upstream}, sort_keys=True, default=str)
+    payload: dict[str, Any] = {"name": name, "config": config, "upstream": upstream}
+    if schema != 1:
+        payload["schema"] = schema
+    blob = json.dumps(payload, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -21,8 +21,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from anytraj.config_io import write_bytes_atomic, write_json_atomic
-from anytraj.training.checkpoint import copy_folder
+from anytraj.atomic import copy_folder, write_bytes_atomic, write_json_atomic
+from anytraj.benchmark.stages import FINGERPRINT_SCHEMA
 
 # A policy checkpoint up to this size is stored with its entry (the small presets: ~4 MB).
 MAX_STORED_CHECKPOINT_BYTES = 8 * 2**20
@@ -106,7 +106,14 @@ class ResultsStore:
             shutil.rmtree(folder / "policy", ignore_errors=True)
         if metrics is not None:
             write_bytes_atomic(folder / "metrics.jsonl", metrics.read_bytes())
-        write_json_atomic(folder / "entry.json", {**info, "method": method, "seed": seed, "policy_stored": stored})
+        info = {
+            **info,
+            "method": method,
+            "seed": seed,
+            "policy_stored": stored,
+            "fingerprint_schema": FINGERPRINT_SCHEMA,
+        }
+        write_json_atomic(folder / "entry.json", info)
         return folder
 
     def restore_eval(self, method: str, seed: int, eval_json: Path, videos: Path) -> None:
@@ -133,6 +140,12 @@ class ResultsStore:
             if info is not None:
                 found.append({**info, "dir": folder})
         return found
+
+    def schema_mismatches(self) -> list[str]:
+        """ "<method> seed <S> (schema N)" for every entry fingerprinted under another schema than this code's
+        (an entry without the field is schema 1): its fingerprints can never match, whatever its configuration."""
+        return [f"{e['method']} seed {e['seed']} (schema {e.get('fingerprint_schema', 1)})" for e in self.entries()
+                if e.get("fingerprint_schema", 1) != FINGERPRINT_SCHEMA]  # fmt: skip
 
     # -- upstream stages (checkpoints and their diagnostics) ----------------------------------------
     def upstream_dir(self, stage: str) -> Path:

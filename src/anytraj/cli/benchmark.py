@@ -25,18 +25,9 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         "ablations": name_list(args.ablations, "--ablations"),
     }
     overrides.update({k: v for k, v in flags.items() if v is not None})
-    if args.dataset and not args.env:  # a given dataset names its simulator (e.g. import-libero's "libero")
-        from anytraj.data.format import Dataset
-        from anytraj.envs import env_name_of
-
-        with Dataset(args.dataset) as ds:
-            overrides["env"] = env_name_of(ds.env_args)
     if args.suite and not args.tasks:
         overrides["tasks"] = None  # a suite on the command line replaces the preset's task list
-    budget = suite_horizon(args.preset, overrides)
-    if budget is not None:
-        overrides["horizon"] = budget
-    cfg = benchmark_config(args.preset, **overrides)
+    cfg = benchmark_config(args.preset, **overrides)  # env from the dataset, the suite's horizon: as from Python
     cfg.task_list()  # an unknown task or suite fails here, before the run folder is made
     results = run_benchmark(cfg, args.out, command=command_line(args.argv), progress=not args.quiet)
     _print_results(results, Path(args.out) / "report.html")
@@ -68,16 +59,31 @@ def cmd_cross_embodiment(args: argparse.Namespace) -> int:
     return 0
 
 
-def suite_horizon(preset: str, overrides: dict) -> int | None:
-    """The suite's customary episode budget (e.g. LIBERO's libero_goal: 300) when neither `--set horizon`
-    nor the preset sets the horizon; None keeps the preset's."""
-    from anytraj.benchmark.pipeline import PRESETS, benchmark_config
-    from anytraj.envs import env_spec
+def cmd_report(args: argparse.Namespace) -> int:
+    """Re-render a results folder's report from its results.json, with today's report code and health checks."""
+    import json
 
-    if "horizon" in overrides or "horizon" in PRESETS.get(preset, {}) or not overrides.get("suite"):
-        return None
-    env = overrides.get("env") or benchmark_config(preset).env
-    return (env_spec(env).suite_horizons or {}).get(overrides["suite"])
+    from anytraj.atomic import write_json_atomic
+    from anytraj.benchmark.health import assemble_health
+    from anytraj.benchmark.report import write_report
+    from anytraj.benchmark.store import ResultsStore
+
+    folder = Path(args.results)
+    path = folder / "results.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: give a results folder that `anytraj benchmark` wrote")
+    try:
+        results = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON: {e}") from None
+    if not isinstance(results, dict) or not isinstance(results.get("methods"), dict):
+        raise ValueError(f"{path}: expected a benchmark results object with a 'methods' mapping")
+    store = ResultsStore(folder)
+    results["health"] = assemble_health(results, store if (folder / "entries").is_dir() else None)
+    write_report(results, folder)  # first: a report that cannot be built leaves results.json as it was
+    write_json_atomic(path, results)
+    _print_results(results, folder / "report.html")
+    return 0
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -150,3 +156,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a BenchmarkConfig field")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_cross_embodiment)
+
+    p = sub.add_parser(
+        "report",
+        help="re-render a results folder's report (report.md, report.html, charts) and its baseline health checks "
+        "from its results.json, without running anything",
+    )
+    p.add_argument("results", type=Path, help="a results folder, e.g. docs/results/mw10")
+    p.set_defaults(func=cmd_report)

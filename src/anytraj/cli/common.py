@@ -295,12 +295,7 @@ def train_flags(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def split_list(text: str | None) -> list[str] | None:
-    """`"a,b"` -> ["a", "b"]; None stays None."""
-    return text.split(",") if text else None
-
-
 def write_json(path: Path, obj: dict) -> None:
-    from anytraj.config_io import write_json_atomic
+    from anytraj.atomic import write_json_atomic
 
     write_json_atomic(path, obj)

@@ -35,6 +35,7 @@ import h5py
 import numpy as np
 
 from anytraj import __version__
+from anytraj.atomic import tmp_sibling
 
 FORMAT_VERSION = 1
 SUPPORTED_FORMATS = frozenset({1})
@@ -316,7 +317,7 @@ def validate_episode(ep: Episode, where: str) -> None:
 
 
 class DatasetWriter:
-    """Context manager. Writes to ``<path>.tmp-<pid>`` in the same directory and os.replace()s it
+    """Context manager. Writes to a temporary beside ``path`` (anytraj.atomic.tmp_sibling) and os.replace()s it
     into place on successful close; on an exception the temp file is removed and an existing
     file at ``path`` is left untouched.
 
@@ -337,7 +338,7 @@ class DatasetWriter:
         env_json = json.dumps(self.env_args)  # fail now, not at close, on unserializable args
         self.compression = compression
         self.compression_opts = compression_opts if compression == "gzip" else None
-        self._tmp = self.path.with_name(f"{self.path.name}.tmp-{os.getpid()}")
+        self._tmp = tmp_sibling(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file: h5py.File | None = h5py.File(self._tmp, "w")
         self._data = self._file.create_group("data")

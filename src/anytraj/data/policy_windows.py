@@ -12,12 +12,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 
 from anytraj.data.augment import color_jitter, random_shift
 from anytraj.data.format import Dataset
+from anytraj.data.windows import H5WindowDataset
 
 PROPRIO_KEYS = ("joint_states", "gripper_states")  # the official ATM policy's proprio: joints + gripper
 
@@ -64,7 +64,7 @@ class PolicyWindowConfig:
     seed: int = 0
 
 
-class PolicyWindowDataset(torch.utils.data.Dataset):
+class PolicyWindowDataset(H5WindowDataset):
     """Items: "images" (F, V, 3, H, W), "proprio" (F, P), "actions" (F, A), "action_mask" (F,),
     "text_emb" (D,), and "tracks" (F, V, K, horizon, 2) when a track cache is given."""
 
@@ -87,7 +87,8 @@ class PolicyWindowDataset(torch.utils.data.Dataset):
         (offline scoring). `actions_override`: demo -> (T, A) actions in the env's range that replace the
         episode's own (e.g. an inverse dynamics model's pseudo-labels); an action-free episode given here
         trains on them, and its stored actions (if any) are never read."""
-        self.path, self.views, self.cfg, self.epoch = Path(dataset), views, cfg, 0
+        super().__init__(dataset, cfg.seed)
+        self.views, self.cfg = views, cfg
         self.tracks = track_cache
         override = actions_override or {}
         with Dataset(self.path) as ds:
@@ -106,19 +107,13 @@ class PolicyWindowDataset(torch.utils.data.Dataset):
                     np.asarray(text_embeddings[ep.instruction], dtype=np.float32),
                 )
         self.samples = [(d, t) for d in demos for t in range(len(self.data[d][0]))]
-        self._file: h5py.File | None = None
 
     def __len__(self) -> int:
         return len(self.samples)
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         demo, t = self.samples[index]
-        rng = np.random.default_rng([self.cfg.seed, self.epoch, index])
-        if self._file is None:
-            self._file = h5py.File(self.path, "r")
+        rng = self.sample_rng(index)
         F = self.cfg.frame_history
         steps = np.arange(t - F + 1, t + 1)
         mask = steps >= 0
@@ -127,7 +122,7 @@ class PolicyWindowDataset(torch.utils.data.Dataset):
         tracks = None if self.tracks is None else self.tracks[demo][steps].copy()  # (F, V, K, H, 2)
         images = []
         for v, view in enumerate(self.views):
-            frames = self._file[f"data/{demo}/obs/{view}_rgb"][steps[0] : steps[-1] + 1][
+            frames = self.file[f"data/{demo}/obs/{view}_rgb"][steps[0] : steps[-1] + 1][
                 steps - steps[0]
             ]  # (F, H, W, 3)
             frames = frames.astype(np.float32) / 255.0
@@ -151,8 +146,3 @@ class PolicyWindowDataset(torch.utils.data.Dataset):
         if tracks is not None:
             item["tracks"] = torch.from_numpy(tracks)
         return item
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_file"] = None
-        return state

@@ -13,13 +13,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 
 from anytraj.data.augment import color_jitter, random_shift
 from anytraj.data.format import Dataset
 from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
+from anytraj.data.windows import H5WindowDataset
 
 
 @dataclass
@@ -54,7 +54,7 @@ def choose_points(vis_at_query: np.ndarray, num: int, rng: np.random.Generator) 
     return rng.choice(candidates, size=num, replace=len(candidates) < num)
 
 
-class TrackWindowDataset(torch.utils.data.Dataset):
+class TrackWindowDataset(H5WindowDataset):
     """Map-style dataset of track-transformer samples (see module docstring).
 
     Items: "image" (3, H, W) float32 in [0, 1], "text_emb" (D,), "tracks" (K, horizon, 2)
@@ -70,9 +70,8 @@ class TrackWindowDataset(torch.utils.data.Dataset):
         views: list[str] | None = None,
         tracks: str | Path | None = None,
     ) -> None:
-        self.path = Path(dataset)
+        super().__init__(dataset, cfg.seed)
         self.cfg = cfg
-        self.epoch = 0
         with Dataset(self.path) as ds, TrackSidecar(tracks or sidecar_path(self.path), ds) as sidecar:
             self.views = views or sidecar.views
             missing = [v for v in self.views if v not in sidecar.views]
@@ -92,22 +91,16 @@ class TrackWindowDataset(torch.utils.data.Dataset):
             self.image_size = (side, side)
         # (demo, view, t) for every frame: the flat sample index.
         self.samples = [(d, v, t) for d in demos for v in self.views for t in range(len(self.tracks[(d, v)][0]))]
-        self._file: h5py.File | None = None  # opened lazily, once per worker process
 
     def __len__(self) -> int:
         return len(self.samples)
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
     def _image(self, demo: str, view: str, t: int) -> np.ndarray:
-        if self._file is None:
-            self._file = h5py.File(self.path, "r")
-        return self._file[f"data/{demo}/obs/{view}_rgb"][t]  # (H, W, 3) uint8
+        return self.file[f"data/{demo}/obs/{view}_rgb"][t]  # (H, W, 3) uint8
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         demo, view, t = self.samples[index]
-        rng = np.random.default_rng([self.cfg.seed, self.epoch, index])
+        rng = self.sample_rng(index)
         image = self._image(demo, view, t).astype(np.float32) / 255.0
         all_tracks, all_vis = self.tracks[(demo, view)]
         tracks, vis = window(all_tracks, all_vis, t, self.cfg.horizon)  # (H, N, 2), (H, N)
@@ -126,8 +119,3 @@ class TrackWindowDataset(torch.utils.data.Dataset):
             "vis": torch.from_numpy(np.ascontiguousarray(vis)),
             "index": torch.tensor(index),
         }
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_file"] = None  # h5py handles do not cross process boundaries
-        return state

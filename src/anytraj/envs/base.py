@@ -41,7 +41,6 @@ class RobotEnv(gymnasium.Env, ABC):
     task: str  # the task's name, e.g. "drawer-open"
     instruction: str  # what a person would tell the robot, e.g. "open the drawer"
     views: tuple[str, ...]  # image views in every observation, e.g. ("agentview", "eye_in_hand")
-    proprio_keys: tuple[str, ...]  # low-dimensional observation keys a policy reads
     action_dim: int
     max_steps: int  # the benchmark's episode horizon: `step` truncates there
     action_space: spaces.Box  # (action_dim,) float32, in the env's own range

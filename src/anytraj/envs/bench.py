@@ -9,7 +9,7 @@ import time
 from datetime import date
 from pathlib import Path
 
-from anytraj.config_io import write_text_atomic
+from anytraj.atomic import write_text_atomic
 from anytraj.envs.collect import CollectConfig, collect, episode_seed
 from anytraj.envs.factory import DEFAULT_ENV, env_spec, make, resolve_tasks
 

@@ -10,7 +10,6 @@ copying their compressed chunks (no recompression).
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -20,6 +19,7 @@ import h5py
 import numpy as np
 from tqdm.auto import tqdm
 
+from anytraj.atomic import atomic_file, write_json_atomic
 from anytraj.data.format import Dataset, DatasetWriter, Episode
 from anytraj.envs.base import SimulatorStateEnv
 from anytraj.envs.factory import DEFAULT_ENV, env_spec, make
@@ -215,10 +215,7 @@ def _check_resume_config(parts: Path, cfg: CollectConfig) -> None:
                 f"({previous}); delete that folder or collect with the same options"
             )
     else:
-        parts.mkdir(parents=True, exist_ok=True)
-        tmp = stamp.with_suffix(".tmp")
-        tmp.write_text(json.dumps(asdict(cfg), indent=1))
-        os.replace(tmp, stamp)
+        write_json_atomic(stamp, asdict(cfg))
 
 
 def _part_is_complete(path: Path) -> bool:
@@ -319,8 +316,7 @@ def _merge_parts(
     """Copy every part's episode into one file, in (task, episode) order, then validate it."""
     names = {unit: f"demo_{i}" for i, unit in enumerate(units)}
     labeled = {(t, e) for t, e in units if e < cfg.labeled_per_task}
-    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_file(out) as tmp:
         with h5py.File(tmp, "w") as dst:
             data = dst.create_group("data")
             total, env_args = 0, None
@@ -341,10 +337,6 @@ def _merge_parts(
                 dst.create_dataset(f"mask/{split}", data=np.array([names[u].encode() for u in members], dtype="S"))
         with Dataset(tmp):  # validates the merged file before it replaces anything
             pass
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _env_args_attrs(env_args: dict, cfg: CollectConfig, total: int) -> dict:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from anytraj.config_io import write_text_atomic
+from anytraj.atomic import write_text_atomic
 from anytraj.evaluation.bench_policy import _flops, _median_ms
 from anytraj.models.bench import cpu_description, matmul_peak
 from anytraj.training.rng import preserved_global_state
@@ -123,7 +123,7 @@ def write_unipi_report(result: dict, out: Path, command: str) -> str:
         "",
         "The paper's row is its own models on a V100 (ATM's 12 M-parameter track transformer at 128 px; AVDC-sized "
         "video UNets at the paper's resolution), copied from its appendix table; ours are the models this project "
-        "trains, on this CPU. The video models here are 32 px and ~1 M parameters (docs: README, UniPi and "
+        "trains, on this CPU. The video models here are 32 px and ~1 M parameters (docs/methods/unipi.md, UniPi and "
         "UniPi-Replan), far smaller than the paper's, so the absolute gap to the paper is no statement about speed; "
         "the ratios between the methods are the comparable part.",
         "",

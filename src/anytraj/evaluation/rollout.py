@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from anytraj.config_io import write_json_atomic
+from anytraj.atomic import write_json_atomic
 from anytraj.envs.collect import EVAL_STREAM, episode_seed
 from anytraj.workers import check_backend, map_unordered
 
@@ -226,7 +226,7 @@ def evaluate(
         tasks[task] = {"episodes": len(mine), "successes": int(successes), "success_rate": successes / len(mine)}
     return {
         "policy": policy_path,
-        "method": meta.get("policy") or meta.get("method", "atm"),
+        "method": meta["policy"],
         "views": trained_views,
         "config": cfg_dict,
         "tasks": tasks,

@@ -87,11 +87,6 @@ class TaskFile:
     image_size: tuple[int, int]  # (H, W) of the first demonstration's frames
 
 
-def is_libero_file(attrs: Any) -> bool:
-    """A LIBERO file as published (not an anytraj file): LIBERO's data attrs, no `anytraj_format`."""
-    return "anytraj_format" not in attrs and ("macros_image_convention" in attrs or "problem_info" in attrs)
-
-
 def task_files(source: str | Path) -> list[Path]:
     """The task files of `source`: a folder's `*.hdf5` (sorted by name) or one file."""
     source = Path(source)

@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from anytraj.config_io import write_text_atomic
+from anytraj.atomic import write_text_atomic
 from anytraj.training.rng import preserved_global_state
 
 # Training samples per epoch of the mw10 `train` split (550 episodes x 2 views x every frame),

@@ -16,6 +16,7 @@ returns actions in the env's own range.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -98,10 +99,14 @@ class Policy(nn.Module):
 
     @classmethod
     def build_training(
-        cls, config: Any, data: TrainingData, upstream: dict[str, Path]
+        cls, make_config: Callable[..., Any], data: TrainingData, upstream: dict[str, Path]
     ) -> tuple[Policy, torch.utils.data.Dataset, dict[str, Any]]:
-        """(the untrained policy, its training set, extra config.json entries). `config` already holds
-        the dataset's shapes; the policy is built under the caller's seed."""
+        """(the untrained policy, its training set, extra config.json entries), as `train_policy` calls it.
+
+        `make_config(**derived)` builds the policy's config: the dataset's shapes (`shape_overrides`), then
+        the fields the policy derives itself (e.g. from an upstream checkpoint), then the user's preset and
+        overrides, which win. `upstream` holds the checkpoints of the kinds `needs()` named. The policy is
+        built under the caller's seed."""
         raise NotImplementedError(f"{cls.__name__} does not implement build_training")
 
     @classmethod
@@ -192,7 +197,7 @@ class Policy(nn.Module):
     @property
     def policy_type(self) -> str:
         """The registered name this policy was trained as (e.g. "atm", "bc")."""
-        return str(self.meta.get("policy") or self.meta.get("method"))
+        return str(self.meta["policy"])
 
     @property
     def action_norm(self) -> Normalizer:

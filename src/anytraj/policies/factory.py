@@ -27,6 +27,7 @@ from anytraj.data.format import Dataset, libero_import_hint
 from anytraj.data.policy_windows import Normalizer, proprio_of
 from anytraj.data.splits import split_demos
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
+from anytraj.policies.health import HealthRule
 from anytraj.text.encoder import TextEncoderConfig, embed_instructions
 from anytraj.training.checkpoint import (
     CheckpointError,
@@ -64,6 +65,8 @@ class PolicySpec:
     presets: dict[str, dict[str, Any]] = field(default_factory=dict)  # preset -> config fields
     fixed: dict[str, Any] = field(default_factory=dict)  # config fields this name always sets
     description: str = ""
+    # A baseline's health checks on held-out data (policies/health.py), run when results are assembled.
+    health: HealthRule | None = None
 
 
 _POLICIES: dict[str, PolicySpec] = {}
@@ -77,16 +80,18 @@ def register_policy(
     presets: dict[str, dict[str, Any]] | None = None,
     fixed: dict[str, Any] | None = None,
     description: str = "",
+    health: HealthRule | None = None,
 ) -> PolicySpec:
     """Make `name` known to `make_policy`, `train_policy`, the benchmark and `load_policy`.
 
     `policy_cls.config_class` must be a dataclass with `from_dict`/`to_dict`. Registering the
-    same spec again is a no-op; another spec under a taken name is an error."""
+    same spec again is a no-op; another spec under a taken name is an error. `health`: the checks that the
+    method does what it is for on held-out data (see policies/health.py); None for a method without any."""
     if not (isinstance(policy_cls, type) and issubclass(policy_cls, Policy)):
         raise TypeError(f"{policy_cls!r} is not a subclass of anytraj.policies.Policy")
     if not hasattr(policy_cls, "config_class"):
         raise TypeError(f"{policy_cls.__name__} has no config_class")
-    spec = PolicySpec(name, policy_cls, model_type or name, dict(presets or {}), dict(fixed or {}), description)
+    spec = PolicySpec(name, policy_cls, model_type or name, dict(presets or {}), dict(fixed or {}), description, health)
     known = _POLICIES.get(name)
     if known is not None and known != spec:
         raise ValueError(f"policy {name!r} is already registered to {known.policy_cls.__name__}")
@@ -260,7 +265,6 @@ def prepare_policy_training(
     policy, train_set, extra = spec.policy_cls.build_training(make_config, data, upstream)
     meta = {
         "policy": name,
-        "method": name,
         "preset": preset,
         "normalization": {
             "actions": data.action_norm.to_dict(),
@@ -313,7 +317,7 @@ def load_policy(path: str | Path) -> Policy:
 
     path = Path(path)
     meta = read_config(path)
-    name = meta.get("policy") or meta.get("method")
+    name = meta.get("policy")
     if name not in _POLICIES:
         by_type = [s.name for s in _POLICIES.values() if s.model_type == meta.get("model_type")]
         if not by_type:
@@ -324,6 +328,7 @@ def load_policy(path: str | Path) -> Policy:
         name = by_type[0]
     spec = _POLICIES[name]
     policy, meta = load_checkpoint(path, expected_type=spec.model_type)
+    meta["policy"] = name  # what it was registered as (found by model_type when config.json does not say)
     policy.eval()
     policy.setup_runtime(meta, path)
     return policy

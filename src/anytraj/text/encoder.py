@@ -16,12 +16,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from anytraj.atomic import write_json_atomic
 
 POOLINGS = ("mean", "cls")
 CACHE_VERSION = 1
@@ -203,15 +204,7 @@ class TextEncoder:
                 for model_id, entries in models.items()
             },
         }
-        self.cache_path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=self.cache_path.name + ".", suffix=".tmp", dir=self.cache_path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(raw, f)
-            os.replace(tmp, self.cache_path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_json_atomic(self.cache_path, raw, indent=None)
 
 
 def embed_instructions(

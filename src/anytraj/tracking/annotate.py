@@ -12,7 +12,6 @@ from __future__ import annotations
 import inspect
 import json
 import math
-import os
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import h5py
 import numpy as np
 from tqdm.auto import tqdm
 
+from anytraj.atomic import atomic_file, is_stale
 from anytraj.data.format import Dataset
 from anytraj.data.tracks_sidecar import FINGERPRINT_ATTR, sidecar_path
 from anytraj.tracking.base import TrackContext
@@ -56,8 +56,7 @@ def _annotate_episode(dataset: str, demo: str, cfg_json: str, part: str) -> str:
     with Dataset(dataset, validate=False) as ds:
         episode = ds.episode(demo)
         views = cfg.views or ds.views()
-    tmp = f"{part}.tmp-{os.getpid()}"
-    with h5py.File(tmp, "w") as f:
+    with atomic_file(part) as tmp, h5py.File(tmp, "w") as f:
         for view_index, view in enumerate(views):
             context = TrackContext(view=view, episode=episode, source=f"{dataset} {demo} {view}")
             video = episode.obs[f"{view}_rgb"]  # (T, H, W, 3)
@@ -70,7 +69,6 @@ def _annotate_episode(dataset: str, demo: str, cfg_json: str, part: str) -> str:
             g.create_dataset("kept", data=sampled.kept)
             g.attrs["query_frame"] = sampled.query_frame
             g.attrs["fell_back"] = sampled.fell_back
-    os.replace(tmp, part)
     return demo
 
 
@@ -123,7 +121,7 @@ def annotate(
     cfg_json = json.dumps(asdict(cfg), sort_keys=True)
 
     parts = out.with_name(out.name + ".parts").resolve()  # absolute, as the dataset: for Ray workers
-    made, tmps = not parts.exists(), set(parts.glob("*.tmp-*"))  # what was there is never removed
+    made, tmps = not parts.exists(), set(parts.glob(".*.tmp-*"))  # what was there is never removed
     try:
         stamp = parts / "config.json"
         if stamp.exists() and stamp.read_text() != cfg_json:
@@ -162,22 +160,9 @@ def _remove_own(parts: Path, whole: bool, tmps: set[Path]) -> None:
     if whole:
         shutil.rmtree(parts, ignore_errors=True)
         return
-    for tmp in set(parts.glob("*.tmp-*")) - tmps:
-        pid = tmp.name.rsplit(".tmp-", 1)[1]
-        if not pid.isdigit() or int(pid) == os.getpid() or not _pid_alive(int(pid)):
+    for tmp in set(parts.glob(".*.tmp-*")) - tmps:
+        if is_stale(tmp):
             tmp.unlink(missing_ok=True)
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's live process
-        return True
-    except OSError:
-        return False
-    return True
 
 
 def check_annotate_args(cfg: AnnotateConfig, workers: int = 1) -> None:
@@ -245,28 +230,22 @@ def _part_ok(path: Path, views: list[str]) -> bool:
 def _merge(out: Path, parts: Path, demos: list[str], dataset: Path, cfg: AnnotateConfig, fingerprint: str) -> None:
     import anytraj
 
-    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-    try:
-        with h5py.File(tmp, "w") as dst:
-            data = dst.create_group("data")
-            for demo in demos:
-                with h5py.File(parts / f"{demo}.h5", "r") as src:
-                    group = data.create_group(demo)
-                    for view in src:
-                        src.copy(src[view], group, name=view)
-            dst.attrs.update(
-                {
-                    "tracker": cfg.tracker,
-                    "tracker_params": json.dumps(make_tracker(cfg.tracker, **cfg.tracker_params).params()),
-                    "sampling": json.dumps(asdict(cfg.sampling)),
-                    "seed": cfg.seed,
-                    "views": json.dumps(cfg.views),
-                    "source": dataset.name,
-                    FINGERPRINT_ATTR: fingerprint,  # what TrackSidecar(path, dataset) checks the dataset against
-                    "anytraj_version": anytraj.__version__,
-                }
-            )
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_file(out) as tmp, h5py.File(tmp, "w") as dst:
+        data = dst.create_group("data")
+        for demo in demos:
+            with h5py.File(parts / f"{demo}.h5", "r") as src:
+                group = data.create_group(demo)
+                for view in src:
+                    src.copy(src[view], group, name=view)
+        dst.attrs.update(
+            {
+                "tracker": cfg.tracker,
+                "tracker_params": json.dumps(make_tracker(cfg.tracker, **cfg.tracker_params).params()),
+                "sampling": json.dumps(asdict(cfg.sampling)),
+                "seed": cfg.seed,
+                "views": json.dumps(cfg.views),
+                "source": dataset.name,
+                FINGERPRINT_ATTR: fingerprint,  # what TrackSidecar(path, dataset) checks the dataset against
+                "anytraj_version": anytraj.__version__,
+            }
+        )

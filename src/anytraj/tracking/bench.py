@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from anytraj.config_io import write_text_atomic
+from anytraj.atomic import write_text_atomic
 from anytraj.data.format import Dataset
 from anytraj.tracking.base import TrackContext
 from anytraj.tracking.metrics import aggregate, tap_metrics

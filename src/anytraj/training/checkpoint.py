@@ -20,9 +20,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
-import os
 import shutil
-import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -36,6 +34,7 @@ import torch
 from torch import nn
 
 import anytraj
+from anytraj.atomic import atomic_file, atomic_folder, write_text_atomic
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -107,34 +106,7 @@ def _lookup(name: str, where: Path) -> tuple[type, type[nn.Module]]:
     return _REGISTRY[name]
 
 
-# ----------------------------------------------------------------------------- atomic writes
-
-
-@contextmanager
-def atomic_folder(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary sibling folder to fill; on success it replaces `path`, on error it is removed.
-
-    POSIX cannot rename a folder over a non-empty one, so an existing folder is first moved
-    to `.<name>.old` and deleted after the swap: a crash between the two renames leaves the
-    previous checkpoint complete under `.<name>.old`, never a partial one under `<name>`.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        yield tmp
-        if path.exists():
-            old = path.parent / f".{path.name}.old"
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+# ----------------------------------------------------------------------------- run folders
 
 
 def _stamps(folder: Path) -> dict[Path, int]:
@@ -173,77 +145,9 @@ def _remove_new(folder: Path, existed: bool, before: dict[Path, int]) -> None:
             path.unlink(missing_ok=True)
 
 
-def copy_folder(source: str | Path, target: str | Path) -> None:
-    """Replace `target` by a copy of folder `source`, atomically (through `atomic_folder`)."""
-    with atomic_folder(target) as tmp:
-        shutil.copytree(source, tmp, dirs_exist_ok=True)
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's live process
-        return True
-    except OSError:  # e.g. a pid beyond the system's range
-        return False
-    return True
-
-
-def remove_stale_temporaries(folder: str | Path, names: tuple[str, ...] | list[str]) -> list[Path]:
-    """Clean up what an atomic write killed mid-way (SIGKILL, power loss) left beside `folder/<name>`.
-
-    `.<name>.tmp-<pid>-<id>` (a folder or file being written) is removed unless process <pid> is
-    alive; this process's own pid counts as dead, as a reused pid must not protect an old leftover,
-    so call this only before this process writes there. `.<name>.old` (where `atomic_folder` parks
-    the previous folder during its swap) is removed when `<name>` exists, and otherwise renamed back
-    to `<name>`: it is complete, and it is all that is left. Returns the paths removed or restored.
-    """
-    folder = Path(folder)
-    if not folder.is_dir():
-        return []
-    touched = []
-    for name in names:
-        prefix = f".{name}.tmp-"
-        for entry in folder.iterdir():
-            if not entry.name.startswith(prefix):
-                continue
-            pid = entry.name[len(prefix) :].split("-")[0]
-            if pid.isdigit() and int(pid) != os.getpid() and _pid_alive(int(pid)):
-                continue  # another live process may still be writing it
-            if entry.is_dir() and not entry.is_symlink():
-                shutil.rmtree(entry, ignore_errors=True)
-            else:
-                entry.unlink(missing_ok=True)
-            touched.append(entry)
-        old = folder / f".{name}.old"
-        if old.is_dir():
-            if (folder / name).exists():
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(old, folder / name)
-            touched.append(old)
-    return touched
-
-
-def _fsync(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
-def tmp_sibling(path: Path) -> Path:
-    """`.<name>.tmp-<pid>-<id>` beside `path`: where an atomic write of `path` goes first (see
-    `remove_stale_temporaries` for what a killed write leaves)."""
-    return path.parent / f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-
-
 def _write_json(path: Path, obj: dict[str, Any]) -> None:
-    tmp = tmp_sibling(path)
     # allow_nan=False: config.json must stay plain JSON that any reader accepts.
-    tmp.write_text(json.dumps(obj, indent=2, allow_nan=False, default=_to_json) + "\n")
-    _fsync(tmp)
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(obj, indent=2, allow_nan=False, default=_to_json) + "\n")
 
 
 def _to_json(obj: Any) -> Any:
@@ -302,10 +206,8 @@ def write_checkpoint_files(folder: Path, model: nn.Module, extra: dict[str, Any]
         raise ValueError(f"checkpoint extra must not set {clash}: those keys describe the model")
     tensors, aliases = _dedupe_shared(model.state_dict())
     weights = folder / WEIGHTS_FILE
-    tmp = tmp_sibling(weights)
-    safetensors.torch.save_file(tensors, str(tmp), metadata={"format": "pt", "aliases": json.dumps(aliases)})
-    _fsync(tmp)
-    os.replace(tmp, weights)
+    with atomic_file(weights) as tmp:
+        safetensors.torch.save_file(tensors, str(tmp), metadata={"format": "pt", "aliases": json.dumps(aliases)})
     config = {
         "model_type": model_type_of(model),
         "model_config": model.config.to_dict(),
@@ -498,10 +400,8 @@ def save_training_state(
         "scheduler": scheduler.state_dict(),
         "extra": dict(extra or {}),
     }
-    tmp = tmp_sibling(path)
-    torch.save(state, tmp)
-    _fsync(tmp)
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        torch.save(state, tmp)
 
 
 def load_training_state(

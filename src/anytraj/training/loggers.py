@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
-from anytraj.training.checkpoint import tmp_sibling
+from anytraj.atomic import write_text_atomic
 from anytraj.training.config import TrainConfig
 
 METRICS_FILE = "metrics.jsonl"
@@ -79,10 +78,5 @@ def truncate_metrics(path: Path, step: int, entries: int | None = None) -> int:
         if not isinstance(entry, dict) or not isinstance(entry.get("step"), int) or entry["step"] > step:
             break
         kept.append(line + "\n")
-    tmp = tmp_sibling(path)
-    with open(tmp, "w") as f:
-        f.writelines(kept)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(kept))
     return len(kept)

@@ -18,6 +18,9 @@ Files under cfg.out_dir (written by rank 0 only):
 A killed write (SIGKILL, power loss) can leave `.<name>.tmp-<pid>-<id>` or `.<name>.old` beside
 best/last/resume; every run (fresh or resumed) first removes those no live process is writing.
 
+Batches are read one or two ahead on a background thread (training/prefetch.py; ANYTRAJ_PREFETCH=0 reads
+them inline), which overlaps loading with the step's kernels and changes no number.
+
 Resume replays the run exactly: the sample order is a function of (seed, epoch, batch), the
 optimizer, schedule and every rank's RNG states (dropout) are restored, so on CPU a resumed
 run ends with the same bits as an uninterrupted one.
@@ -33,6 +36,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from contextlib import closing
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
@@ -43,16 +47,15 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, default_collate
 from tqdm.auto import tqdm
 
+from anytraj.atomic import atomic_folder, remove_stale_temporaries
 from anytraj.training import distributed
 from anytraj.training.checkpoint import (
     TRAINING_STATE_FILE,
     TrainingState,
-    atomic_folder,
     load_training_state,
     load_weights,
     model_type_of,
     read_config,
-    remove_stale_temporaries,
     save_checkpoint,
     save_training_state,
     unwrap_model,
@@ -63,6 +66,7 @@ from anytraj.training.distributed import DistEnv, ShardedBatchSampler
 from anytraj.training.loggers import METRICS_FILE, MetricLoggers
 from anytraj.training.optim import make_optimizer, make_scheduler, schedule_steps
 from anytraj.training.precision import autocast, resolve_precision
+from anytraj.training.prefetch import prefetch_depth, prefetched
 from anytraj.training.rng import capture_rng_states, preserved_global_state, restore_rng_states, seed_everything
 
 logger = logging.getLogger(__name__)
@@ -371,8 +375,12 @@ class _Loop:
             return start
         self.sampler.set_epoch(epoch, start)
         self.loader_rng.manual_seed(self.cfg.seed * 1_000_003 + epoch)  # worker seeds: a function of the epoch
-        for b, batch in enumerate(islice(self.loader, n), start=start):
-            self._train_step(batch, epoch, b)
+        # Closed on the way out: an exception's traceback would otherwise keep the reading thread alive.
+        # The loader's iterator (its worker processes, if any) is made here, on the main thread; the prefetch
+        # thread only draws from it.
+        with closing(prefetched(islice(iter(self.loader), n), prefetch_depth())) as batches:
+            for b, batch in enumerate(batches, start=start):
+                self._train_step(batch, epoch, b)
         return start + n
 
     def _train_step(self, batch: dict[str, Any], epoch: int, b: int) -> None:

@@ -234,7 +234,7 @@ def measured_precision(name: str, key: str, run: Callable[[str], Any]) -> str:
         choice = "bf16" if times["bf16"] <= BF16_MAX_TIME_RATIO * times["fp32"] else "fp32"
         entry = {"choice": choice, "fp32_ms": round(1e3 * times["fp32"], 3), "bf16_ms": round(1e3 * times["bf16"], 3),
                  "rule": f"bf16 only at <= {BF16_MAX_TIME_RATIO} x the fp32 time", "measured": time.strftime("%Y-%m-%d")}  # fmt: skip
-        from anytraj.config_io import write_json_atomic
+        from anytraj.atomic import write_json_atomic
 
         cached = _read_cache(path)  # again: another process may have added its models meanwhile
         cached[full_key] = entry

@@ -25,7 +25,6 @@ call (tested bit for bit).
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -35,6 +34,7 @@ import matplotlib
 import numpy as np
 import torch
 
+from anytraj.atomic import write_bytes_atomic
 from anytraj.models.modeling_track_transformer import SelfAttention, TrackTransformer
 from anytraj.viz.tracks import point_colors, write_video
 
@@ -159,11 +159,7 @@ def write_png(image: np.ndarray, path: str | Path) -> Path:
     ok, data = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))  # cv2 wants BGR
     if not ok:
         raise ValueError(f"{path}: PNG encoding failed")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data.tobytes())
-    os.replace(tmp, path)
-    return path
+    return write_bytes_atomic(path, data.tobytes())
 
 
 def attention_figure(

@@ -8,7 +8,6 @@ first so that 128 px videos stay sharp and markers can be placed at sub-pixel po
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -18,6 +17,8 @@ import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+
+from anytraj.atomic import atomic_file
 
 _SHIFT = 4  # cv2 fixed-point bits: coordinates drawn at 1/16 px
 _ONE = 1 << _SHIFT
@@ -111,36 +112,31 @@ def write_video(frames: np.ndarray | Iterable[np.ndarray], path: str | Path, fps
     written to a temporary file next to `path` and renamed into place once complete.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.mp4")  # ffmpeg picks the container from the suffix
-    # quality 7 = crf 15 for libx264: thin track lines survive the compression.
-    writer = imageio.get_writer(
-        tmp,
-        format="FFMPEG",
-        mode="I",
-        fps=fps,
-        codec="libx264",
-        pixelformat="yuv420p",
-        quality=7,
-        macro_block_size=2,
-    )
-    try:
-        count = 0
-        for frame in frames:
-            frame = np.asarray(frame)
-            if frame.ndim != 3 or frame.shape[-1] != 3 or frame.dtype != np.uint8:
-                raise ValueError(f"frames must be (H, W, 3) uint8, got {frame.shape} {frame.dtype}")
-            pad = ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0))
-            writer.append_data(np.pad(frame, pad, mode="edge"))
-            count += 1
-        if count == 0:
-            raise ValueError("write_video got no frames")
-        writer.close()
-        os.replace(tmp, path)
-    except BaseException:
-        writer.close()
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_file(path, keep_suffix=True) as tmp:  # the .mp4 suffix kept: ffmpeg picks the container from it
+        # quality 7 = crf 15 for libx264: thin track lines survive the compression.
+        writer = imageio.get_writer(
+            tmp,
+            format="FFMPEG",
+            mode="I",
+            fps=fps,
+            codec="libx264",
+            pixelformat="yuv420p",
+            quality=7,
+            macro_block_size=2,
+        )
+        try:
+            count = 0
+            for frame in frames:
+                frame = np.asarray(frame)
+                if frame.ndim != 3 or frame.shape[-1] != 3 or frame.dtype != np.uint8:
+                    raise ValueError(f"frames must be (H, W, 3) uint8, got {frame.shape} {frame.dtype}")
+                pad = ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0))
+                writer.append_data(np.pad(frame, pad, mode="edge"))
+                count += 1
+            if count == 0:
+                raise ValueError("write_video got no frames")
+        finally:
+            writer.close()
     return path
 
 
@@ -175,15 +171,9 @@ def filtering_figure(
         ax.scatter(points[:, 0], points[:, 1], s=14, c="#ff3b30", edgecolors="white", linewidths=0.5)
         ax.set(title=title, xlim=(0.0, 1.0), ylim=(1.0, 0.0), xticks=[], yticks=[])
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
+    with atomic_file(path) as tmp:
         fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return Path(path)
 
 
 def _prepare(

@@ -143,7 +143,6 @@ class LiberoEnv(MujocoViewsEnv):
         self.height, self.width = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
         self.camera_names = dict(DEFAULT_VIEWS if views is None else views)
         self.views = tuple(self.camera_names)
-        self.proprio_keys = PROPRIO_KEYS
         self.max_steps = int(max_steps or SUITE_MAX_STEPS[self.suite])
         self.action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), dtype=np.float32)
         self.observation_space = observation_space_for(self.views, self.height, self.width, LOW_DIM)

@@ -143,7 +143,6 @@ class RobosuiteEnv(MujocoViewsEnv):
         self.height, self.width = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
         self.camera_names = dict(DEFAULT_VIEWS if views is None else views)
         self.views = tuple(self.camera_names)
-        self.proprio_keys = PROPRIO_KEYS
         self.max_steps = max_steps
         self.action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), dtype=np.float32)
 

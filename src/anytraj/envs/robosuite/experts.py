@@ -8,8 +8,8 @@ that is lost (the object no longer moves with the hand) starts the plan again. T
 drives every arm: the target orientation is "fingers pointing down", whatever the arm.
 
 `env.expert_action()` builds the task's expert at the first call of an episode (`reset` drops
-it), so an expert's phase never outlives its episode. Measured success rates: README, "robosuite
-arms".
+it), so an expert's phase never outlives its episode. Measured success rates: docs/simulators/robosuite.md, "Scripted
+experts".
 """
 
 from __future__ import annotations

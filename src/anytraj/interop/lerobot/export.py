@@ -8,7 +8,6 @@ written last."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
 from anytraj import __version__
+from anytraj.atomic import atomic_folder
 from anytraj.data.format import DEMO_ATTRS, Dataset, DatasetFormatError, Episode
 from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
 from anytraj.interop.lerobot.layout import (
@@ -84,7 +84,7 @@ def export_lerobot(
     exists; none with `with_tracks=False`) as a LeRobot v3.0 folder `out` (see the docstring of
     `anytraj.interop.lerobot`).
 
-    The folder is written to `<out>.tmp-<pid>` and renamed into place when complete."""
+    The folder is written beside `out` and renamed into place when complete (anytraj.atomic)."""
     dataset, out = Path(dataset), Path(out)
     video = video or VideoConfig()
     video.check()
@@ -105,9 +105,7 @@ def export_lerobot(
         sidecar = TrackSidecar(sidecar_file, ds) if use_tracks else None
         try:
             fps = fps or _default_fps(ds.env_args)
-            tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-            shutil.rmtree(tmp, ignore_errors=True)
-            try:
+            with atomic_folder(out) as tmp:
                 report = _Exporter(
                     ds,
                     sidecar,
@@ -120,10 +118,6 @@ def export_lerobot(
                     video_files_size_in_mb,
                     progress,
                 ).run()
-                _replace_dir(tmp, out)
-            except BaseException:
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise
         finally:
             if sidecar is not None:
                 sidecar.close()
@@ -435,15 +429,6 @@ def _check_out_dir(out: Path, overwrite: bool) -> None:
         raise FileExistsError(f"--out {out} is a file; a LeRobot dataset is a folder")
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
-
-
-def _replace_dir(tmp: Path, out: Path) -> None:
-    """Move the finished folder into place; an old one is removed only once the new one is complete."""
-    old = out.with_name(f"{out.name}.old-{os.getpid()}")
-    if out.exists():
-        os.replace(out, old)
-    os.replace(tmp, out)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _write_json(path: Path, data: dict) -> None:

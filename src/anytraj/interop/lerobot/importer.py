@@ -8,7 +8,6 @@ a decode failure halfway leaves nothing behind."""
 from __future__ import annotations
 
 import json
-import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from anytraj import __version__
+from anytraj.atomic import atomic_file
 from anytraj.data.format import DEMO_ATTRS, Dataset, DatasetWriter, Episode
 from anytraj.data.tracks_sidecar import FINGERPRINT_ATTR, TrackSidecar, sidecar_path
 from anytraj.interop.lerobot.folder import LeRobotFolder, Source
@@ -69,17 +69,13 @@ def import_lerobot(
     if src.tracks and tracks_out.resolve() == out.resolve():
         raise ValueError(f"--tracks-out {tracks_out} is the dataset itself; the sidecar must be another file")
 
-    pid = os.getpid()
-    tmp, tmp_tracks = out.with_name(f"{out.name}.import-{pid}"), tracks_out.with_name(f"{tracks_out.name}.import-{pid}")
-    try:
-        report = _import(src, folder, out, tmp, tmp_tracks if src.tracks else None, progress)
-        os.replace(tmp, out)
-        if src.tracks:
-            os.replace(tmp_tracks, tracks_out)
-            report.tracks = tracks_out
-    finally:
-        for path in (tmp, tmp_tracks):
-            path.unlink(missing_ok=True)
+    if not src.tracks:
+        with atomic_file(out) as tmp:
+            return _import(src, folder, out, tmp, None, progress)
+    # The sidecar lands after the dataset (the inner write is renamed first): never a sidecar without its dataset.
+    with atomic_file(tracks_out) as tmp_tracks, atomic_file(out) as tmp:
+        report = _import(src, folder, out, tmp, tmp_tracks, progress)
+    report.tracks = tracks_out
     return report
 
 

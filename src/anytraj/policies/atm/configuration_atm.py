@@ -193,6 +193,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "head_hidden": 256,
     },
 }
+# "tiny": trains in seconds, for the end-to-end tests (every policy built on this network takes it too).
+PRESETS["tiny"] = {**PRESETS["small"], "spatial_dim": 32, "spatial_depth": 1, "spatial_heads": 2, "temporal_dim": 32,
+                   "temporal_depth": 1, "temporal_heads": 2, "head_hidden": 64, "frame_history": 2, "dropout": 0.0}  # fmt: skip
 
 
 def policy_config_from_preset(name: str, **overrides: Any) -> TrackPolicyConfig:

@@ -19,12 +19,12 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from anytraj.atomic import copy_folder
 from anytraj.data.policy_windows import PolicyWindowConfig, PolicyWindowDataset
 from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
 from anytraj.policies.atm.modeling_atm import TrackPolicy
 from anytraj.policies.atm.track_cache import build_track_cache, predict_grid_tracks
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
-from anytraj.training.checkpoint import copy_folder
 
 TRACK_MODEL_DIR = "track_transformer"
 NUM_POINTS = 32  # the fixed grid per view (paper)

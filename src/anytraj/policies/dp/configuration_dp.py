@@ -103,4 +103,5 @@ class DiffusionPolicyConfig(TrackPolicyConfig):
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {**TRACK_POLICY_PRESETS["paper"], "frame_history": 2},
     "small": {**TRACK_POLICY_PRESETS["small"], "frame_history": 2, "unet_width": 64, "step_embed_dim": 64},
+    "tiny": {**TRACK_POLICY_PRESETS["tiny"], "frame_history": 2, "unet_width": 16, "step_embed_dim": 16},
 }

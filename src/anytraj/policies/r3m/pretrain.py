@@ -23,6 +23,7 @@ import torch
 from anytraj.data.augment import random_shift
 from anytraj.data.format import Dataset
 from anytraj.data.splits import held_out_videos, training_videos
+from anytraj.data.windows import H5WindowDataset
 from anytraj.policies.r3m.configuration_r3m import R3MConfig, r3m_config_from_preset
 from anytraj.policies.r3m.modeling_r3m import R3MModel, neg_distance
 from anytraj.policies.upstream import StageBudget, UpstreamRun
@@ -36,47 +37,37 @@ MODEL_TYPE = "r3m_encoder"
 register_model(MODEL_TYPE, R3MConfig, R3MModel)
 
 # The most pre-training steps the benchmark gives R3M: measured here 1.2 s per step of 64 videos x 4 frames
-# at 128 px (one thread, other jobs running), so ~14 min on mw10 (the README's Baselines section).
+# at 128 px (one thread, other jobs running), so ~14 min on mw10 (docs/methods/r3m.md).
 MAX_STEPS = 700
 
 
-class R3MVideoDataset(torch.utils.data.Dataset):
+class R3MVideoDataset(H5WindowDataset):
     """One item per (episode, view) video: "frames" (4, 3, S, S) = [frame 0, s0, s1, s2] with s0 < s1 < s2
     drawn anew from (seed, epoch, index), each frame RandomShift-ed on its own; "text_emb" (D,)."""
 
     def __init__(self, dataset: Path, demos: list[str], views: list[str], embeddings: dict[str, np.ndarray],
                  shift_pad: int = 4, seed: int = 0) -> None:  # fmt: skip
-        self.path, self.shift_pad, self.seed, self.epoch = dataset, shift_pad, seed, 0
+        super().__init__(dataset, seed)
+        self.shift_pad = shift_pad
         with Dataset(dataset) as ds:
             info = {d: (ds.length(d), str(ds.attrs(d)["instruction"])) for d in demos}
         self.videos = [(d, v) for d in demos for v in views if info[d][0] >= 3]  # three distinct frames
         self.length = {d: n for d, (n, _) in info.items()}
         self.text = {d: np.asarray(embeddings[text], dtype=np.float32) for d, (_, text) in info.items()}
-        self._file = None
 
     def __len__(self) -> int:
         return len(self.videos)
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        import h5py
-
         demo, view = self.videos[index]
-        rng = np.random.default_rng([self.seed, self.epoch, index])
-        if self._file is None:
-            self._file = h5py.File(self.path, "r")
+        rng = self.sample_rng(index)
         steps = [0, *np.sort(rng.choice(self.length[demo], size=3, replace=False)).tolist()]
-        stored = self._file[f"data/{demo}/obs/{view}_rgb"]
+        stored = self.file[f"data/{demo}/obs/{view}_rgb"]
         frames = [random_shift(stored[t].astype(np.float32) / 255.0, self.shift_pad, rng)[0] for t in steps]
         return {
             "frames": torch.from_numpy(np.ascontiguousarray(np.stack(frames).transpose(0, 3, 1, 2))),  # (4, 3, S, S)
             "text_emb": torch.from_numpy(self.text[demo]),
         }
-
-    def __getstate__(self) -> dict:
-        return {**self.__dict__, "_file": None}
 
 
 def train_r3m(

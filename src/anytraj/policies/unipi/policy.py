@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from anytraj.atomic import copy_folder
 from anytraj.data.policy_windows import PolicyWindowConfig, PolicyWindowDataset
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.policies.unipi.configuration_unipi import UniPiPolicyConfig
@@ -41,7 +42,6 @@ from anytraj.policies.unipi.video_model import (
     unit,
 )
 from anytraj.policies.upstream import require_upstream
-from anytraj.training.checkpoint import copy_folder
 
 VIDEO_MODEL_DIR = "video_model"
 
@@ -65,14 +65,14 @@ class GoalWindowDataset(PolicyWindowDataset):
         self._goals: dict[str, torch.Tensor] = {}
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        item = super().__getitem__(index)  # opens self._file
+        item = super().__getitem__(index)
         demo, t = self.samples[index]
         T = len(self.data[demo][0])
         rng = np.random.default_rng([self.cfg.seed, self.epoch, index, 1])  # apart from the augmentation's draws
         goal = sample_goal(t, T, rng, self.t_max, self.next_frame_prob)
         steps = np.maximum(np.arange(t - self.cfg.frame_history + 1, t + 1), 0)  # the window's frames
         if demo not in self._goals:
-            self._goals[demo] = load_video(self._file, demo, self.goal_view, self.goal_size)  # (T, 3, s, s) uint8
+            self._goals[demo] = load_video(self.file, demo, self.goal_view, self.goal_size)  # (T, 3, s, s) uint8
         item["goal"] = unit(self._goals[demo][goal])
         item["goal_step"] = torch.tensor(goal)
         item["done"] = torch.from_numpy((goal <= steps + 1).astype(np.float32))  # (F,)

@@ -23,8 +23,10 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from anytraj.atomic import atomic_file
 from anytraj.data.format import Dataset
 from anytraj.data.splits import held_out_videos, training_videos
+from anytraj.data.windows import H5WindowDataset
 from anytraj.policies.unipi.configuration_unipi import VideoModelConfig, video_model_config
 from anytraj.policies.unipi.modeling_unipi import VideoDiffusionModel, frames_to_unit, resize_frames
 from anytraj.policies.upstream import StageBudget, UpstreamRun
@@ -74,45 +76,38 @@ def unit(frames: torch.Tensor) -> torch.Tensor:
     return frames.float().div_(255.0)
 
 
-class VideoClipDataset(torch.utils.data.Dataset):
+class VideoClipDataset(H5WindowDataset):
     """One item per training video: "cond" (3, s, s) the condition frame, "frames" (N, 3, s, s) what the model
     predicts from it, "text_emb" (D,); the start frame drawn anew from (seed, epoch, index). Each video is read
     and resized once (`load_video`) and kept: mw10's 550 training videos take ~135 MB at 32 px."""
 
     def __init__(self, dataset: Path, demos: list[str], config: VideoModelConfig, embeddings: dict[str, np.ndarray],
                  seed: int = 0) -> None:  # fmt: skip
-        self.path, self.config, self.seed, self.epoch = Path(dataset), config, seed, 0
+        super().__init__(dataset, seed)
+        self.config = config
         with Dataset(dataset) as ds:
             info = {d: (ds.length(d), str(ds.attrs(d)["instruction"])) for d in demos}
         self.demos = [d for d in demos if info[d][0] >= 2]  # a condition frame and at least one after it
         self.length = {d: info[d][0] for d in self.demos}
         self.text = {d: np.asarray(embeddings[info[d][1]], dtype=np.float32) for d in self.demos}
-        self._file = None
         self._videos: dict[str, torch.Tensor] = {}
 
     def __len__(self) -> int:
         return len(self.demos)
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        import h5py
-
         c, demo = self.config, self.demos[index]
         T = self.length[demo]
-        rng = np.random.default_rng([self.seed, self.epoch, index])
+        rng = self.sample_rng(index)
         start = int(rng.integers(T - 1)) if c.random_start else 0  # never the last frame: something to predict
         steps = np.concatenate([[start], clip_indices(T, start, c.num_frames, c.frame_stride)])
         if demo not in self._videos:
-            if self._file is None:
-                self._file = h5py.File(self.path, "r")
-            self._videos[demo] = load_video(self._file, demo, c.view, c.image_size)
+            self._videos[demo] = load_video(self.file, demo, c.view, c.image_size)
         frames = unit(self._videos[demo][torch.from_numpy(steps)])  # (1 + N, 3, s, s)
         return {"cond": frames[0], "frames": frames[1:], "text_emb": torch.from_numpy(self.text[demo])}
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_file": None, "_videos": {}}
+        return {**super().__getstate__(), "_videos": {}}  # each worker reads the videos it is asked for
 
 
 def _check_view(ds: Dataset, view: str) -> None:
@@ -352,12 +347,10 @@ def write_strips(check: dict[str, Any], folder: Path, replan: bool, rows: int = 
     png = folder / STRIP_PNG
     Image.fromarray(strip).save(png)
     mp4 = folder / STRIP_MP4
-    tmp = mp4.with_name(f".{mp4.stem}.tmp.mp4")
-    with imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=2, codec="libx264", pixelformat="yuv420p",
-                            quality=7, macro_block_size=2) as writer:  # fmt: skip
+    with atomic_file(mp4, keep_suffix=True) as tmp, imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=2, codec="libx264",
+                                                     pixelformat="yuv420p", quality=7, macro_block_size=2) as writer:  # fmt: skip
         for frame in video:
             writer.append_data(np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)), mode="edge"))
-    tmp.replace(mp4)
     return [png, mp4]
 
 

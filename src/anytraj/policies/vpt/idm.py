@@ -13,17 +13,18 @@ training, their true actions kept for analysis (Meta-World).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from anytraj.atomic import atomic_file
 from anytraj.data.augment import random_shift
 from anytraj.data.format import Dataset
 from anytraj.data.policy_windows import PROPRIO_KEYS, Normalizer, proprio_of
 from anytraj.data.splits import action_free_training_demos, held_out_videos
+from anytraj.data.windows import H5WindowDataset
 from anytraj.policies.factory import labeled_demos, policy_train_config
 from anytraj.policies.upstream import StageBudget, UpstreamRun
 from anytraj.policies.vpt.configuration_vpt import InverseDynamicsConfig, idm_config_from_preset
@@ -38,7 +39,7 @@ LABELS_FILE = "pseudo_labels.npz"
 register_model(MODEL_TYPE, InverseDynamicsConfig, InverseDynamicsModel)
 
 
-class IDMWindowDataset(torch.utils.data.Dataset):
+class IDMWindowDataset(H5WindowDataset):
     """One item per frame t of the labeled episodes: "images" (W + 2, V, 3, S, S) frames t - context - 1 ..
     t + context + 1 (clamped to the episode: its ends repeat), "proprio" (W, P), "actions" (A,) at t.
     RandomShift moves each view's whole window by the same pixels."""
@@ -55,34 +56,26 @@ class IDMWindowDataset(torch.utils.data.Dataset):
         shift_pad: int = 4,
         seed: int = 0,
     ) -> None:
-        self.path, self.views, self.context = dataset, views, context
-        self.shift_pad, self.seed, self.epoch = shift_pad, seed, 0
+        super().__init__(dataset, seed)
+        self.views, self.context, self.shift_pad = views, context, shift_pad
         with Dataset(dataset) as ds:
             episodes = {d: ds.episode(d, keys=list(proprio_keys)) for d in demos}
         self.data = {d: (action_norm.normalize(ep.actions), proprio_norm.normalize(proprio_of(ep.obs, proprio_keys)))
                      for d, ep in episodes.items()}  # fmt: skip
         self.samples = [(d, t) for d in demos for t in range(len(self.data[d][0]))]
-        self._file = None
 
     def __len__(self) -> int:
         return len(self.samples)
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        import h5py
-
         demo, t = self.samples[index]
-        rng = np.random.default_rng([self.seed, self.epoch, index])
-        if self._file is None:
-            self._file = h5py.File(self.path, "r")
+        rng = self.sample_rng(index)
         actions, proprio = self.data[demo]
         T, k = len(actions), self.context
         frames = np.clip(np.arange(t - k - 1, t + k + 2), 0, T - 1)  # (W + 2,)
         views = []
         for view in self.views:
-            stored = self._file[f"data/{demo}/obs/{view}_rgb"]
+            stored = self.file[f"data/{demo}/obs/{view}_rgb"]
             x = stored[frames[0] : frames[-1] + 1][frames - frames[0]].astype(np.float32) / 255.0  # (W+2, S, S, 3)
             n, S = x.shape[:2]
             stacked, _, _ = random_shift(x.transpose(1, 2, 0, 3).reshape(S, S, -1), self.shift_pad, rng)
@@ -92,9 +85,6 @@ class IDMWindowDataset(torch.utils.data.Dataset):
             "proprio": torch.from_numpy(proprio[frames[1:-1]]),  # (W, P)
             "actions": torch.from_numpy(actions[t]),  # (A,)
         }
-
-    def __getstate__(self) -> dict:
-        return {**self.__dict__, "_file": None}
 
 
 def train_inverse_dynamics(
@@ -182,9 +172,8 @@ def write_pseudo_labels(checkpoint: Path, dataset: Path, progress: bool = False)
         demos, fingerprint = action_free_training_demos(ds), ds.fingerprint()
     labels = label_demos(checkpoint, dataset, demos, progress)
     path = checkpoint / LABELS_FILE
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
-    np.savez(tmp, __dataset__=np.array(fingerprint), **labels)
-    os.replace(tmp, path)
+    with atomic_file(path, keep_suffix=True) as tmp:  # keeps the .npz suffix, so np.savez adds none
+        np.savez(tmp, __dataset__=np.array(fingerprint), **labels)
     return path
 
 
