@@ -8,7 +8,7 @@ export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 
-.PHONY: demo test lint format install libero bench-collect bench-tracking benchmark-mw10 clean
+.PHONY: demo test test-fast docs lint format install libero bench-collect bench-tracking benchmark-mw10 clean
 
 install: $(STAMP)
 
@@ -41,7 +41,18 @@ demo: $(STAMP)
 test: $(STAMP) $(LIBERO_STAMP)
 	$(BIN)/ruff check src tests
 	$(BIN)/ruff format --check src tests
+	$(MAKE) --no-print-directory docs SITE=build/site
 	ANYTRAJ_REQUIRE_LIBERO=1 $(BIN)/pytest -q
+
+# The unit tests only (no end-to-end run marked `e2e`): the quick loop while editing, a few minutes.
+test-fast: $(STAMP)
+	$(BIN)/ruff check src tests
+	$(BIN)/pytest -q -m "not e2e"
+
+# The documentation site from docs/ (mkdocs-material, offline), strict: a dead link or anchor fails it.
+SITE ?= site
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet --site-dir $(SITE)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests
@@ -61,4 +72,4 @@ benchmark-mw10: $(STAMP)
 	$(BIN)/anytraj benchmark --suite mw10 --seeds 2 --out runs/mw10
 
 clean:
-	rm -rf $(VENV) .venv-openpi data/demo runs/demo .pytest_cache .ruff_cache
+	rm -rf $(VENV) .venv-openpi data/demo runs/demo .pytest_cache .ruff_cache site build/site

@@ -22,6 +22,7 @@ def test_a_run_replaces_its_own_cpu_section_and_keeps_the_others(tmp_path):
     assert text.index(OTHER_CPU) < text.index(here)  # sections keep their order; a new CPU is appended
 
 
+@pytest.mark.e2e
 def test_the_policy_report_shows_the_default_precision_per_model(tmp_path):
     from anytraj.evaluation.bench_policy import bench_policy, write_policy_report
     from anytraj.training.precision import cpu_has_native_bf16
@@ -37,6 +38,7 @@ def test_the_policy_report_shows_the_default_precision_per_model(tmp_path):
         assert "every model runs fp32" in text
 
 
+@pytest.mark.e2e
 def test_bench_training_times_data_compute_and_the_loop(tiny_dataset, tiny_tracks, tmp_path):
     from anytraj.cli import main
 
@@ -49,8 +51,9 @@ def test_bench_training_times_data_compute_and_the_loop(tiny_dataset, tiny_track
     assert len(rows) == 2
     for row in rows:
         cells = [c.strip() for c in row.strip("|").split("|")]
-        gflop, data, compute, training = (float(c.replace(",", "")) for c in cells[3:7])
-        assert gflop > 0 and data > 0 and compute > 0 and training > 0
+        gflop, data, compute, inline, prefetch = (float(c.replace(",", "")) for c in cells[3:8])
+        assert gflop > 0 and data > 0 and compute > 0 and inline > 0 and prefetch > 0
+        assert cells[8].endswith("x") and float(cells[8][:-1]) > 0  # the speed-up, from the unrounded rates
 
 
 def test_bench_training_refuses_unknown_models_and_missing_data(tiny_dataset, tmp_path):

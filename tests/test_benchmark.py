@@ -131,6 +131,7 @@ def test_pinned_precision_forces_both_and_restores(monkeypatch):
         resolve_precision("auto", torch.nn.Linear(1, 1), None, torch.device("cpu"), DistEnv())
 
 
+@pytest.mark.e2e
 def test_tiny_benchmark_end_to_end(tmp_path, capsys, monkeypatch):
     # forced by hand to bf16 outside: the benchmark's pinned fp32 protocol wins inside, on every CPU kind
     monkeypatch.setenv("ANYTRAJ_INFERENCE_PRECISION", "bf16")
@@ -188,6 +189,7 @@ def test_tiny_benchmark_end_to_end(tmp_path, capsys, monkeypatch):
     assert list(changed["methods"]) == ["atm", "bc"]
 
 
+@pytest.mark.e2e
 def test_the_converge_budget_selects_on_held_out_data_and_records_where_it_stopped(tmp_path):
     """budget "converge": epochs as a cap, early stopping, the best checkpoint evaluated, the curve and where
     each policy stopped stored with its entry; another protocol than "steps"; no held-out split, refused."""
@@ -262,6 +264,7 @@ def test_a_given_dataset_is_used_as_it_is_or_annotated(tmp_path, tiny_dataset, t
     assert not (tmp_path / "run4").exists()
 
 
+@pytest.mark.e2e
 def test_results_accumulate_across_machines(tmp_path):
     """A results folder extended run by run, each from a fresh run folder (a new machine): finished
     (method, seed) entries are reused, the track transformer is restored instead of retrained, and the

@@ -12,6 +12,8 @@ from anytraj.benchmark.pipeline import benchmark_config, plan_benchmark, run_ben
 from anytraj.training.config import TrainConfig
 from anytraj.training.track_transformer import train_track_transformer
 
+pytestmark = pytest.mark.e2e  # end to end: `make test-fast` leaves these out
+
 
 @pytest.fixture(scope="module")
 def tiny_tt(tiny_dataset, tiny_tracks, tmp_path_factory):

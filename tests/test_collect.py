@@ -115,6 +115,7 @@ def test_existing_output_is_not_overwritten_without_consent(tiny_dataset, tiny_c
     assert Path(tiny_dataset).read_bytes() == before
 
 
+@pytest.mark.e2e
 def test_killed_collect_resumes_and_matches_an_uninterrupted_run(tmp_path, tiny_config):
     cfg = replace(tiny_config, tasks=["reach"], episodes_per_task=4)
     reference = tmp_path / "reference.h5"

@@ -16,6 +16,8 @@ from anytraj.data.compose import merge_datasets
 from anytraj.data.format import Dataset, DatasetWriter, Episode
 from anytraj.envs.collect import splits_for
 
+pytestmark = pytest.mark.e2e  # end to end: `make test-fast` leaves these out
+
 
 def _dataset(path, task: str, n: int, views=("agentview",), size: int = 8, collect_cfg=None) -> None:
     """`n` 3-frame episodes of `task`, the first labeled, the last held out; with `collect_cfg`, recorded as
@@ -63,7 +65,7 @@ def test_the_paper_sized_collection_has_160_source_videos_and_10_target_demos():
         CrossEmbodimentConfig(source="Panda", target="GripperOnly")
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_cross_embodiment_runs_end_to_end_and_each_track_transformer_sees_its_videos(tmp_path, capsys):
     out = tmp_path / "xemb"
     args = ["cross-embodiment", "--out", str(out), "--preset", "tiny", "--source-videos", "2", "--labeled", "2",

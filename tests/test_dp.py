@@ -182,7 +182,7 @@ def test_missing_track_transformer_and_bad_batches_say_what_is_wrong(tiny_datase
         policy(batch)
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_tiny_benchmark_runs_dp_and_atm_dp(tiny_dataset, tiny_tracks, tmp_path):
     cfg = benchmark_config("tiny", methods=["dp", "atm_dp"], seeds=1, dataset=tiny_dataset, labeled_per_task=1,
                            policy_overrides={"unet_width": 16, "step_embed_dim": 16})  # fmt: skip

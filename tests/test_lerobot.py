@@ -196,7 +196,7 @@ def test_the_folder_follows_lerobot_v3(lerobot_tiny):
 
 
 # What lerobot-doctor still warns of on an export of scripted Meta-World experts: the data itself,
-# which an export must keep as it is (documented in README.md, "LeRobot datasets").
+# which an export must keep as it is (documented in docs/guide/lerobot.md).
 INHERENT_WARNINGS = [
     r"zero variance \(constant value",  # padding of Meta-World's 39-D state, points always visible
     r"constant dimension\(s\) across ALL episodes",  # the same dimensions, per episode
@@ -232,6 +232,7 @@ def test_lerobot_doctor_finds_no_failure_and_only_warnings_about_the_data_itself
     assert set(data_columns) <= set(stats), "every data column has its stats"
 
 
+@pytest.mark.e2e
 def test_gaps_nan_actions_ordered_splits_and_several_files_round_trip_near_losslessly(tmp_path):
     source = write_synthetic(tmp_path / "syn.h5")
     # Tiny file limits: every episode gets its own data and video file, two files per chunk.
@@ -255,6 +256,7 @@ def test_gaps_nan_actions_ordered_splits_and_several_files_round_trip_near_lossl
         assert e.max() <= 3, (view, e.max())
 
 
+@pytest.mark.e2e
 def test_cli_export_and_import_with_progress_and_overwrite(tmp_path, capsys):
     source = write_synthetic(tmp_path / "syn.h5")
     out = tmp_path / "syn_lerobot"
@@ -294,6 +296,7 @@ def strip_to_plain_lerobot(root) -> None:
     pq.write_table(table.drop_columns([c for c in table.column_names if c.startswith("anytraj/")]), path)
 
 
+@pytest.mark.e2e
 def test_an_imported_action_free_lerobot_dataset_is_annotated_and_trained_on(tiny_dataset, tiny_train_config, tmp_path):
     from anytraj.tracking.annotate import AnnotateConfig, annotate
     from anytraj.tracking.sampling import SamplingConfig

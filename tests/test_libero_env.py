@@ -132,6 +132,7 @@ def imported(env, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.e2e
 def test_sim_tracks_of_an_imported_demo_agree_with_ray_casts(imported):
     """Query every pixel that shows the moving gripper at frame 0, lift it with mj_ray through the camera
     (no rendered depth), move it with the body's pose, project: the sim tracker's tracks within 1e-3 px."""
@@ -174,6 +175,7 @@ def test_sim_tracks_of_an_imported_demo_agree_with_ray_casts(imported):
     assert max(errors) <= 1e-3, f"max {max(errors):.2e} px"  # both ray-cast: equal up to round-off
 
 
+@pytest.mark.e2e
 def test_annotate_sim_gives_tracks_for_every_imported_demo(imported, tmp_path):
     cfg = AnnotateConfig(tracker="sim", sampling=SamplingConfig(grid_size=4, num_points=16))
     sidecar = annotate(imported, cfg, out=tmp_path / "goal.tracks.h5", progress=False)
@@ -184,6 +186,7 @@ def test_annotate_sim_gives_tracks_for_every_imported_demo(imported, tmp_path):
                 assert points.shape == (ds.length(demo), 16, 2) and np.isfinite(points).all() and vis.any()
 
 
+@pytest.mark.e2e
 def test_the_tiny_benchmark_runs_end_to_end_on_imported_libero_data(imported, tmp_path, capsys):
     """`anytraj benchmark --dataset` on import-libero's output: the env comes from the dataset, tracks from
     the stored states (sim), ATM and BC train and are evaluated from LIBERO's initial states 0.."""

@@ -25,6 +25,8 @@ from websockets.sync.client import connect
 
 from anytraj.client import PolicyClient, pack, unpack
 
+pytestmark = pytest.mark.e2e  # end to end: `make test-fast` leaves these out
+
 OPENPI_CLIENT = "openpi-client==0.1.2"
 # what it imports without declaring it (typing_extensions' `override`)
 OPENPI_PACKAGES = [OPENPI_CLIENT, "typing_extensions==4.16.0"]
@@ -165,7 +167,7 @@ class OpenpiPolicy:
         return {}
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_a_closed_loop_episode_through_openpi_client_equals_evaluate(tiny_policies, openpi):
     from anytraj.envs import env_name_of, make
     from anytraj.envs.collect import EVAL_STREAM, episode_seed

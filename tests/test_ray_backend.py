@@ -28,6 +28,8 @@ import pytest
 from anytraj.cli import main
 from anytraj.workers import BackendUnavailableError, check_backend, map_unordered, ray_worker_env
 
+pytestmark = pytest.mark.e2e  # end to end: `make test-fast` leaves these out
+
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network here
 ray = pytest.importorskip("ray")
 
@@ -180,7 +182,7 @@ def _hold_task_workers(root: int, seconds: float, held: set[int]) -> None:
         time.sleep(0.02)
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
     ray_session, tiny_dataset, tmp_path, tmp_path_factory, capsys

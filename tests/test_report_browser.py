@@ -26,11 +26,14 @@ _spec = importlib.util.spec_from_file_location("screenshot_report", ROOT / "scri
 browser = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(browser)
 
-pytestmark = pytest.mark.skipif(
-    browser.find_chromium() is None,
-    reason="chromium is not installed, so report.html cannot be opened in a browser: `make install` "
-    "(scripts/install_system_deps.sh) installs Debian's chromium",
-)
+pytestmark = [
+    pytest.mark.e2e,
+    pytest.mark.skipif(
+        browser.find_chromium() is None,
+        reason="chromium is not installed, so report.html cannot be opened in a browser: `make install` "
+        "(scripts/install_system_deps.sh) installs Debian's chromium",
+    ),
+]
 
 # Known colours, one per video, different in every channel: a decoded frame must show them (a swapped
 # channel order or a wrong colour range would not).

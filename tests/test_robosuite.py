@@ -73,6 +73,7 @@ def test_registered_tasks_suites_and_spaces():
     env.close()
 
 
+@pytest.mark.e2e
 def test_same_seed_same_frames_and_actions_in_a_fresh_env():
     def rollout(env, seed: int) -> tuple[np.ndarray, np.ndarray]:
         obs, _ = env.reset(seed=seed)
@@ -96,7 +97,7 @@ def test_same_seed_same_frames_and_actions_in_a_fresh_env():
     np.testing.assert_array_equal(actions_a, actions_b)
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 @pytest.mark.parametrize(
     "task, episodes",
     [*[(f"Lift-{robot}", 2) for robot in ROBOTS], ("Stack-IIWA", 1), ("PickPlaceCan-UR5e", 1)],
@@ -113,6 +114,7 @@ def test_expert_succeeds(task, episodes):
     env.close()
 
 
+@pytest.mark.e2e
 def test_collected_dataset_rerenders_pixel_for_pixel(dataset):
     with Dataset(dataset) as ds:
         assert len(ds) == 2 and ds.mask("labeled") == ["demo_0"]
@@ -190,6 +192,7 @@ def test_sim_tracker_annotates_the_collected_dataset(dataset):
                 assert np.isfinite(points).all() and vis.any()
 
 
+@pytest.mark.e2e
 def test_gripper_only_moves_as_the_panda_and_draws_only_its_gripper():
     """ "Lift-GripperOnly" is the Panda's physics and expert, drawn without arm, base or mount: the same
     states as Lift-Panda under the same actions, and no pixel (RGB or segmentation) of the arm."""

@@ -20,6 +20,8 @@ import pytest
 
 from anytraj.client import CodecError, PolicyClient, PolicyServerError, pack, unpack
 
+pytestmark = pytest.mark.e2e  # end to end: `make test-fast` leaves these out
+
 CLIENTS, REQUESTS = 4, 500  # the load test: each client runs two episodes of REQUESTS // 2 steps
 
 
@@ -369,7 +371,7 @@ class Recorded:
         return {}
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_closed_loop_through_the_server_equals_evaluate(tiny_policies):
     from anytraj.envs import env_name_of, make
     from anytraj.envs.collect import EVAL_STREAM, episode_seed

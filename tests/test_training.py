@@ -465,6 +465,7 @@ def test_a_validate_function_selects_best_from_the_saved_weights_without_touchin
         train(fresh_model(), data, None, base_config(tmp_path / "y"), validate=lambda path: {"mse": 1.0})
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("trial", range(3))
 def test_sigkill_at_a_random_moment_resumes_bit_identically(tmp_path, trial):
     """The training process SIGKILLed at a random moment (seeded per trial) after its first resume point:
@@ -620,6 +621,7 @@ with open(f"{{out}}/history_rank{{rank}}.json", "w") as f:
 """
 
 
+@pytest.mark.e2e
 def test_ddp_on_two_cpu_processes_matches_one_process(tmp_path):
     # dropout=0: each rank draws its own dropout masks, so only a deterministic model can match
     # the single process; gradients are then the same up to the order of float sums.

@@ -302,7 +302,7 @@ def test_stage_fingerprints_are_stable_and_follow_their_budget(tmp_path):
     assert cpu["max_steps"] == pretrain.MAX_STEPS  # mw10 trains the track transformer by epochs: R3M gets the cap
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_tiny_benchmark_runs_vpt_and_r3m_and_restores_their_stages(videos, tmp_path):
     store = tmp_path / "results"
     cfg = benchmark_config("tiny", methods=["vpt", "r3m"], seeds=1, dataset=videos, labeled_per_task=1,

@@ -22,7 +22,7 @@ import h5py
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+pytestmark = [pytest.mark.e2e, pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")]
 
 ENV = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
 COLLECT_ARGS = ["--tasks", "reach,button-press-topdown", "--episodes-per-task", "6", "--labeled-per-task", "1",
@@ -138,7 +138,7 @@ def reference(tmp_path_factory) -> Path:
     return folder / "data.h5"
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_killed_collect_leaves_no_worker_and_resumes_to_the_same_dataset(tmp_path, reference):
     out = tmp_path / "data.h5"
     args = ["collect", *COLLECT_ARGS, "--out", str(out)]
@@ -150,7 +150,7 @@ def test_killed_collect_leaves_no_worker_and_resumes_to_the_same_dataset(tmp_pat
     assert _h5_digest(out) == _h5_digest(reference)
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_killed_annotate_leaves_no_worker_and_resumes(tmp_path, tiny_dataset):
     """On the session's 4-episode dataset (that a resumed annotation equals an uninterrupted one,
     tests/test_annotate.py checks)."""
