@@ -103,5 +103,6 @@ class DiffusionPolicyConfig(TrackPolicyConfig):
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {**TRACK_POLICY_PRESETS["paper"], "frame_history": 2},
     "small": {**TRACK_POLICY_PRESETS["small"], "frame_history": 2, "unet_width": 64, "step_embed_dim": 64},
-    "tiny": {**TRACK_POLICY_PRESETS["tiny"], "frame_history": 2, "unet_width": 16, "step_embed_dim": 16},
+    # the tests': the tiny encoder under small's U-Net (at width 16 or 32 it does not overfit 4 samples in 150 steps)
+    "tiny": {**TRACK_POLICY_PRESETS["tiny"], "frame_history": 2, "unet_width": 64, "step_embed_dim": 64},
 }
