@@ -99,8 +99,14 @@ def test_held_out_selection_keeps_the_epoch_of_lowest_action_error(tiny_dataset,
     losses = [h["valid/loss"] for h in result.history if "valid/loss" in h]
     assert 2 <= len(losses) <= 4 and result.best_metric == min(losses)
     assert result.stopped_early == (len(losses) < 4)
-    best = offline_action_errors(result.best_path, tiny_dataset, "action_free")["all"]["mse"]
-    assert best == pytest.approx(result.best_metric, rel=1e-6)
+    errors = offline_action_errors(result.best_path, tiny_dataset, "action_free")["all"]
+    assert errors["mse"] == pytest.approx(result.best_metric, rel=1e-6)
+    # the constant training-mean action on the same frames, computed here from the stored actions
+    norm = load_policy(result.best_path).action_norm
+    with Dataset(tiny_dataset) as ds:
+        actions = np.concatenate([norm.normalize(ds.episode(d).actions) for d in ds.mask("action_free")])
+    assert errors["frames"] == len(actions)
+    assert errors["mse_mean_action"] == pytest.approx(float((actions**2).mean()), rel=1e-5)
     assert json.loads((result.best_path / "config.json").read_text())["validation"]["split"] == "action_free"
     for split, message in (("train", "holds training episode"), ("nope", "nope")):
         with pytest.raises(ValueError, match=message):

@@ -242,7 +242,8 @@ def _mean_std(values: list[float]) -> str:
 
 
 # Labels of the per-policy variants of the held-out action error (`Policy.offline_errors`); others show their key.
-OFFLINE_VARIANTS = {"mse": "held-out action MSE", "mse_static_tracks": "with tracks held still"}
+OFFLINE_VARIANTS = {"mse": "held-out action MSE", "mse_static_tracks": "with tracks held still",
+                    "mse_mean_action": "constant mean action"}  # fmt: skip
 
 
 def offline_on_tasks(errors: dict[str, dict], tasks: set[str]) -> dict[str, float]:
@@ -278,7 +279,8 @@ def _offline_table(offline: dict[str, dict], tasks: set[str]) -> Table:
 OFFLINE_TEXT = ("MSE of the policy's action at the newest frame of each window against the expert's, in normalized action "
                 "units, on held-out action-free episodes (their actions are kept for analysis only). 'Held still': the "
                 "same ATM policy given tracks in which every point stays where it is; the gap is how much it relies "
-                "on the predicted motion. Only the evaluated tasks' held-out episodes count (a dataset may hold videos "
+                "on the predicted motion. 'Constant mean action': always predicting the training data's mean action, the bar "
+                "a policy must clear (entries made before it was measured show '-'). Only the evaluated tasks' held-out episodes count (a dataset may hold videos "
                 "of others, e.g. another arm's).")  # fmt: skip
 
 

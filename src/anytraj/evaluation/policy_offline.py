@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from anytraj.data.format import Dataset
+from anytraj.data.policy_windows import Normalizer
 from anytraj.data.splits import split_demos
 from anytraj.policies import load_policy
 
@@ -24,14 +25,18 @@ from anytraj.policies import load_policy
 def offline_action_errors(
     policy_dir: str | Path, dataset: str | Path, split: str = "valid", progress: bool = False
 ) -> dict[str, dict[str, float]]:
-    """{task | "all": {"mse": ..., other variants of the policy (ATM: "mse_static_tracks"), "frames": n}},
-    MSE in normalized action units."""
+    """{task | "all": {"mse": ..., other variants of the policy (ATM: "mse_static_tracks"), "mse_mean_action",
+    "frames": n}}, MSE in normalized action units. "mse_mean_action" always predicts the training data's mean
+    action on the same frames: the bar a policy must clear to have learned anything (a baseline's health check)."""
     policy = load_policy(policy_dir)
     with Dataset(dataset) as ds:
         demos = split_demos(ds, split)
     if not demos:
         raise ValueError(f"{dataset}: split {split!r} is empty")
     errors, frame_tasks = policy.offline_errors(Path(dataset), demos, progress=progress)
+    constant = _mean_action_errors(policy.action_norm, dataset, demos)
+    if len(constant) == len(frame_tasks):  # every frame of every demo, in order: how every policy scores them
+        errors = {**errors, "mse_mean_action": constant}
     tasks = np.asarray(frame_tasks)
     results = {}
     for task in [*sorted(set(frame_tasks)), "all"]:
@@ -39,6 +44,13 @@ def offline_action_errors(
         results[task] = {variant: float(e[rows].mean()) for variant, e in errors.items()}
         results[task]["frames"] = int(rows.sum())
     return results
+
+
+def _mean_action_errors(action_norm: Normalizer, dataset: str | Path, demos: list[str]) -> np.ndarray:
+    """(N,) per-frame squared error of the constant training-mean action (0 once normalized), demo by demo."""
+    with Dataset(dataset) as ds:
+        targets = [action_norm.normalize(ds.episode(d, keys=[]).actions) for d in demos]  # (T, A) each
+    return np.concatenate([(t**2).mean(-1) for t in targets]) if targets else np.zeros(0)
 
 
 def format_offline_errors(results: dict[str, dict[str, float]]) -> str:
