@@ -4,36 +4,15 @@ results.json as `health` for the report, which marks a method whose check failed
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
 from typing import Any
 
 from anytraj.atomic import write_json_atomic
-from anytraj.benchmark.store import ResultsStore
+from anytraj.benchmark.store import ResultsStore, read_json, read_jsonl
 from anytraj.policies.factory import policy_spec
 from anytraj.policies.health import HealthInputs, summarize_health
 
 HEALTH_FILE = "health.json"
 FAILED_MARK = "†"  # after a method's name in the report's tables when one of its checks failed
-
-
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    entries = []
-    for line in path.read_text().splitlines():
-        try:
-            entries.append(json.loads(line))
-        except json.JSONDecodeError:
-            break  # a torn last line
-    return entries
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return None
 
 
 def assemble_health(results: dict[str, Any], store: ResultsStore | None) -> dict[str, dict[str, Any]]:
@@ -43,7 +22,7 @@ def assemble_health(results: dict[str, Any], store: ResultsStore | None) -> dict
         m: {int(s): r for s, r in seeds.items()} for m, seeds in (results.get("offline_action_mse") or {}).items()
     }
     pretraining = {kind: entry.get("summary") or {} for kind, entry in (results.get("pretraining") or {}).items()}
-    curves = {} if store is None else {k: _read_jsonl(store.upstream_dir(k) / "metrics.jsonl") for k in pretraining}
+    curves = {} if store is None else {k: read_jsonl(store.upstream_dir(k) / "metrics.jsonl") for k in pretraining}
     health: dict[str, dict[str, Any]] = {}
     for method, info in (results.get("methods") or {}).items():
         try:
@@ -55,7 +34,7 @@ def assemble_health(results: dict[str, Any], store: ResultsStore | None) -> dict
         seeds = {}
         for seed in sorted(int(s) for s in info.get("seeds", {})):
             folder = None if store is None else store.entry_dir(method, seed)
-            config = None if folder is None else _read_json(folder / "policy" / "config.json")
+            config = None if folder is None else read_json(folder / "policy" / "config.json")
             inputs = HealthInputs(method, seed, offline, pretraining, curves, config)
             checks = [c.to_dict() for c in rule(inputs)]
             seeds[str(seed)] = checks

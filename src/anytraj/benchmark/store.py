@@ -28,16 +28,30 @@ from anytraj.benchmark.stages import FINGERPRINT_SCHEMA
 MAX_STORED_CHECKPOINT_BYTES = 8 * 2**20
 
 
-def _read(path: Path) -> dict[str, Any] | None:
+def read_json(path: Path) -> dict[str, Any] | None:
+    """A stored JSON file, or None when it is missing or torn."""
     try:
         return json.loads(path.read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return None
 
 
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """A stored metrics.jsonl up to its first torn line; [] when it is missing."""
+    if not path.is_file():
+        return []
+    entries = []
+    for line in path.read_text().splitlines():
+        try:
+            entries.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return entries
+
+
 def _siblings_referenced(checkpoint: Path) -> list[str]:
     """Folders beside a checkpoint that its config.json points to as "../<name>"."""
-    meta = _read(checkpoint / "config.json") or {}
+    meta = read_json(checkpoint / "config.json") or {}
     return [v.removeprefix("../") for v in meta.values() if isinstance(v, str) and v.startswith("../")
             and (checkpoint.parent / v.removeprefix("../")).is_dir()]  # fmt: skip
 
@@ -55,7 +69,7 @@ class ResultsStore:
     def entry(self, method: str, seed: int) -> dict[str, Any] | None:
         """The entry of (method, seed) with both its files present, or None."""
         folder = self.entry_dir(method, seed)
-        info = _read(folder / "entry.json")
+        info = read_json(folder / "entry.json")
         if info is None or not (folder / "eval.json").exists() or not (folder / "offline.json").exists():
             return None
         return info
@@ -154,7 +168,7 @@ class ResultsStore:
     def upstream(self, stage: str, fingerprint: str) -> Path | None:
         """The stored folder of an upstream stage with this fingerprint, or None."""
         folder = self.upstream_dir(stage)
-        info = _read(folder / "entry.json")
+        info = read_json(folder / "entry.json")
         return folder if info is not None and info.get("fingerprint") == fingerprint else None
 
     def save_upstream(self, stage: str, fingerprint: str, files: dict[str, Path], info: dict[str, Any]) -> None:

@@ -65,11 +65,8 @@ class HealthInputs:
         own = self.offline_error(variant="mse_mean_action")
         if own is not None:
             return own
-        for summary in self.pretraining.values():
-            value = (summary.get("metrics") or {}).get(MEAN_ACTION_METRIC)
-            if value is not None:
-                return float(value)
-        return None
+        stated = (self.stage_metric(kind, MEAN_ACTION_METRIC) for kind in self.pretraining)
+        return next((value for value in stated if value is not None), None)
 
     def stage_metric(self, kind: str, metric: str) -> float | None:
         value = ((self.pretraining.get(kind) or {}).get("metrics") or {}).get(metric)
