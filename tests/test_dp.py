@@ -52,14 +52,68 @@ def test_the_config_refuses_shapes_the_unet_cannot_take():
         DiffusionPolicyConfig(action_steps=20)
     with pytest.raises(ValueError, match="unet_width 12 must be a multiple of norm_groups 8"):
         DiffusionPolicyConfig(unet_width=12)
+    with pytest.raises(ValueError, match="vision_encoder must be one of"):
+        DiffusionPolicyConfig(vision_encoder="resnet50")
     small = policy_config("dp", "small")
     assert small.frame_history == 2 and small.unet_dims == [64, 128, 256] and small.bc_mode
     assert policy_config("atm_dp", "paper").unet_dims == [256, 512, 1024] and not policy_config("atm_dp").bc_mode
-    # the encoder is BC's at the same preset
-    bc = policy_config("bc", "small")
-    assert all(
-        getattr(small, k) == getattr(bc, k) for k in ("spatial_dim", "spatial_depth", "patch_size", "stem_channels")
-    )
+    # every preset's encoder is Chi et al.'s; "paper" is the full-width ResNet-18
+    assert small.vision_encoder == "resnet18_gn" and policy_config("dp", "paper").resnet_width == 64
+    # a config from before the field (the first mw10 entries' checkpoints) keeps BC's ViT encoder
+    assert DiffusionPolicyConfig.from_dict({"bc_mode": True}).vision_encoder == "track_policy"
+
+
+def test_the_resnet_is_resnet18_with_group_norm_and_its_keypoints_follow_the_image():
+    from anytraj.policies.dp.resnet_gn import ResNet18GN, SpatialSoftmax
+
+    torch.manual_seed(0)
+    net = ResNet18GN(width=64)
+    convs = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convs) == 1 + 16 + 3 + 1  # stem, 8 blocks x 2, 3 projections, the keypoint maps
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    assert {m.num_groups * 16 == m.num_channels for m in net.modules() if isinstance(m, torch.nn.GroupNorm)} == {True}
+    # ResNet-18's trunk has 11.2 M parameters (torchvision's, without its classifier and BatchNorms' buffers)
+    trunk = sum(p.numel() for p in net.trunk.parameters())
+    assert abs(trunk - 11_176_512) < 1_000
+    assert net(torch.rand(2, 3, 128, 128)).shape == (2, 64)
+    # the spatial softmax: the expected position of a keypoint map is where its activation peaks
+    pool = SpatialSoftmax(channels=1, keypoints=1)
+    with torch.no_grad():
+        pool.to_keypoints.weight.fill_(50.0)
+        pool.to_keypoints.bias.zero_()
+    maps = torch.zeros(1, 1, 5, 9)
+    maps[0, 0, 1, 6] = 1.0  # row 1 of 5 (y = -0.5), column 6 of 9 (x = 0.5)
+    torch.testing.assert_close(pool(maps), torch.tensor([[0.5, -0.5]]), atol=1e-4, rtol=0)
+
+
+def test_the_resnet_condition_reads_the_instruction_and_atm_dp_its_tracks(dp_policies):
+    torch.manual_seed(0)
+    for name, tracks_read in (("dp", False), ("atm_dp", True)):
+        policy = load_policy(dp_policies[name])
+        c = policy.config
+        assert c.vision_encoder == "resnet18_gn" and not hasattr(policy.net, "encoder")
+        frames = torch.randn(2, c.frame_history, c.frame_dim)
+        proprio = torch.randn(2, c.frame_history, c.proprio_dim)
+        tracks = torch.rand(2, c.num_views, c.num_points, c.track_length, 2)
+        text = torch.randn(2, c.text_dim)
+        with torch.no_grad():
+            cond = policy.net.condition(frames, proprio, tracks, text)
+            assert cond.shape == (2, policy.net.cond_dim)
+            assert not torch.allclose(cond, policy.net.condition(frames, proprio, tracks, text + 1))
+            moved = policy.net.condition(frames, proprio, tracks + 0.1, text)
+        assert torch.allclose(cond, moved) is not tracks_read
+
+
+def test_diffusion_policy_trains_by_chi_et_al_s_optimizer_recipe():
+    from anytraj.policies import policy_train_config, register_policy
+
+    dp = policy_train_config("x", "dp")
+    assert (dp.lr, dp.warmup_steps, dp.weight_decay, tuple(dp.betas)) == (1e-4, 500, 1e-6, (0.95, 0.999))
+    assert policy_train_config("x", "dp", lr=3e-4).lr == 3e-4  # an explicit value wins
+    bc = policy_train_config("x", "bc")
+    assert (bc.lr, bc.warmup_epochs, bc.warmup_steps) == (5e-4, 0.0, None)  # the shared defaults
+    with pytest.raises(ValueError, match=r"training recipe fields \['epochs'\] are not among"):
+        register_policy("dp_bad_recipe", DiffusionPolicy, training={"epochs": 3})
 
 
 def test_a_chunk_is_the_next_actions_with_the_last_one_repeated(tiny_dataset):

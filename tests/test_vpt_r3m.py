@@ -153,6 +153,47 @@ def test_vpt_trains_on_labeled_and_pseudo_labeled_episodes(videos, idm_stage, tm
     assert action.shape == (4,) and np.isfinite(action).all()
 
 
+def test_a_vpt_epoch_holds_every_labeled_window_once_and_cycles_through_the_pseudo_labeled(videos, idm_stage,
+                                                                                            tmp_path):  # fmt: skip
+    from anytraj.policies.vpt.configuration_vpt import VPTPolicyConfig
+    from anytraj.policies.vpt.policy import MixedWindowDataset
+
+    checkpoint, _ = idm_stage
+    spec = policy_spec("vpt")
+    fields = {**spec.presets["small"], **spec.fixed, **TINY_POLICY, "pseudo_ratio": 0.5}
+    data = training_data(videos, VPTPolicy.needs(VPTPolicyConfig.from_dict(fields)), tmp_path, 1, progress=False)
+    shapes = VPTPolicy.shape_overrides(data)
+    with torch.random.fork_rng():
+        _, train_set, extra = VPTPolicy.build_training(
+            lambda **d: VPTPolicyConfig.from_dict({**shapes, **d, **fields}), data,
+            {"inverse_dynamics": checkpoint})  # fmt: skip
+    assert isinstance(train_set, MixedWindowDataset)
+    labeled = [i for i, (d, _) in enumerate(train_set.samples) if d in data.demos]
+    pseudo = len(train_set.samples) - len(labeled)
+    per_epoch = round(0.5 * len(labeled))
+    assert 0 < per_epoch < pseudo and len(train_set) == len(labeled) + per_epoch == extra["pseudo_labeled"][
+        "windows_per_epoch"]  # fmt: skip
+    seen: list[int] = []
+    epochs = math.ceil(pseudo / per_epoch)
+    for epoch in range(epochs):
+        train_set.set_epoch(epoch)
+        windows = [train_set.window(i) for i in range(len(train_set))]
+        assert windows[: len(labeled)] == labeled  # every labeled window, once, each epoch (as in BC)
+        assert not set(windows[len(labeled) :]) & set(labeled)
+        seen += windows[len(labeled) :]
+    assert set(seen) == set(range(len(train_set.samples))) - set(labeled)  # the epochs cycle through all of them
+    train_set.set_epoch(1)
+    item = train_set[len(labeled)]  # a pseudo-labeled window reads its pseudo-labels
+    demo, t = train_set.samples[train_set.window(len(labeled))]
+    torch.testing.assert_close(item["actions"][-1], torch.from_numpy(train_set.data[demo][0][t]))
+    with pytest.raises(IndexError):
+        train_set[len(train_set)]
+    # no ratio: the first entries' mix (every window every epoch), and the config hashes as BC's class did
+    assert "pseudo_ratio" not in VPTPolicyConfig.from_dict({**fields, "pseudo_ratio": None}).to_dict()
+    with pytest.raises(ValueError, match="pseudo_ratio must be > 0"):
+        VPTPolicyConfig(pseudo_ratio=0.0)
+
+
 def test_actions_override_replaces_only_the_episodes_it_names(tiny_dataset):
     with Dataset(tiny_dataset) as ds:
         labeled = [d for d in ds.demo_names if ds.attrs(d)["has_actions"]]
@@ -271,6 +312,36 @@ def test_r3m_policy_starts_from_the_pretrained_encoder_and_fine_tunes_it(videos,
     optimizer.step()  # the BC loss reaches the encoder: it is fine-tuned end to end
     assert not torch.equal(policy.trunk.stem[0].weight, first)
     assert not torch.allclose(policy.predict_actions(batch), before)
+
+
+def test_by_the_converge_rule_the_stages_are_validated_on_held_out_videos_and_hand_on_their_best(
+    videos, tmp_path, monkeypatch
+):
+    import json
+
+    from anytraj.policies.upstream import chosen_checkpoint
+
+    monkeypatch.setattr(pretrain, "MAX_EPOCHS", 10)  # a cap the tiny test can reach: 2 validations of 5 epochs
+    budget = stage_budget(benchmark_config("tiny", budget="converge", labeled_per_task=1, policy_epochs=3,
+                                           early_stop_patience=1))  # fmt: skip
+    steps_budget = stage_budget(benchmark_config("tiny", labeled_per_task=1))
+    for stage, kind in ((idm, "idm"), (pretrain, "r3m")):
+        config = stage.stage_config(budget)
+        assert "validation" in config and "validation" not in stage.stage_config(steps_budget)
+        assert config["train"]["max_steps"] is None and config["train"]["early_stop_patience"] == 1
+        run_dir = tmp_path / kind
+        summary = stage.run_stage(UpstreamRun(Path(videos), run_dir, config, progress=False))
+        assert stage.stage_checkpoint(run_dir) == chosen_checkpoint(run_dir) == run_dir / "best"
+        curve = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+        losses = [e["valid/loss"] for e in curve if "valid/loss" in e]
+        assert len(losses) >= 2 and all(math.isfinite(v) for v in losses)
+        assert 1 <= summary["metrics"]["epochs"] <= config["train"]["epochs"]
+        assert summary["metrics"]["stopped early"] == (summary["metrics"]["epochs"] < config["train"]["epochs"])
+    assert (tmp_path / "idm" / "best" / idm.LABELS_FILE).exists()  # the best IDM labels the videos
+    assert [e for e in curve if "valid/accuracy" in e]  # R3M's held-out time-contrastive accuracy, every validation
+    # the validation of one checkpoint is one number: fixed triplets, fixed batches
+    validate = pretrain.held_out_validation(Path(videos))
+    assert validate(tmp_path / "r3m" / "best") == validate(tmp_path / "r3m" / "best")
 
 
 def test_missing_upstream_checkpoints_name_the_kind(videos, tmp_path):

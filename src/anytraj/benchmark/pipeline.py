@@ -43,10 +43,10 @@ from anytraj.atomic import copy_folder, write_json_atomic
 from anytraj.benchmark.health import assemble_health
 from anytraj.benchmark.methods import ABLATIONS, Method, method_by_name, methods_for
 from anytraj.benchmark.stages import FINGERPRINT_SCHEMA, StageRunner, fingerprint
-from anytraj.benchmark.store import MAX_STORED_CHECKPOINT_BYTES, ResultsStore
+from anytraj.benchmark.store import MAX_STORED_CHECKPOINT_BYTES, ResultsStore, without_superseded
 from anytraj.config_io import dataclass_from_dict
 from anytraj.envs.factory import DEFAULT_ENV
-from anytraj.policies.upstream import StageBudget
+from anytraj.policies.upstream import ConvergeRule, StageBudget
 from anytraj.training.config import TrainConfig
 from anytraj.training.precision import FIXED_PRECISIONS, pinned_precision
 
@@ -634,11 +634,15 @@ def _upstream_step(
 
 def stage_budget(cfg: BenchmarkConfig) -> StageBudget:
     """What this benchmark's scale gives a registered upstream stage (its config derives its length from it)."""
+    rule = None
+    if cfg.converges:
+        rule = ConvergeRule(policy_epochs=cfg.policy_epochs, patience=cfg.early_stop_patience,
+                            min_delta=cfg.early_stop_min_delta)  # fmt: skip
     return StageBudget(labeled_per_task=cfg.labeled_per_task, policy_steps=cfg.policy_max_steps,
                        policy_batch_size=cfg.policy_batch_size, policy_lr=cfg.policy_lr,
                        pretrain_steps=cfg.tracks_max_steps, pretrain_epochs=cfg.tracks_epochs,
                        pretrain_batch_size=cfg.tracks_batch_size, pretrain_lr=cfg.tracks_lr,
-                       pretrain_warmup_epochs=cfg.tracks_warmup_epochs)  # fmt: skip
+                       pretrain_warmup_epochs=cfg.tracks_warmup_epochs, converge=rule)  # fmt: skip
 
 
 def _registered_step(
@@ -818,12 +822,14 @@ def _policy_step(
     split: str,
     progress: bool,
 ) -> Step:
-    from anytraj.policies import policy_config, policy_train_config, train_policy
+    from anytraj.policies import policy_config, policy_spec, policy_train_config, train_policy
 
     run_dir = out / "policies" / f"seed{seed}" / method.name
     length = {"epochs": cfg.policy_epochs} if cfg.converges else {"max_steps": cfg.policy_max_steps}
-    train_cfg = policy_train_config(run_dir, **length, batch_size=cfg.policy_batch_size, lr=cfg.policy_lr,
-                                    seed=seed, progress=progress, **_early_stop(cfg))  # fmt: skip
+    recipe = policy_spec(method.policy).training  # the method's own optimizer (e.g. DP's), over the shared lr
+    train_cfg = policy_train_config(run_dir, method.policy, **length, batch_size=cfg.policy_batch_size,
+                                    lr=None if "lr" in recipe else cfg.policy_lr, seed=seed, progress=progress,
+                                    **_early_stop(cfg))  # fmt: skip
     valid_split = split if cfg.converges else None  # the held-out episodes the checkpoint is chosen on
     overrides = {**cfg.policy_overrides, **dict(method.overrides)}
     sources = method.upstream_stages(cfg.policy_preset, cfg.policy_overrides)  # kind -> stage
@@ -842,6 +848,8 @@ def _policy_step(
               "overrides": overrides, "labeled_per_task": labeled, "upstream": sources,
               "preset": cfg.policy_preset, "max_steps": cfg.policy_max_steps, "batch_size": cfg.policy_batch_size,
               "lr": cfg.policy_lr, "seed": seed}  # fmt: skip
+    if recipe:  # only where a method has one: the other methods' fingerprints stay what they were
+        config["recipe"] = recipe
     if cfg.converges:
         config |= {"max_steps": None, "budget": cfg.budget_rule(), "valid_split": split}
     steps = [data] + [upstream[stage] for stage in sources.values()]
@@ -1024,6 +1032,7 @@ def write_results(
         results["notes"].append(
             f"Entries of the results folder made under another protocol are not shown: {', '.join(left_out)}."
         )
+    without_superseded(results, store)  # the note (the methods shown come from current entries only)
     stale_schema = store.schema_mismatches()
     if stale_schema:
         results["notes"].append(

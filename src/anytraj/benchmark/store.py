@@ -7,6 +7,8 @@
       entries/<method>/seed<S>/policy/        the trained policy (when small; else only its fingerprint)
       upstream/<stage>/entry.json + files     e.g. the track transformer's checkpoint and its held-out error
       results.json, report.md, report.html, success.png   rebuilt from every entry
+      superseded/<method>-<date>/seed<S>/      entries of a method whose code has changed since (kept, not shown)
+      superseded.json                          why each was set aside, and when
 
 A benchmark pointed at the folder (`--results DIR`) skips every (method, seed) whose entry carries
 the fingerprint it would compute, restores a stored upstream checkpoint instead of retraining it,
@@ -161,6 +163,38 @@ class ResultsStore:
         return [f"{e['method']} seed {e['seed']} (schema {e.get('fingerprint_schema', 1)})" for e in self.entries()
                 if e.get("fingerprint_schema", 1) != FINGERPRINT_SCHEMA]  # fmt: skip
 
+    # -- superseded entries ----------------------------------------------------------------------------
+    def supersede(self, method: str, reason: str, when: str) -> Path:
+        """Set aside every entry of `method` (e.g. its network changed, so they can never match again): moved to
+        superseded/<method>-<when>/ and recorded with `reason` in superseded.json. Returns the new folder."""
+        source = self.root / "entries" / method
+        if not source.is_dir() or not any(source.glob("seed*/entry.json")):
+            raise ValueError(f"{self.root}: no entries of {method!r} to supersede (entries/{method}/ is empty)")
+        if not reason.strip():
+            raise ValueError("supersede: give the reason the entries are set aside (what changed)")
+        target, n = self.root / "superseded" / f"{method}-{when}", 1
+        while target.exists():  # a second time on one day
+            n += 1
+            target = self.root / "superseded" / f"{method}-{when}-{n}"
+        records = self.superseded()  # read first: a corrupt file fails before anything moves
+        seeds = sorted(int(f.parent.name.removeprefix("seed")) for f in source.glob("seed*/entry.json"))
+        target.parent.mkdir(parents=True, exist_ok=True)
+        source.rename(target)  # one rename: the entries are either here or there
+        records.append({"method": method, "seeds": seeds, "date": when, "reason": reason,
+                        "folder": str(target.relative_to(self.root))})  # fmt: skip
+        write_json_atomic(self.root / "superseded.json", {"superseded": records})
+        return target
+
+    def superseded(self) -> list[dict[str, Any]]:
+        """The records of superseded.json, oldest first (none: [])."""
+        path = self.root / "superseded.json"
+        if not path.exists():
+            return []
+        data = read_json(path)
+        if not isinstance(data, dict) or not isinstance(data.get("superseded"), list):
+            raise ValueError(f"{path}: expected a JSON object {{'superseded': [records]}}")
+        return data["superseded"]
+
     # -- upstream stages (checkpoints and their diagnostics) ----------------------------------------
     def upstream_dir(self, stage: str) -> Path:
         return self.root / "upstream" / stage
@@ -193,3 +227,22 @@ class ResultsStore:
                 copy_folder(source, target)
             elif source.is_file():
                 shutil.copy2(source, target)
+
+
+SUPERSEDED_NOTE = "Superseded entries, kept in the results folder's superseded/ and not shown:"
+
+
+def without_superseded(results: dict[str, Any], store: ResultsStore) -> dict[str, Any]:
+    """`results` without the methods whose every entry was superseded, and with one note naming each record."""
+    records = store.superseded()
+    current = {e["method"] for e in store.entries()}
+    for method in {r["method"] for r in records} - current:
+        for key in ("methods", "offline_action_mse", "training"):
+            (results.get(key) or {}).pop(method, None)
+    notes = [n for n in results.get("notes", []) if not n.startswith(SUPERSEDED_NOTE)]
+    if records:
+        said = "; ".join(f"{r['method']} seeds {', '.join(map(str, r['seeds']))} ({r['date']}): {r['reason']}"
+                         for r in records)  # fmt: skip
+        notes.append(f"{SUPERSEDED_NOTE} {said}.")
+    results["notes"] = notes
+    return results

@@ -61,14 +61,44 @@ def cmd_cross_embodiment(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Re-render a results folder's report from its results.json, with today's report code and health checks."""
-    import json
+    rerender(Path(args.results))
+    return 0
 
-    from anytraj.atomic import write_json_atomic
-    from anytraj.benchmark.health import assemble_health
-    from anytraj.benchmark.report import write_report
+
+def cmd_supersede(args: argparse.Namespace) -> int:
+    """Set aside a method's entries (its code changed: they can never match again), then re-render the report."""
+    from datetime import date
+
     from anytraj.benchmark.store import ResultsStore
 
     folder = Path(args.results)
+    results = read_results(folder)  # a folder without a readable results.json fails before anything moves
+    target = ResultsStore(folder).supersede(args.method, args.reason, date.today().isoformat())
+    print(f"moved the entries of {args.method} to {target}")
+    rerender(folder, results)
+    return 0
+
+
+def rerender(folder: Path, results: dict | None = None) -> None:
+    """results.json (less superseded methods, with today's health checks) and the report, from the folder."""
+    from anytraj.atomic import write_json_atomic
+    from anytraj.benchmark.health import assemble_health
+    from anytraj.benchmark.report import write_report
+    from anytraj.benchmark.store import ResultsStore, without_superseded
+
+    results = read_results(folder) if results is None else results
+    store = ResultsStore(folder)
+    without_superseded(results, store)
+    results["health"] = assemble_health(results, store if (folder / "entries").is_dir() else None)
+    write_report(results, folder)  # first: a report that cannot be built leaves results.json as it was
+    write_json_atomic(folder / "results.json", results)
+    _print_results(results, folder / "report.html")
+
+
+def read_results(folder: Path) -> dict:
+    """A results folder's results.json, checked to be a benchmark's."""
+    import json
+
     path = folder / "results.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist: give a results folder that `anytraj benchmark` wrote")
@@ -78,12 +108,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         raise ValueError(f"{path} is not valid JSON: {e}") from None
     if not isinstance(results, dict) or not isinstance(results.get("methods"), dict):
         raise ValueError(f"{path}: expected a benchmark results object with a 'methods' mapping")
-    store = ResultsStore(folder)
-    results["health"] = assemble_health(results, store if (folder / "entries").is_dir() else None)
-    write_report(results, folder)  # first: a report that cannot be built leaves results.json as it was
-    write_json_atomic(path, results)
-    _print_results(results, folder / "report.html")
-    return 0
+    return results
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -164,3 +189,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("results", type=Path, help="a results folder, e.g. docs/results/mw10")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser(
+        "supersede",
+        help="set aside a method's entries in a results folder after its code changed (moved to superseded/, "
+        "named in the report's notes, no longer shown), then re-render the report",
+    )
+    p.add_argument("results", type=Path, help="a results folder, e.g. docs/results/mw10")
+    p.add_argument("method", help="the method whose entries are set aside, e.g. dp")
+    p.add_argument("--reason", required=True, help="what changed, for the report's note")
+    p.set_defaults(func=cmd_supersede)

@@ -36,6 +36,13 @@ def _policy_train_defaults() -> Any:
     return policy_train_config("")
 
 
+def _policy_recipes() -> str:
+    from anytraj.policies import available_policies, policy_spec
+
+    own = {name: policy_spec(name).training for name in available_policies()}
+    return ", ".join(f"{name} {recipe['lr']}" for name, recipe in own.items() if "lr" in recipe) or "none"
+
+
 def _benchmark_methods() -> str:
     from anytraj.benchmark.pipeline import BenchmarkConfig
 
@@ -50,6 +57,7 @@ HELP_FIELDS: dict[str, Callable[[], Any]] = {
     "default_policy": _default_policy,
     "track_train": _track_train_defaults,
     "policy_train": _policy_train_defaults,
+    "policy_recipes": _policy_recipes,
     "benchmark_methods": _benchmark_methods,
 }
 
@@ -242,7 +250,8 @@ def add_train_args(p: argparse.ArgumentParser, defaults: str) -> None:
     p.add_argument(
         "--batch-size", type=positive_int, default=None, help=f"global batch over all processes {default('batch_size')}"
     )
-    p.add_argument("--lr", type=positive_float, default=None, help=f"AdamW peak learning rate {default('lr')}")
+    own = "; a method's own recipe first: {policy_recipes}" if defaults == "policy_train" else ""
+    p.add_argument("--lr", type=positive_float, default=None, help=f"AdamW peak learning rate {default('lr')}{own}")
     p.add_argument(
         "--precision",
         choices=["auto", "fp32", "bf16"],

@@ -110,7 +110,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
     result = train_policy(
         name,
         args.dataset,
-        policy_train_config(args.out, **train_flags(args)),
+        policy_train_config(args.out, name, **train_flags(args)),
         upstream=upstream_checkpoints(args) or None,
         preset=args.preset,
         labeled_per_task=args.labeled_per_task,

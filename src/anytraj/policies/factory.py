@@ -53,6 +53,9 @@ POLICY_TRAIN_DEFAULTS: dict[str, Any] = {
 }
 
 
+# What a method's own training recipe may set: the optimizer and its schedule, not the budget.
+RECIPE_FIELDS = ("lr", "weight_decay", "betas", "warmup_epochs", "warmup_steps", "min_lr_ratio", "grad_clip")
+
 # What `anytraj train-policy` trains without --policy: the method of the paper.
 DEFAULT_POLICY = "atm"
 
@@ -67,6 +70,9 @@ class PolicySpec:
     description: str = ""
     # A baseline's health checks on held-out data (policies/health.py), run when results are assembled.
     health: HealthRule | None = None
+    # The method's own optimizer recipe from its paper (RECIPE_FIELDS of TrainConfig) over POLICY_TRAIN_DEFAULTS;
+    # the budget (epochs, batch) stays the caller's, one rule for every method.
+    training: dict[str, Any] = field(default_factory=dict)
 
 
 _POLICIES: dict[str, PolicySpec] = {}
@@ -81,17 +87,23 @@ def register_policy(
     fixed: dict[str, Any] | None = None,
     description: str = "",
     health: HealthRule | None = None,
+    training: dict[str, Any] | None = None,
 ) -> PolicySpec:
     """Make `name` known to `make_policy`, `train_policy`, the benchmark and `load_policy`.
 
     `policy_cls.config_class` must be a dataclass with `from_dict`/`to_dict`. Registering the
     same spec again is a no-op; another spec under a taken name is an error. `health`: the checks that the
-    method does what it is for on held-out data (see policies/health.py); None for a method without any."""
+    method does what it is for on held-out data (see policies/health.py); None for a method without any.
+    `training`: the method's optimizer recipe (fields of RECIPE_FIELDS), e.g. Diffusion Policy's lr and warm-up."""
     if not (isinstance(policy_cls, type) and issubclass(policy_cls, Policy)):
         raise TypeError(f"{policy_cls!r} is not a subclass of anytraj.policies.Policy")
     if not hasattr(policy_cls, "config_class"):
         raise TypeError(f"{policy_cls.__name__} has no config_class")
-    spec = PolicySpec(name, policy_cls, model_type or name, dict(presets or {}), dict(fixed or {}), description, health)
+    unknown = sorted(set(training or {}) - set(RECIPE_FIELDS))
+    if unknown:
+        raise ValueError(f"policy {name!r}: training recipe fields {unknown} are not among {list(RECIPE_FIELDS)}")
+    spec = PolicySpec(name, policy_cls, model_type or name, dict(presets or {}), dict(fixed or {}), description, health,
+                      dict(training or {}))  # fmt: skip
     known = _POLICIES.get(name)
     if known is not None and known != spec:
         raise ValueError(f"policy {name!r} is already registered to {known.policy_cls.__name__}")
@@ -142,11 +154,12 @@ def make_policy(name: str, preset: str | None = None, **overrides: Any) -> Polic
     return policy_spec(name).policy_cls(policy_config(name, preset, **overrides))
 
 
-def policy_train_config(out_dir: str | Path, **values: Any) -> TrainConfig:
-    """TrainConfig with the policy defaults; `values` (None = keep the default) override them."""
-    return TrainConfig(
-        out_dir=str(out_dir), **{**POLICY_TRAIN_DEFAULTS, **{k: v for k, v in values.items() if v is not None}}
-    )
+def policy_train_config(out_dir: str | Path, policy: str | None = None, **values: Any) -> TrainConfig:
+    """TrainConfig with the policy defaults, then `policy`'s own recipe (when named), then `values` (None = keep
+    what is below)."""
+    recipe = policy_spec(policy).training if policy is not None else {}
+    given = {k: v for k, v in values.items() if v is not None}
+    return TrainConfig(out_dir=str(out_dir), **{**POLICY_TRAIN_DEFAULTS, **recipe, **given})
 
 
 def labeled_demos(ds: Dataset, labeled_per_task: int | None) -> list[str]:

@@ -31,6 +31,28 @@ from typing import Any
 
 
 @dataclass(frozen=True)
+class ConvergeRule:
+    """The benchmark's "converge" budget rule, as an upstream stage applies it: train by epochs up to a cap,
+    validate on held-out data after every due epoch, stop once `patience` validations in a row have not
+    lowered the held-out loss by `min_delta` (relative), and hand on the best checkpoint (best/)."""
+
+    policy_epochs: int  # the cap of a stage that, like the policies, trains on the labeled episodes
+    patience: int
+    min_delta: float
+
+    def train_fields(self, epochs: int) -> dict[str, Any]:
+        """TrainConfig fields of a stage trained by the rule up to `epochs`."""
+        return {"epochs": epochs, "max_steps": None, "early_stop_patience": self.patience,
+                "early_stop_min_delta": self.min_delta}  # fmt: skip
+
+
+def chosen_checkpoint(run_dir: Path) -> Path:
+    """The checkpoint a stage hands on: best/ when it was validated (the converge rule), else last/."""
+    best = run_dir / "best"
+    return best if (best / "config.json").exists() else run_dir / "last"
+
+
+@dataclass(frozen=True)
 class StageBudget:
     """What a benchmark's scale gives an upstream stage (filled from its BenchmarkConfig)."""
 
@@ -43,6 +65,9 @@ class StageBudget:
     pretrain_batch_size: int
     pretrain_lr: float
     pretrain_warmup_epochs: float
+    # The "converge" rule when the benchmark trains by it; None: the fixed lengths above (a stage's config, and so
+    # its fingerprint, is then what it was before the rule existed).
+    converge: ConvergeRule | None = None
 
 
 @dataclass(frozen=True)

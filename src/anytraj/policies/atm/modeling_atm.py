@@ -118,6 +118,78 @@ class PatchEncoder(nn.Module):
         return x.flatten(2).transpose(1, 2)  # (N, P, D)
 
 
+# -- batches and track inputs (functions of the config: Diffusion Policy's encoders share them) ----------
+
+
+def check_policy_batch(c: TrackPolicyConfig, batch: dict[str, torch.Tensor], with_actions: bool) -> None:
+    """A clear error for a batch that does not fit a track policy of config `c` (images, proprio, tracks or
+    text_emb, actions)."""
+    V, S, K = c.num_views, c.image_size, c.num_points
+    images = batch.get("images")
+    if images is None:
+        raise ValueError("batch has no 'images' (B, T, V, 3, H, W)")
+    if images.ndim != 6:
+        raise ValueError(f"images must be (B, T, {V}, 3, {S}, {S}) float in [0, 1], got {tuple(images.shape)}")
+    B, T = images.shape[:2]
+    if images.shape[2] != V:
+        raise ValueError(f"images has {images.shape[2]} views, the policy was built for {V}")
+    if tuple(images.shape[3:]) != (3, S, S):
+        raise ValueError(f"images must be (B, T, {V}, 3, {S}, {S}), got {tuple(images.shape)}")
+    if not images.is_floating_point():
+        raise ValueError(f"images must be float in [0, 1], got {images.dtype}")
+    if not 1 <= T <= c.frame_history:
+        raise ValueError(f"images has {T} timesteps, the policy was built for 1 to {c.frame_history}")
+
+    def need(key: str, shape: tuple[int, ...], what: str) -> None:
+        x = batch.get(key)
+        if x is None:
+            raise ValueError(f"batch has no {key!r} {what}")
+        if tuple(x.shape) != shape:
+            raise ValueError(f"{key} must be {what} = {shape} for this batch and policy, got {tuple(x.shape)}")
+
+    if c.use_proprio:
+        need("proprio", (B, T, c.proprio_dim), "(B, T, proprio_dim)")
+    if c.bc_mode:
+        need("text_emb", (B, c.text_dim), "(B, text_dim)")
+    elif c.early_fusion or c.late_fusion:
+        tracks = batch.get("tracks")
+        if tracks is None:
+            raise ValueError(f"batch has no 'tracks' (B, T, {V}, {K}, H_track >= {c.track_length}, 2)")
+        if tracks.ndim == 6 and tracks.shape[2] != V:
+            raise ValueError(f"tracks has {tracks.shape[2]} views, the policy was built for {V}")
+        if tracks.ndim != 6 or tuple(tracks.shape[:4]) != (B, T, V, K) or tracks.shape[5] != 2:
+            raise ValueError(
+                f"tracks must be (B, T, V, K, H_track, 2) = ({B}, {T}, {V}, {K}, H_track, 2), got {tuple(tracks.shape)}"
+            )
+        if tracks.shape[4] < c.track_length:
+            raise ValueError(
+                f"tracks has {tracks.shape[4]} steps per track, the policy uses the first {c.track_length}"
+            )
+    if with_actions:
+        need("actions", (B, T, c.action_dim), "(B, T, action_dim)")
+        if batch.get("action_mask") is not None:
+            need("action_mask", (B, T), "(B, T) bool")
+
+
+def encode_policy_tracks(c: TrackPolicyConfig, tracks: torch.Tensor) -> torch.Tensor:
+    """(..., L, 2) normalized positions -> a track policy's track input (see `track_encoding`)."""
+    if c.track_encoding == "absolute":
+        return tracks
+    start = tracks[..., :1, :]  # (..., 1, 2)
+    motion = (tracks[..., 1:, :] - start) * c.track_motion_scale  # (..., L-1, 2)
+    return torch.cat([start - 0.5, motion], dim=-2)  # (..., L, 2)
+
+
+def policy_tracks(c: TrackPolicyConfig, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The first L steps of the batch's tracks, encoded (B, T, V, K, L, 2); all zeros in BC mode (the batch's
+    are not read)."""
+    images = batch["images"]
+    B, T, V = images.shape[:3]
+    if c.bc_mode or not (c.early_fusion or c.late_fusion):
+        return images.new_zeros(B, T, V, c.num_points, c.track_length, 2)
+    return encode_policy_tracks(c, batch["tracks"][:, :, :, :, : c.track_length].to(images.dtype))
+
+
 # -- the policy ----------------------------------------------------------------------------------------
 
 
@@ -210,63 +282,13 @@ class TrackPolicy(nn.Module):
     # -- batch checks ---------------------------------------------------------------------------------
 
     def _check_batch(self, batch: dict[str, torch.Tensor], with_actions: bool) -> None:
-        c = self.config
-        V, S, K = c.num_views, c.image_size, c.num_points
-        images = batch.get("images")
-        if images is None:
-            raise ValueError("batch has no 'images' (B, T, V, 3, H, W)")
-        if images.ndim != 6:
-            raise ValueError(f"images must be (B, T, {V}, 3, {S}, {S}) float in [0, 1], got {tuple(images.shape)}")
-        B, T = images.shape[:2]
-        if images.shape[2] != V:
-            raise ValueError(f"images has {images.shape[2]} views, the policy was built for {V}")
-        if tuple(images.shape[3:]) != (3, S, S):
-            raise ValueError(f"images must be (B, T, {V}, 3, {S}, {S}), got {tuple(images.shape)}")
-        if not images.is_floating_point():
-            raise ValueError(f"images must be float in [0, 1], got {images.dtype}")
-        if not 1 <= T <= c.frame_history:
-            raise ValueError(f"images has {T} timesteps, the policy was built for 1 to {c.frame_history}")
-
-        def need(key: str, shape: tuple[int, ...], what: str) -> None:
-            x = batch.get(key)
-            if x is None:
-                raise ValueError(f"batch has no {key!r} {what}")
-            if tuple(x.shape) != shape:
-                raise ValueError(f"{key} must be {what} = {shape} for this batch and policy, got {tuple(x.shape)}")
-
-        if c.use_proprio:
-            need("proprio", (B, T, c.proprio_dim), "(B, T, proprio_dim)")
-        if c.bc_mode:
-            need("text_emb", (B, c.text_dim), "(B, text_dim)")
-        elif c.early_fusion or c.late_fusion:
-            tracks = batch.get("tracks")
-            if tracks is None:
-                raise ValueError(f"batch has no 'tracks' (B, T, {V}, {K}, H_track >= {c.track_length}, 2)")
-            if tracks.ndim == 6 and tracks.shape[2] != V:
-                raise ValueError(f"tracks has {tracks.shape[2]} views, the policy was built for {V}")
-            if tracks.ndim != 6 or tuple(tracks.shape[:4]) != (B, T, V, K) or tracks.shape[5] != 2:
-                raise ValueError(
-                    f"tracks must be (B, T, V, K, H_track, 2) = ({B}, {T}, {V}, {K}, H_track, 2), got {tuple(tracks.shape)}"
-                )
-            if tracks.shape[4] < c.track_length:
-                raise ValueError(
-                    f"tracks has {tracks.shape[4]} steps per track, the policy uses the first {c.track_length}"
-                )
-        if with_actions:
-            need("actions", (B, T, c.action_dim), "(B, T, action_dim)")
-            if batch.get("action_mask") is not None:
-                need("action_mask", (B, T), "(B, T) bool")
+        check_policy_batch(self.config, batch, with_actions)
 
     # -- the network ----------------------------------------------------------------------------------
 
     def encode_tracks(self, tracks: torch.Tensor) -> torch.Tensor:
         """(..., L, 2) normalized positions -> the network's track input (see `track_encoding`)."""
-        c = self.config
-        if c.track_encoding == "absolute":
-            return tracks
-        start = tracks[..., :1, :]  # (..., 1, 2)
-        motion = (tracks[..., 1:, :] - start) * c.track_motion_scale  # (..., L-1, 2)
-        return torch.cat([start - 0.5, motion], dim=-2)  # (..., L, 2)
+        return encode_policy_tracks(self.config, tracks)
 
     def _actions(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """A checked batch -> predicted actions (B, T, A) float32."""
@@ -280,14 +302,7 @@ class TrackPolicy(nn.Module):
         return self.decode_actions(frames.view(B, T, -1), proprio, tracks)
 
     def _policy_tracks(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """The first L steps of the batch's tracks, encoded (B, T, V, K, L, 2); all zeros in BC mode (the batch's
-        are not read)."""
-        c = self.config
-        images = batch["images"]
-        B, T, V = images.shape[:3]
-        if c.bc_mode or not (c.early_fusion or c.late_fusion):
-            return images.new_zeros(B, T, V, c.num_points, c.track_length, 2)
-        return self.encode_tracks(batch["tracks"][:, :, :, :, : c.track_length].to(images.dtype))
+        return policy_tracks(self.config, batch)
 
     def text_token(self, text_emb: torch.Tensor) -> torch.Tensor:
         """(B, D_text) instruction embeddings -> (B, 1, Ds) the spatial encoder's text token (bc_mode)."""

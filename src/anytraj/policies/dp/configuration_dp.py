@@ -1,11 +1,14 @@
 """Configuration of Diffusion Policy (Chi et al. 2023) and ATM Diffusion Policy (paper section 4.4).
 
-The observation encoder is the BC policy's spatial encoder (the `TrackPolicyConfig` fields this class
-inherits, at the same presets), so that DP against BC changes the policy class only, and ATM-DP
-against DP adds only the predicted tracks. What replaces BC's temporal decoder and action head is
-Chi et al.'s CNN variant: a conditional 1-D temporal U-Net denoising a chunk of `pred_horizon`
-actions, conditioned (FiLM) on the diffusion step and the encodings of the last `frame_history`
-frames (the observation horizon, 2).
+The observation encoder is Chi et al.'s (`vision_encoder="resnet18_gn"`, every preset): one ResNet-18
+with GroupNorm and a spatial softmax per view (resnet_gn.py), each frame's view features and proprio
+joined by the instruction embedding (the task, in a multi-task suite) and, for ATM-DP, the newest
+frame's predicted tracks, so that ATM-DP against DP adds only the tracks. `"track_policy"` is the
+encoder of the first mw10 entries: BC's ViT spatial encoder (the `TrackPolicyConfig` fields this
+class inherits), which left DP worse than the constant mean action on held-out data. What replaces
+BC's temporal decoder and action head is Chi et al.'s CNN variant: a conditional 1-D temporal U-Net
+denoising a chunk of `pred_horizon` actions, conditioned (FiLM) on the diffusion step and that
+condition over the last `frame_history` frames (the observation horizon, 2).
 
 The defaults follow Chi et al.'s CNN-based policy: prediction horizon 16, 8 actions executed per
 inference, kernel 5, GroupNorm with 8 groups, 100 DDPM training steps with the squared-cosine
@@ -22,6 +25,12 @@ from anytraj.config_io import dataclass_from_dict
 from anytraj.policies.atm.configuration_atm import PRESETS as TRACK_POLICY_PRESETS
 from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
 
+VISION_ENCODERS = ("resnet18_gn", "track_policy")
+# The small preset's ResNet width. Measured here (AVX2 CPU, 2 cores, fp32, forward + backward of 64 images at
+# 128 px): width 16 trains 175 images/s, 32: 91, 64 (ResNet-18's): 23; a sample is 2 frames x the views, so
+# width 16 keeps Diffusion Policy's step near BC's.
+SMALL_RESNET_WIDTH = 16
+
 
 @dataclass
 class DiffusionPolicyConfig(TrackPolicyConfig):
@@ -32,6 +41,16 @@ class DiffusionPolicyConfig(TrackPolicyConfig):
     pred_horizon: int = 16
     # Of those, how many are executed before the next inference (open loop in between).
     action_steps: int = 8
+
+    # -- the observation encoder --
+    # "resnet18_gn" (Chi et al.'s; resnet_gn.py) or "track_policy" (BC's / ATM's ViT spatial encoder, the
+    # inherited fields). The default is the older one, so that a checkpoint whose config predates the field loads.
+    vision_encoder: Literal["resnet18_gn", "track_policy"] = "track_policy"
+    # Channels of the ResNet's first stage (ResNet-18: 64; the stages have 1, 2, 4, 8 x this).
+    resnet_width: int = 64
+    # Keypoint maps of the spatial softmax (robomimic: 32), and the Linear after it (robomimic: 64).
+    resnet_keypoints: int = 32
+    resnet_feature_dim: int = 64
 
     # -- the conditional 1-D U-Net --
     # Channels of the first level; each further level doubles them (3 levels: w, 2w, 4w).
@@ -65,9 +84,13 @@ class DiffusionPolicyConfig(TrackPolicyConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         for name in ("pred_horizon", "action_steps", "unet_width", "unet_levels", "kernel_size", "norm_groups",
-                     "step_embed_dim", "train_timesteps", "inference_steps"):  # fmt: skip
+                     "step_embed_dim", "train_timesteps", "inference_steps", "resnet_width", "resnet_keypoints",
+                     "resnet_feature_dim"):  # fmt: skip
             if getattr(self, name) <= 0:
                 raise ValueError(f"DiffusionPolicyConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.vision_encoder not in VISION_ENCODERS:
+            raise ValueError(f"DiffusionPolicyConfig.vision_encoder must be one of {VISION_ENCODERS}, "
+                             f"got {self.vision_encoder!r}")  # fmt: skip
         if self.action_steps > self.pred_horizon:
             raise ValueError(f"action_steps {self.action_steps} exceeds pred_horizon {self.pred_horizon}")
         if self.pred_horizon % 2 ** (self.unet_levels - 1):
@@ -85,6 +108,16 @@ class DiffusionPolicyConfig(TrackPolicyConfig):
             raise ValueError("EMA: ema_max_decay must be in [0, 1), ema_power and ema_inv_gamma > 0")
 
     @property
+    def resnet(self) -> bool:
+        """Whether the observation encoder is Chi et al.'s ResNet (else BC's ViT)."""
+        return self.vision_encoder == "resnet18_gn"
+
+    @property
+    def frame_dim(self) -> int:
+        """Width of one frame's encoding: every view's ResNet features, or the ViT's temporal width."""
+        return self.num_views * self.resnet_feature_dim if self.resnet else self.temporal_dim
+
+    @property
     def unet_dims(self) -> list[int]:
         """Channels per level, e.g. [256, 512, 1024]."""
         return [self.unet_width * 2**i for i in range(self.unet_levels)]
@@ -99,10 +132,14 @@ class DiffusionPolicyConfig(TrackPolicyConfig):
         return dataclass_from_dict(cls, d)
 
 
-# The encoder presets are BC's (same widths), with Chi et al.'s observation horizon of 2 frames.
+# Chi et al.'s encoder and observation horizon of 2 frames; the inherited fields are BC's presets (the tracks'
+# shapes, proprio). "paper": the full ResNet-18 and U-Net; "small" narrows both for this 2-core CPU.
+_RESNET = {"vision_encoder": "resnet18_gn", "frame_history": 2}
+_SMALL_UNET = {"unet_width": 64, "step_embed_dim": 64}
+_TINY_RESNET = {"resnet_width": 8, "resnet_keypoints": 8, "resnet_feature_dim": 16}
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {**TRACK_POLICY_PRESETS["paper"], "frame_history": 2},
-    "small": {**TRACK_POLICY_PRESETS["small"], "frame_history": 2, "unet_width": 64, "step_embed_dim": 64},
-    # the tests': the tiny encoder under small's U-Net (at width 16 or 32 it does not overfit 4 samples in 150 steps)
-    "tiny": {**TRACK_POLICY_PRESETS["tiny"], "frame_history": 2, "unet_width": 64, "step_embed_dim": 64},
+    "paper": {**TRACK_POLICY_PRESETS["paper"], **_RESNET},
+    "small": {**TRACK_POLICY_PRESETS["small"], **_RESNET, "resnet_width": SMALL_RESNET_WIDTH, **_SMALL_UNET},
+    # the tests': a narrow ResNet under small's U-Net (at width 16 or 32 it does not overfit 4 samples in 150 steps)
+    "tiny": {**TRACK_POLICY_PRESETS["tiny"], **_RESNET, **_SMALL_UNET, **_TINY_RESNET},
 }

@@ -87,7 +87,7 @@ class DiffusionPolicy(Policy):
         return PolicyNeeds(
             upstream=() if config.bc_mode else ("track_transformer",),
             frame_history=config.frame_history,
-            text=config.bc_mode,
+            text=config.bc_mode or config.resnet,
         )
 
     @classmethod
@@ -117,15 +117,16 @@ class DiffusionPolicy(Policy):
         """A window batch -> the U-Net's condition (B, cond_dim)."""
         images = batch["images"]
         B, T = images.shape[:2]
-        tracks = net.encoder._policy_tracks(batch)  # (B, T, V, K, L, 2), zeros in bc_mode
-        text = batch["text_emb"].repeat_interleave(T, dim=0) if self.config.bc_mode else None  # (B*T, D_text)
-        frames = net.encode_frames(images.flatten(0, 1), tracks.flatten(0, 1), text).view(B, T, -1)  # (B, T, Dt)
+        tracks = net.policy_tracks(batch)  # (B, T, V, K, L, 2), zeros in bc_mode
+        text = batch.get("text_emb")  # (B, D_text)
+        frame_text = text.repeat_interleave(T, dim=0) if self.config.bc_mode else None  # (B*T, D_text): ViT token
+        frames = net.encode_frames(images.flatten(0, 1), tracks.flatten(0, 1), frame_text).view(B, T, -1)  # (B, T, De)
         proprio = batch["proprio"] if self.config.use_proprio else None
-        return net.condition(frames, proprio, tracks[:, -1])
+        return net.condition(frames, proprio, tracks[:, -1], text)
 
     def _check_batch(self, batch: dict[str, torch.Tensor], with_actions: bool) -> None:
         c = self.config
-        self.net.encoder._check_batch(batch, with_actions=False)  # images, proprio, tracks / text_emb
+        self.net.check_batch(batch)  # images, proprio, tracks / text_emb
         if batch["images"].shape[1] != c.frame_history:
             raise ValueError(f"images has {batch['images'].shape[1]} frames, Diffusion Policy reads exactly "
                              f"{c.frame_history} (the observation horizon)")  # fmt: skip
@@ -209,16 +210,16 @@ class DiffusionPolicy(Policy):
                     "images": torch.from_numpy(images.transpose(0, 3, 1, 2))[None, None],  # (1, 1, V, 3, H, W)
                     "tracks": torch.from_numpy(raw_tracks)[None, None],  # (1, 1, V, K, H_track, 2)
                 }
-                tracks = net.encoder._policy_tracks(frame)[:, 0]  # (1, V, K, L, 2)
-                text = torch.from_numpy(self._text)[None] if self.config.bc_mode else None
-                encoding = net.encode_frames(frame["images"][:, 0], tracks, text)  # (1, Dt)
+                tracks = net.policy_tracks(frame)[:, 0]  # (1, V, K, L, 2)
+                text = torch.from_numpy(self._text)[None]  # (1, D_text)
+                encoding = net.encode_frames(frame["images"][:, 0], tracks, text)  # (1, De)
                 entry = (encoding, torch.from_numpy(self.proprio(obs))[None], tracks)
                 while len(self._history) < self.config.frame_history - 1:  # episode start: repeat frame 0
                     self._history.append(entry)
                 self._history.append(entry)
                 if not self._queue:
                     frames, proprio, _ = (torch.stack(parts, dim=1) for parts in zip(*self._history, strict=True))
-                    cond = net.condition(frames, proprio, tracks)  # (1, G)
+                    cond = net.condition(frames, proprio, tracks, text)  # (1, G)
                     chunk = self.sample_chunk(cond, self._generator)[0]  # (H, A)
                     self._queue.extend(chunk[: self.config.action_steps].numpy())
         finally:

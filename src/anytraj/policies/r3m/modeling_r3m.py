@@ -24,57 +24,21 @@ B = batch of videos, E = embedding width (8 * base width), D = instruction width
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from torch import nn
 
 from anytraj.policies.atm.modeling_atm import IMAGENET_MEAN, IMAGENET_STD
+from anytraj.policies.common.resnet import ResNetTrunk
 from anytraj.policies.r3m.configuration_r3m import R3MConfig
 
 GROUPS = 4  # GroupNorm groups (at the narrowest stage of the default width 8: two channels per group)
 
 
-class BasicBlock(nn.Module):
-    """ResNet's two-conv residual block: relu(x' + GN(conv(relu(GN(conv_s(x)))))), x' = x or its 1 x 1 projection."""
-
-    def __init__(self, c_in: int, c_out: int, stride: int) -> None:
-        super().__init__()
-        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False)
-        self.norm1 = nn.GroupNorm(GROUPS, c_out)
-        self.conv2 = nn.Conv2d(c_out, c_out, 3, padding=1, bias=False)
-        self.norm2 = nn.GroupNorm(GROUPS, c_out)
-        self.shortcut = nn.Identity()
-        if stride != 1 or c_in != c_out:
-            self.shortcut = nn.Sequential(
-                nn.Conv2d(c_in, c_out, 1, stride=stride, bias=False), nn.GroupNorm(GROUPS, c_out)
-            )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.relu(self.norm1(self.conv1(x)))
-        y = self.norm2(self.conv2(y))
-        return F.relu(y + self.shortcut(x))
-
-
-class ResNetEncoder(nn.Module):
-    """ResNet-18's layout at base width `width`: (N, 3, S, S) normalized -> (N, 8 * width, S/32, S/32)."""
+class ResNetEncoder(ResNetTrunk):
+    """ResNet-18's layout at base width `width` (policies/common/resnet.py), GroupNorm with 4 groups:
+    (N, 3, S, S) normalized -> (N, 8 * width, S/32, S/32)."""
 
     def __init__(self, width: int) -> None:
-        super().__init__()
-        w = width
-        self.stem = nn.Sequential(
-            nn.Conv2d(3, w, 7, stride=2, padding=3, bias=False),
-            nn.GroupNorm(GROUPS, w),
-            nn.ReLU(),
-            nn.MaxPool2d(3, stride=2, padding=1),
-        )  # (N, w, S/4, S/4)
-        stages, c_in = [], w
-        for c_out, stride in ((w, 1), (2 * w, 2), (4 * w, 2), (8 * w, 2)):
-            stages.append(nn.Sequential(BasicBlock(c_in, c_out, stride), BasicBlock(c_out, c_out, 1)))
-            c_in = c_out
-        self.stages = nn.Sequential(*stages)
-        self.out_channels = 8 * w
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.stages(self.stem(x))  # (N, 8w, S/32, S/32)
+        super().__init__(width, groups=lambda channels: GROUPS)
 
     def embed(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 3, S, S) normalized -> (N, 8w) the R3M embedding (global average of the last map)."""

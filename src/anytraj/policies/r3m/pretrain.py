@@ -13,6 +13,7 @@ than s2 is in the embedding (chance: 0.5), next to the same for the untrained en
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ from anytraj.data.splits import held_out_videos, training_videos
 from anytraj.data.windows import H5WindowDataset
 from anytraj.policies.r3m.configuration_r3m import R3MConfig, r3m_config_from_preset
 from anytraj.policies.r3m.modeling_r3m import R3MModel, neg_distance
-from anytraj.policies.upstream import StageBudget, UpstreamRun
+from anytraj.policies.upstream import StageBudget, UpstreamRun, chosen_checkpoint
 from anytraj.text.encoder import TextEncoderConfig, embed_instructions
 from anytraj.training.checkpoint import load_checkpoint, register_model
 from anytraj.training.config import TrainConfig
@@ -39,6 +40,10 @@ register_model(MODEL_TYPE, R3MConfig, R3MModel)
 # The most pre-training steps the benchmark gives R3M: measured here 1.2 s per step of 64 videos x 4 frames
 # at 128 px (one thread, other jobs running), so ~14 min on mw10 (docs/methods/r3m.md).
 MAX_STEPS = 700
+# By the converge rule: an R3M epoch is one triplet per training video (mw10: ~14 steps of 64), so the held-out
+# loss is measured every VALID_EVERY_EPOCHS epochs, up to MAX_EPOCHS (mw10: ~14,000 steps).
+MAX_EPOCHS = 1000
+VALID_EVERY_EPOCHS = 5
 
 
 class R3MVideoDataset(H5WindowDataset):
@@ -77,8 +82,10 @@ def train_r3m(
     model_overrides: dict[str, Any] | None = None,
     text_cfg: TextEncoderConfig | None = None,
     resume: bool = False,
+    validate: Callable[[Path], dict[str, float]] | None = None,
 ) -> TrainResult:
-    """Pre-train the encoder on every training video of `dataset`; checkpoints in `train_cfg.out_dir` (last/)."""
+    """Pre-train the encoder on every training video of `dataset`; checkpoints in `train_cfg.out_dir` (last/, and
+    best/ with `validate`: see `held_out_validation`)."""
     dataset = Path(dataset)
     text_cfg = text_cfg or TextEncoderConfig()
     with Dataset(dataset) as ds:
@@ -106,7 +113,7 @@ def train_r3m(
         "text_encoder": asdict(text_cfg),
         "pretraining": "in-domain: random initialization, this dataset's training videos only (no Ego4D weights)",
     }
-    return train(model, train_set, None, train_cfg, checkpoint_extra=extra, resume=resume)
+    return train(model, train_set, None, train_cfg, checkpoint_extra=extra, resume=resume, validate=validate)
 
 
 def load_r3m(checkpoint: str | Path) -> tuple[R3MModel, dict[str, Any]]:
@@ -144,6 +151,45 @@ def time_contrastive_accuracy(
     return {"accuracy": float(hits.mean()), "triplets": int(hits.size)}
 
 
+@torch.no_grad()
+def held_out_loss(model: R3MModel, text_cfg: TextEncoderConfig, dataset: Path, demos: list[str], views: list[str],
+                  batch_size: int = 64, seed: int = 0) -> float:  # fmt: skip
+    """The R3M objective on held-out videos, each with one fixed triplet (and shift) drawn from `seed`, in fixed
+    batches (the other videos of a batch are the negatives): the same number for the same weights."""
+    with Dataset(dataset) as ds:
+        instructions = sorted({str(ds.attrs(d)["instruction"]) for d in demos})
+    embeddings = embed_instructions(instructions, text_cfg)
+    videos = R3MVideoDataset(dataset, demos, views, embeddings, seed=seed)
+    was_training = model.training
+    model.eval()
+    total, count = 0.0, 0
+    try:
+        for batch in torch.utils.data.DataLoader(videos, batch_size=batch_size, shuffle=False):
+            loss, _ = model(batch)
+            total, count = total + float(loss) * len(batch["frames"]), count + len(batch["frames"])
+    finally:
+        model.train(was_training)
+    return total / max(count, 1)
+
+
+def held_out_validation(dataset: Path) -> Callable[[Path], dict[str, float]]:
+    """A checkpoint -> {"loss": the R3M objective on the held-out videos, "accuracy": their time-contrastive
+    accuracy}: the converge rule's validation of the pre-training."""
+    with Dataset(dataset) as ds:
+        held_out, views = held_out_videos(ds), ds.views()
+    if not held_out:
+        raise ValueError(f"{dataset}: no held-out (valid) videos to validate R3M's pre-training on, which the "
+                         "converge budget rule needs")  # fmt: skip
+
+    def validate(checkpoint: Path) -> dict[str, float]:
+        model, meta = load_r3m(checkpoint)
+        accuracy = time_contrastive_accuracy(model, dataset, held_out, views)
+        loss = held_out_loss(model, TextEncoderConfig(**meta["text_encoder"]), dataset, held_out, views)
+        return {"loss": loss, "accuracy": accuracy["accuracy"]}
+
+    return validate
+
+
 # -- the benchmark stage (registered in r3m/__init__.py) ---------------------------------------------------
 
 
@@ -152,27 +198,36 @@ def stage_config(budget: StageBudget) -> dict[str, Any]:
     when it trains by epochs: one R3M epoch is one triplet per video, a few steps), batch, lr and warm-up.
     fp32, fixed: a stage trained once and shared across machines should not change precision with the CPU
     (here, without native bf16, convolutions in bf16 autocast ran ~5x slower than in fp32)."""
+    rule = budget.converge
     steps = min(budget.pretrain_steps or MAX_STEPS, MAX_STEPS)
-    train_cfg = TrainConfig(out_dir="", max_steps=steps, batch_size=budget.pretrain_batch_size, lr=budget.pretrain_lr,
+    length = {"max_steps": steps} if rule is None else {**rule.train_fields(MAX_EPOCHS),
+                                                        "eval_every_epochs": VALID_EVERY_EPOCHS}  # fmt: skip
+    train_cfg = TrainConfig(out_dir="", **length, batch_size=budget.pretrain_batch_size, lr=budget.pretrain_lr,
                             warmup_epochs=budget.pretrain_warmup_epochs, precision="fp32", seed=0)  # fmt: skip
-    return {"preset": "small", "model": r3m_config_from_preset("small").to_dict(),
-            "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    config = {"preset": "small", "model": r3m_config_from_preset("small").to_dict(),
+              "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    if rule is not None:
+        config["validation"] = "the R3M objective on the valid split's videos, one fixed triplet each"
+    return config
 
 
 def stage_checkpoint(run_dir: Path) -> Path:
-    return run_dir / "last"
+    return chosen_checkpoint(run_dir)
 
 
 def run_stage(run: UpstreamRun) -> dict[str, Any]:
     """Pre-train, then the held-out time-contrastive accuracy, trained and untrained (seed 0)."""
     train_cfg = TrainConfig.from_dict({**run.config["train"], "out_dir": str(run.run_dir), "progress": run.progress})
     resume = run.resume and (run.run_dir / "resume" / "training_state.pt").exists()
-    result = train_r3m(run.dataset, train_cfg, run.config["preset"], resume=resume)
-    model, meta = load_r3m(result.last_path)
+    validate = None if train_cfg.early_stop_patience is None else held_out_validation(run.dataset)
+    result = train_r3m(run.dataset, train_cfg, run.config["preset"], resume=resume, validate=validate)
+    model, meta = load_r3m(chosen_checkpoint(run.run_dir))
     with Dataset(run.dataset) as ds:
         held_out = held_out_videos(ds)
     trained = time_contrastive_accuracy(model, run.dataset, held_out, meta["dataset"]["views"])
-    metrics: dict[str, Any] = {"training videos": meta["dataset"]["videos"], "steps": train_cfg.max_steps}
+    metrics: dict[str, Any] = {"training videos": meta["dataset"]["videos"], "steps": result.step}
+    if validate is not None:
+        metrics |= {"epochs": result.epochs, "stopped early": result.stopped_early}
     if trained is None:
         return {"metrics": metrics, "note": "No held-out videos: the representation check did not run."}
     with preserved_global_state():

@@ -5,7 +5,7 @@ from anytraj.policies.atm.configuration_atm import PRESETS
 from anytraj.policies.factory import register_policy
 from anytraj.policies.upstream import UpstreamStage, register_upstream
 from anytraj.policies.vpt import idm
-from anytraj.policies.vpt.configuration_vpt import InverseDynamicsConfig
+from anytraj.policies.vpt.configuration_vpt import InverseDynamicsConfig, VPTPolicyConfig
 from anytraj.policies.vpt.health import vpt_health
 from anytraj.policies.vpt.modeling_vpt import InverseDynamicsModel
 from anytraj.policies.vpt.policy import UPSTREAM_KIND, VPTPolicy
@@ -22,4 +22,4 @@ register_upstream(UpstreamStage(
     checkpoint=idm.stage_checkpoint,
 ))  # fmt: skip
 
-__all__ = ["InverseDynamicsConfig", "InverseDynamicsModel", "VPTPolicy"]
+__all__ = ["InverseDynamicsConfig", "InverseDynamicsModel", "VPTPolicy", "VPTPolicyConfig"]

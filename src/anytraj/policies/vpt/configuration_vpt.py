@@ -1,4 +1,8 @@
-"""Configuration of VPT's inverse dynamics model (Baker et al. 2022; paper section 4.1; DESIGN.md 8).
+"""Configuration of VPT (Baker et al. 2022; paper section 4.1; DESIGN.md 8): its policy and its inverse
+dynamics model.
+
+The policy is BC's network (`TrackPolicyConfig`) plus how an epoch mixes the labeled and the
+pseudo-labeled windows (`VPTPolicyConfig.pseudo_ratio`).
 
 VPT's IDM is non-causal: to label the action at step t it sees frames before and after t, through a
 3-D conv stem (a temporal kernel over neighbouring frames), a per-frame CNN and a transformer without
@@ -13,6 +17,34 @@ from dataclasses import dataclass
 from typing import Any
 
 from anytraj.config_io import dataclass_from_dict
+from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
+
+
+@dataclass
+class VPTPolicyConfig(TrackPolicyConfig):
+    """BC's network + the epoch's mix. An epoch always holds every labeled window once, as BC's does, so each
+    labeled frame is seen as often per epoch as in BC whatever the mix."""
+
+    # Pseudo-labeled windows per labeled window in one epoch, a different draw each epoch that cycles through
+    # all of them (e.g. 1.0: half of every epoch is labeled). None: every pseudo-labeled window every epoch (the
+    # first mw10 entries' mix: on mw10 an epoch is then ~4.6 BC epochs of compute).
+    pseudo_ratio: float | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.pseudo_ratio is not None and not self.pseudo_ratio > 0:
+            raise ValueError(f"VPTPolicyConfig.pseudo_ratio must be > 0 or None, got {self.pseudo_ratio}")
+
+    def to_dict(self) -> dict[str, Any]:
+        # None is left out: a config of the first entries' mix hashes as BC's config class did for them
+        d = super().to_dict()
+        if d["pseudo_ratio"] is None:
+            del d["pseudo_ratio"]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> VPTPolicyConfig:
+        return dataclass_from_dict(cls, d)
 
 
 @dataclass

@@ -8,11 +8,13 @@ The IDM learns from the action-labeled training episodes only (the policies' own
 checkpoint folder also holds `pseudo_labels.npz`: the labels of every action-free training episode,
 written once after training (the VPT policy reads them from there, and computes them itself for a
 checkpoint without the file). The held-out check runs on the `valid` episodes: action-free for
-training, their true actions kept for analysis (Meta-World).
+training, their true actions kept for analysis (Meta-World). Under the benchmark's converge rule the
+same held-out error validates every epoch, and the best checkpoint labels the videos.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +28,7 @@ from anytraj.data.policy_windows import PROPRIO_KEYS, Normalizer, proprio_of
 from anytraj.data.splits import action_free_training_demos, held_out_videos
 from anytraj.data.windows import H5WindowDataset
 from anytraj.policies.factory import labeled_demos, policy_train_config
-from anytraj.policies.upstream import StageBudget, UpstreamRun
+from anytraj.policies.upstream import StageBudget, UpstreamRun, chosen_checkpoint
 from anytraj.policies.vpt.configuration_vpt import InverseDynamicsConfig, idm_config_from_preset
 from anytraj.policies.vpt.modeling_vpt import InverseDynamicsModel
 from anytraj.training.checkpoint import load_checkpoint, register_model
@@ -95,8 +97,10 @@ def train_inverse_dynamics(
     model_overrides: dict[str, Any] | None = None,
     proprio_keys: tuple[str, ...] = PROPRIO_KEYS,
     resume: bool = False,
+    validate: Callable[[Path], dict[str, float]] | None = None,
 ) -> TrainResult:
-    """Fit the IDM on the labeled episodes; checkpoints land in `train_cfg.out_dir` (last/ is the one used)."""
+    """Fit the IDM on the labeled episodes; checkpoints land in `train_cfg.out_dir` (last/, and best/ with
+    `validate`: see `held_out_validation`)."""
     dataset = Path(dataset)
     with Dataset(dataset) as ds:
         demos = labeled_demos(ds, labeled_per_task)
@@ -129,7 +133,7 @@ def train_inverse_dynamics(
             "episodes": len(demos),
         },
     }
-    return train(model, train_set, None, train_cfg, checkpoint_extra=extra, resume=resume)
+    return train(model, train_set, None, train_cfg, checkpoint_extra=extra, resume=resume, validate=validate)
 
 
 def load_inverse_dynamics(checkpoint: str | Path) -> tuple[InverseDynamicsModel, dict[str, Any]]:
@@ -223,28 +227,53 @@ def held_out_error(checkpoint: str | Path, dataset: str | Path, progress: bool =
 
 
 def stage_config(budget: StageBudget) -> dict[str, Any]:
-    """The IDM gets the policies' budget: their steps, batch and learning rate (seed 0); fp32, as R3M's stage."""
-    train_cfg = policy_train_config("", max_steps=budget.policy_steps, batch_size=budget.policy_batch_size,
-                                    lr=budget.policy_lr, precision="fp32", seed=0)  # fmt: skip
-    return {"preset": "small", "model": idm_config_from_preset("small").to_dict(),
-            "labeled_per_task": budget.labeled_per_task,
-            "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    """The IDM gets the policies' budget: their steps (or, by the converge rule, their epoch cap with held-out
+    selection: it trains on the labeled episodes as they do), batch and learning rate (seed 0); fp32, as R3M's."""
+    rule = budget.converge
+    length = {"max_steps": budget.policy_steps} if rule is None else rule.train_fields(rule.policy_epochs)
+    train_cfg = policy_train_config("", **length, batch_size=budget.policy_batch_size, lr=budget.policy_lr,
+                                    precision="fp32", seed=0)  # fmt: skip
+    config = {"preset": "small", "model": idm_config_from_preset("small").to_dict(),
+              "labeled_per_task": budget.labeled_per_task,
+              "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    if rule is not None:
+        config["validation"] = "held-out pseudo-label MSE (normalized actions) on the valid split's episodes"
+    return config
 
 
 def stage_checkpoint(run_dir: Path) -> Path:
-    return run_dir / "last"
+    return chosen_checkpoint(run_dir)
+
+
+def held_out_validation(dataset: Path, progress: bool = False) -> Callable[[Path], dict[str, float]]:
+    """A checkpoint -> {"loss": its held-out pseudo-label MSE, ...}: the converge rule's validation of the IDM."""
+    with Dataset(dataset) as ds:
+        if not any(ds.episode(d, keys=[]).actions is not None for d in held_out_videos(ds)):
+            raise ValueError(f"{dataset}: no held-out (valid) episode with actions to validate the inverse dynamics "
+                             "model on, which the converge budget rule needs")  # fmt: skip
+
+    def validate(checkpoint: Path) -> dict[str, float]:
+        every = held_out_error(checkpoint, dataset, progress)["results"]["all"]
+        return {"loss": every["idm_mse"], "mean_action_mse": every["mean_action_mse"]}
+
+    return validate
 
 
 def run_stage(run: UpstreamRun) -> dict[str, Any]:
-    """Train, pseudo-label the action-free training episodes, measure on the held-out ones."""
+    """Train (by the converge rule: validated on the held-out episodes, best/ kept), pseudo-label the action-free
+    training episodes with the checkpoint handed on, measure it on the held-out ones."""
     train_cfg = TrainConfig.from_dict({**run.config["train"], "out_dir": str(run.run_dir), "progress": run.progress})
     resume = run.resume and (run.run_dir / "resume" / "training_state.pt").exists()
+    validate = None if train_cfg.early_stop_patience is None else held_out_validation(run.dataset)
     result = train_inverse_dynamics(run.dataset, train_cfg, run.config["labeled_per_task"], run.config["preset"],
-                                    resume=resume)  # fmt: skip
-    with np.load(write_pseudo_labels(result.last_path, run.dataset, run.progress)) as labels:
+                                    resume=resume, validate=validate)  # fmt: skip
+    chosen = chosen_checkpoint(run.run_dir)
+    with np.load(write_pseudo_labels(chosen, run.dataset, run.progress)) as labels:
         frames = [len(labels[name]) for name in labels.files if name != "__dataset__"]
-    check = held_out_error(result.last_path, run.dataset, run.progress)
+    check = held_out_error(chosen, run.dataset, run.progress)
     metrics: dict[str, Any] = {"pseudo-labeled episodes": len(frames), "pseudo-labeled frames": sum(frames)}
+    if validate is not None:
+        metrics |= {"epochs": result.epochs, "stopped early": result.stopped_early}
     if check is None:
         note = "No held-out episodes with true actions: the pseudo-label error is not measured."
     else:

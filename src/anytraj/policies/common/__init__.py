@@ -1,0 +1,1 @@
+"""Building blocks that more than one method's network uses (no method's knowledge in here)."""
