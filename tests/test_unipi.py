@@ -312,6 +312,29 @@ def test_the_stages_train_on_training_videos_and_check_held_out_plans(videos, st
         assert f"(upstream/{kind}/checkpoint/{video_model.STRIP_MP4})" in summary["note"]
 
 
+def test_by_the_converge_rule_the_video_model_is_validated_on_held_out_clips_and_its_best_exported(
+    videos, tmp_path, monkeypatch
+):
+    import json
+
+    monkeypatch.setattr(video_model, "MAX_EPOCHS", 10)  # two validations of 5 epochs at the tiny scale
+    budget = stage_budget(benchmark_config("tiny", budget="converge", labeled_per_task=1, early_stop_patience=1))
+    config = video_model.stage_config(video_model.PLAN_KIND, budget)
+    assert config["train"]["max_steps"] is None and config["train"]["eval_every_epochs"] == 5 and "validation" in config
+    run_dir = tmp_path / video_model.PLAN_KIND
+    summary = video_model.run_stage(UpstreamRun(Path(videos), run_dir, config, progress=False))
+    losses = [e["valid/loss"] for e in map(json.loads, (run_dir / "metrics.jsonl").read_text().splitlines())
+              if "valid/loss" in e]  # fmt: skip
+    assert len(losses) == 2 and all(math.isfinite(v) for v in losses)
+    exported = json.loads((video_model.stage_checkpoint(run_dir) / "config.json").read_text())
+    assert exported["trained_checkpoint"] == str(run_dir / "best")  # the best epoch's EMA weights are handed on
+    assert summary["metrics"]["epochs"] == 10 and summary["metrics"]["stopped early"] is False
+    # one checkpoint, one number: fixed clips, noise, steps and instruction drops
+    validate = video_model.held_out_validation(Path(videos))
+    assert validate(run_dir / "best") == validate(run_dir / "best")
+    assert validate(run_dir / "best")["loss"] == pytest.approx(min(losses), rel=1e-5)
+
+
 def test_the_policy_samples_with_the_ddim_step_count_best_on_held_out_videos(videos, stages, policies, tmp_path):
     """Trained with sample_steps None, the policy stores the count whose generations are closest to the held-out
     videos' true frames; each candidate's error is the held-out check's at that count. Without held-out videos

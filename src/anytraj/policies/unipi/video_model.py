@@ -16,6 +16,7 @@ PNG strip and an mp4 of generated next to real frames inside the exported checkp
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -29,7 +30,7 @@ from anytraj.data.splits import held_out_videos, training_videos
 from anytraj.data.windows import H5WindowDataset
 from anytraj.policies.unipi.configuration_unipi import VideoModelConfig, video_model_config
 from anytraj.policies.unipi.modeling_unipi import VideoDiffusionModel, frames_to_unit, resize_frames
-from anytraj.policies.upstream import StageBudget, UpstreamRun
+from anytraj.policies.upstream import StageBudget, UpstreamRun, chosen_checkpoint
 from anytraj.text.encoder import TextEncoderConfig, embed_instructions
 from anytraj.training.checkpoint import load_checkpoint, register_model, save_checkpoint
 from anytraj.training.config import TrainConfig
@@ -47,6 +48,10 @@ STRIP_PNG, STRIP_MP4 = "held_out_plans.png", "held_out_plans.mp4"
 
 # The most training steps the benchmark gives each video model (see `stage_config`).
 MAX_STEPS = 1000
+# By the converge rule: an epoch is one clip per training video (mw10: ~17 steps of 32), so the held-out loss is
+# measured every VALID_EVERY_EPOCHS epochs, up to MAX_EPOCHS.
+MAX_EPOCHS = 1000
+VALID_EVERY_EPOCHS = 5
 # At most this many training samples per step (the track transformer's batch otherwise).
 MAX_BATCH = 32
 # The video model preset of the benchmark's stages (at every benchmark scale: the scale sets the budget).
@@ -123,8 +128,10 @@ def train_video_model(
     model_overrides: dict[str, Any] | None = None,
     text_cfg: TextEncoderConfig | None = None,
     resume: bool = False,
+    validate: Callable[[Path], dict[str, float]] | None = None,
 ) -> TrainResult:
-    """Train the `kind` ("plan" | "replan") video model on every training video of `dataset` (last/ in out_dir)."""
+    """Train the `kind` ("plan" | "replan") video model on every training video of `dataset` (last/ in out_dir, and
+    best/ with `validate`: see `held_out_validation`)."""
     dataset = Path(dataset)
     text_cfg = text_cfg or TextEncoderConfig()
     probe = video_model_config(preset, kind, **(model_overrides or {}))
@@ -155,7 +162,41 @@ def train_video_model(
         "text_encoder": asdict(text_cfg),
         "pretraining": "in-domain: random initialization, this dataset's training videos only",
     }
-    return train(model, train_set, None, train_cfg, checkpoint_extra=extra, resume=resume)
+    return train(model, train_set, None, train_cfg, checkpoint_extra=extra, resume=resume, validate=validate)
+
+
+@torch.no_grad()
+def held_out_loss(model: VideoDiffusionModel, clips: VideoClipDataset, batch_size: int = 32, seed: int = 0) -> dict:
+    """The training loss of the averaged (EMA) weights on held-out clips, at noise, diffusion steps and instruction
+    drops drawn from `seed`: the same numbers for the same weights. {"loss" (min-SNR weighted), "v_mse"}."""
+    sampler = model.sampler()
+    generator = torch.Generator().manual_seed(seed)
+    sums, count = {"loss": 0.0, "v_mse": 0.0}, 0
+    for batch in torch.utils.data.DataLoader(clips, batch_size=batch_size, shuffle=False):
+        terms = sampler.loss_terms(batch, generator)
+        n = len(batch["cond"])
+        sums = {k: v + float(terms[k]) * n for k, v in sums.items()}
+        count += n
+    return {k: v / max(count, 1) for k, v in sums.items()}
+
+
+def held_out_validation(dataset: Path) -> Callable[[Path], dict[str, float]]:
+    """A training checkpoint -> `held_out_loss` on one fixed clip of every held-out video: the converge rule's
+    validation of a video model (its denoising loss, not a generation: 1/100 of a sampled plan's cost)."""
+    with Dataset(dataset) as ds:
+        held_out = held_out_videos(ds)
+        instructions = sorted({str(ds.attrs(d)["instruction"]) for d in held_out})
+    if not held_out:
+        raise ValueError(f"{dataset}: no held-out (valid) videos to validate the video model on, which the converge "
+                         "budget rule needs")  # fmt: skip
+
+    def validate(checkpoint: Path) -> dict[str, float]:
+        model, meta = load_checkpoint(checkpoint, expected_type=MODEL_TYPE)
+        embeddings = embed_instructions(instructions, TextEncoderConfig(**meta["text_encoder"]))
+        clips = VideoClipDataset(dataset, held_out, model.config, embeddings, seed=0)  # epoch 0: fixed clips
+        return held_out_loss(model, clips)
+
+    return validate
 
 
 def export_video_model(trained: str | Path, target: str | Path) -> Path:
@@ -362,13 +403,19 @@ def stage_config(kind: str, budget: StageBudget) -> dict[str, Any]:
     by epochs: one video-model epoch is one clip per video, a few steps), its batch capped at MAX_BATCH, its lr;
     warm-up 5 % of the steps, gradient clip 1 (AVDC), fp32 (no native bf16 here: convolutions in bf16 autocast
     are emulated and slower)."""
+    rule = budget.converge
     steps = min(budget.pretrain_steps or MAX_STEPS, MAX_STEPS)
-    train_cfg = TrainConfig(out_dir="", max_steps=steps, batch_size=min(budget.pretrain_batch_size, MAX_BATCH),
+    length = {"max_steps": steps} if rule is None else {**rule.train_fields(MAX_EPOCHS),
+                                                        "eval_every_epochs": VALID_EVERY_EPOCHS}  # fmt: skip
+    train_cfg = TrainConfig(out_dir="", **length, batch_size=min(budget.pretrain_batch_size, MAX_BATCH),
                             lr=budget.pretrain_lr, warmup_steps=max(1, steps // 20), grad_clip=1.0, weight_decay=0.0,
                             precision="fp32", seed=0)  # fmt: skip
     model = video_model_config(STAGE_PRESET, KIND_OF_STAGE[kind])
-    return {"preset": STAGE_PRESET, "kind": KIND_OF_STAGE[kind], "model": model.to_dict(),
-            "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    config = {"preset": STAGE_PRESET, "kind": KIND_OF_STAGE[kind], "model": model.to_dict(),
+              "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    if rule is not None:
+        config["validation"] = "the EMA weights' denoising loss on one fixed clip of each valid-split video"
+    return config
 
 
 def stage_checkpoint(run_dir: Path) -> Path:
@@ -380,13 +427,16 @@ def run_stage(run: UpstreamRun) -> dict[str, Any]:
     kind = run.config["kind"]
     train_cfg = TrainConfig.from_dict({**run.config["train"], "out_dir": str(run.run_dir), "progress": run.progress})
     resume = run.resume and (run.run_dir / "resume" / "training_state.pt").exists()
-    result = train_video_model(run.dataset, train_cfg, kind, run.config["preset"], resume=resume)
-    target = export_video_model(result.last_path, stage_checkpoint(run.run_dir))
+    validate = None if train_cfg.early_stop_patience is None else held_out_validation(run.dataset)
+    result = train_video_model(run.dataset, train_cfg, kind, run.config["preset"], resume=resume, validate=validate)
+    target = export_video_model(chosen_checkpoint(run.run_dir), stage_checkpoint(run.run_dir))
     model, meta = load_video_model(target)
     c = model.config
-    metrics: dict[str, Any] = {"training videos": meta["dataset"]["videos"], "steps": train_cfg.max_steps,
+    metrics: dict[str, Any] = {"training videos": meta["dataset"]["videos"], "steps": result.step,
                                "resolution (px)": c.image_size, "parameters": model.num_parameters(),
                                "DDIM steps": c.sample_steps}  # fmt: skip
+    if validate is not None:
+        metrics |= {"epochs": result.epochs, "stopped early": result.stopped_early}
     what = ("7 frames spaced evenly to the episode end, from frame 0" if kind == "plan"
             else f"the frame {c.frame_stride} steps ahead, from frames 0, {c.frame_stride}, ...")  # fmt: skip
     with Dataset(run.dataset) as ds:
