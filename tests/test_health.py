@@ -66,22 +66,23 @@ def test_r3m_fails_an_encoder_still_learning_or_no_better_than_untrained():
 
 
 def test_unipi_fails_noise_plans_and_a_policy_that_ignores_its_goals():
-    noise = {
-        "video_model": {
-            "metrics": {"held-out generation MSE": 0.08, "held-out MSE, copying the condition frame": 0.003}
-        }
-    }
+    def plans(generated: float, moving: float) -> dict:
+        return {"video_model": {"metrics": {
+            "held-out generation MSE": generated, "held-out MSE, copying the condition frame": 0.003,
+            "held-out generation MSE, moving pixels": moving, "held-out MSE, copying, moving pixels": 0.05}}}  # fmt: skip
+
+    noise = plans(0.08, 0.2)
     ignores = unipi_health(_inputs("unipi", noise, unipi={"mse": 0.34, "mse_true_frames": 0.335}, bc={"mse": 0.335}),
                            kind="video_model")  # fmt: skip
-    assert [c.passed for c in ignores] == [False, False, False]
-    good = {
-        "video_model": {
-            "metrics": {"held-out generation MSE": 0.002, "held-out MSE, copying the condition frame": 0.003}
-        }
-    }
+    assert [c.passed for c in ignores] == [False, False, False, False]
+    good = plans(0.002, 0.03)
     uses = unipi_health(_inputs("unipi", good, unipi={"mse": 0.30, "mse_true_frames": 0.20}, bc={"mse": 0.335}),
                         kind="video_model")  # fmt: skip
-    assert [c.passed for c in uses] == [True, True, True]
+    assert [c.passed for c in uses] == [True, True, True, True]
+    # blurry plans can beat copying over all pixels (mostly static) and still not where the scene moves
+    blurry = unipi_health(_inputs("unipi", plans(0.0025, 0.06), unipi={"mse": 0.3}, bc={"mse": 0.335}),
+                          kind="video_model")  # fmt: skip
+    assert [c.passed for c in blurry[:2]] == [True, False]
     # the plans are judged at the DDIM step count the policy samples with, kept in its config.json
     config = {"model_config": {"sample_steps": 2}, "sample_steps_held_out_mse": {"2": 0.0061, "10": 0.0138}}
     chosen = unipi_health(

@@ -403,21 +403,32 @@ def test_the_health_check_fails_a_video_model_that_outputs_noise(kind, videos, s
         held_out = held_out_videos(ds)
         texts = {str(ds.attrs(d)["instruction"]): np.full(384, i, np.float32) for i, d in enumerate(held_out)}
 
-    def checked(m) -> bool | None:
+    def checked(m) -> tuple[bool | None, bool | None]:
+        """(all pixels, moving pixels) checks."""
         check = video_model.generation_check(m, videos, held_out, texts, seed=3)
         metrics = {"held-out generation MSE": check["generated_mse"],
-                   "held-out MSE, copying the condition frame": check["copy_mse"]}  # fmt: skip
-        return unipi_health(HealthInputs("unipi", 0, {}, {kind: {"metrics": metrics}}), kind=kind)[0].passed
+                   "held-out MSE, copying the condition frame": check["copy_mse"],
+                   "held-out generation MSE, moving pixels": check["generated_mse_moving"],
+                   "held-out MSE, copying, moving pixels": check["copy_mse_moving"]}  # fmt: skip
+        checks = unipi_health(HealthInputs("unipi", 0, {}, {kind: {"metrics": metrics}}), kind=kind)
+        return checks[0].passed, checks[1].passed
 
     trained = video_model.generation_check(model, videos, held_out, texts, seed=3)
-    assert checked(model) is (trained["generated_mse"] < trained["copy_mse"])
+    assert 0 < trained["moving_fraction"] < 1 and trained["copy_mse_moving"] > trained["copy_mse"]
+    assert checked(model) == (trained["generated_mse"] < trained["copy_mse"],
+                              trained["generated_mse_moving"] < trained["copy_mse_moving"])  # fmt: skip
     frames = model.config.num_frames
 
     def noise(cond, text_emb, steps=None, guidance_scale=None, generator=None):
         return torch.rand(cond.shape[0], frames, *cond.shape[1:], generator=generator)
 
+    def copy(cond, text_emb, steps=None, guidance_scale=None, generator=None):
+        return cond[:, None].expand(-1, frames, -1, -1, -1).clone()
+
     monkeypatch.setattr(model, "sample", noise)
-    assert checked(model) is False
+    assert checked(model) == (False, False)
+    monkeypatch.setattr(model, "sample", copy)  # a model that copies cannot pass either
+    assert checked(model) == (False, False)
 
 
 # -- the goal-conditioned policy ------------------------------------------------------------------------

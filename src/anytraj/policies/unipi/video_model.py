@@ -274,11 +274,21 @@ def generation_check(
     cond = torch.stack([clip.cond for clip in clips])  # (n, 3, s, s)
     gen_mse = (generated - true).pow(2).mean(dim=(2, 3, 4))  # (n, N)
     copy_mse = (cond[:, None] - true).pow(2).mean(dim=(2, 3, 4))  # (n, N)
+    # where the scene moves (a true pixel differs from the condition frame's): what copying cannot fake
+    moving = ((true - cond[:, None]).abs().amax(dim=2, keepdim=True) > MOTION_THRESHOLD).float()  # (n, N, 1, s, s)
+    channels_moving = moving.sum() * 3
+
+    def on_moving(pred: torch.Tensor) -> float | None:
+        return float(((pred - true).pow(2) * moving).sum() / channels_moving) if channels_moving > 0 else None
+
     return {
         "clips": len(clips),
         "videos": len({clip.demo for clip in clips}),
         "generated_mse": float(gen_mse.mean()),
         "copy_mse": float(copy_mse.mean()),
+        "generated_mse_moving": on_moving(generated),
+        "copy_mse_moving": on_moving(cond[:, None].expand_as(true)),
+        "moving_fraction": float(moving.mean()),
         "generated_mse_per_frame": gen_mse.mean(0).tolist(),
         "copy_mse_per_frame": copy_mse.mean(0).tolist(),
         "arrays": [clip._replace(generated=generated[i]) for i, clip in enumerate(clips)],
@@ -286,6 +296,8 @@ def generation_check(
 
 
 SAMPLE_STEP_CANDIDATES = (1, 2, 3, 5, 10, 20)
+# A pixel "moves" when a channel of the true frame differs from the condition frame's by more than this ([0, 1]).
+MOTION_THRESHOLD = 0.05
 
 
 def choose_sample_steps(
@@ -453,6 +465,9 @@ def run_stage(run: UpstreamRun) -> dict[str, Any]:
                 "held-out MSE, copying the condition frame": check["copy_mse"],
                 "held-out generation MSE, last frame": check["generated_mse_per_frame"][-1],
                 "held-out MSE, copying, last frame": check["copy_mse_per_frame"][-1],
+                "held-out generation MSE, moving pixels": check["generated_mse_moving"],
+                "held-out MSE, copying, moving pixels": check["copy_mse_moving"],
+                "held-out share of moving pixels": check["moving_fraction"],
                 "held-out clips": check["clips"]}  # fmt: skip
     # The results folder keeps the checkpoint under upstream/<stage>/checkpoint/ (the stage runs in out/<stage>/),
     # beside the report: links relative to the report.
