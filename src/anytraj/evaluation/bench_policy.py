@@ -159,15 +159,15 @@ def _bench_diffusion_method(
     V, S = cfg.num_views, cfg.image_size
     images = torch.rand(1, V, 3, S, S)
     tracks = torch.rand(1, V, cfg.num_points, cfg.track_length, 2)
-    text = torch.randn(1, cfg.text_dim) if cfg.bc_mode else None
-    frames = torch.randn(1, cfg.frame_history, cfg.temporal_dim)  # the window's cached frame encodings
+    text = torch.randn(1, cfg.text_dim)
+    frames = torch.randn(1, cfg.frame_history, cfg.frame_dim)  # the window's cached frame encodings
     proprio = torch.randn(1, cfg.frame_history, cfg.proprio_dim)
 
     def encode() -> None:
         net.encode_frames(images, tracks, text)
 
     def infer() -> None:
-        policy.sample_chunk(net.condition(frames, proprio, tracks))
+        policy.sample_chunk(net.condition(frames, proprio, tracks, text))
 
     flops = {"encode": _flops(encode), "inference": _flops(infer)}
     rows = []
