@@ -57,6 +57,12 @@ def test_the_paper_sized_collection_has_160_source_videos_and_10_target_demos():
     assert source.tasks == ["Lift-Panda"] and len(splits_for(source)["train"]) == 160
     assert not splits_for(source)["labeled"]
     assert target.tasks == ["Lift-UR5e"] and len(splits_for(target)["labeled"]) == 10
+    assert len(splits_for(target)["valid"]) == 1 and target.valid_fraction == 0.1  # the committed dataset's
+    for held_out in (2, 20, 37):  # enough held-out target episodes to diagnose: exactly that many, one video left
+        _, more = collect_configs(CrossEmbodimentConfig(held_out_target=held_out))
+        splits = splits_for(more)
+        assert len(splits["valid"]) == held_out and len(splits["labeled"]) == 10
+        assert len(splits["train"]) == 11 and not set(splits["valid"]) & set(splits["labeled"])
     with pytest.raises(ValueError, match="both Panda"):
         CrossEmbodimentConfig(target="Panda")
     # the different-embodiment videos: the Panda drawn as a lone gripper; the evaluated arm must be a real one

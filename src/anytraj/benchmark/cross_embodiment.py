@@ -44,6 +44,9 @@ class CrossEmbodimentConfig:
     target: str = "UR5e"  # the arm of the labeled demonstrations, and of the evaluation
     source_videos: int = 160  # action-free training videos of the source arm (paper: 160)
     labeled: int = 10  # labeled target demonstrations (paper: 10)
+    # Held-out target episodes (never trained on): the track transformers' validation, the policies' held-out action
+    # error and, by the converge rule, their checkpoint selection. 1: the committed Lift experiment's.
+    held_out_target: int = 1
     preset: str = "cpu"  # the benchmark's scale (training lengths, image size, evaluation episodes)
     seeds: int = 2
     benchmark: dict[str, Any] = field(default_factory=dict)  # further BenchmarkConfig overrides (--set)
@@ -58,7 +61,7 @@ class CrossEmbodimentConfig:
             raise ValueError(f"target arm {self.target!r}: expected one of {list(ROBOTS)}")
         if self.source == self.target:
             raise ValueError(f"source and target are both {self.source}: the experiment needs two arms")
-        for name in ("source_videos", "labeled", "seeds"):
+        for name in ("source_videos", "labeled", "seeds", "held_out_target"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -83,14 +86,18 @@ def _episodes_for(action_free_train: int, valid_fraction: float = 0.1) -> int:
 
 
 def collect_configs(cfg: CrossEmbodimentConfig) -> tuple[CollectConfig, CollectConfig]:
-    """(source videos, target demonstrations): the target gets its labeled demonstrations plus two
-    action-free ones, one of which is held out (the track transformers' validation, the offline errors)."""
+    """(source videos, target demonstrations): the target gets its labeled demonstrations plus one action-free
+    training video and `held_out_target` held-out episodes (the track transformers' validation, the offline
+    errors)."""
     bench = benchmark_config(cfg.preset, **cfg.benchmark)
     common = {"image_size": bench.image_size, "seed": bench.collect_seed, "env_name": ENV}
     source = CollectConfig(tasks=[cfg.source_task], episodes_per_task=_episodes_for(cfg.source_videos),
                            labeled_per_task=0, **common)  # fmt: skip
-    target = CollectConfig(tasks=[cfg.target_task], episodes_per_task=cfg.labeled + 2, labeled_per_task=cfg.labeled,
-                           **common)  # fmt: skip
+    held_out = cfg.held_out_target
+    # one held out: the collection's default share (the committed experiment's dataset); more: exactly that many
+    share = {} if held_out == 1 else {"valid_fraction": held_out / (held_out + 1)}
+    target = CollectConfig(tasks=[cfg.target_task], episodes_per_task=cfg.labeled + 1 + held_out,
+                           labeled_per_task=cfg.labeled, **share, **common)  # fmt: skip
     return source, target
 
 
@@ -177,8 +184,11 @@ def load_baselines(cfg: CrossEmbodimentConfig, bench: BenchmarkConfig) -> dict:
     experiment = theirs.get("experiment")
     if experiment is None or not str(theirs.get("name", "")).startswith("cross-embodiment"):
         raise ValueError(f"{path}: not the results of a finished `anytraj cross-embodiment` run")
-    same = {"task": cfg.task, "target": cfg.target, "labeled": cfg.labeled, "preset": cfg.preset, "seeds": cfg.seeds}
-    differ = {k: (experiment.get(k), v) for k, v in same.items() if experiment.get(k) != v}
+    same = {"task": cfg.task, "target": cfg.target, "labeled": cfg.labeled, "preset": cfg.preset, "seeds": cfg.seeds,
+            "held_out_target": cfg.held_out_target}  # fmt: skip
+    defaults = {"held_out_target": 1}  # a field the recorded experiment lacks came later: it had the default
+    differ = {k: (experiment.get(k, defaults.get(k)), v) for k, v in same.items()
+              if experiment.get(k, defaults.get(k)) != v}  # fmt: skip
     ours, recorded = json_ready(bench.to_dict()), theirs.get("config") or {}
     # a field that results.json lacks came later: that run had its default
     recorded = {**json_ready(dataclasses.asdict(BenchmarkConfig())), **recorded}

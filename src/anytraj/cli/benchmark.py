@@ -50,7 +50,8 @@ def cmd_cross_embodiment(args: argparse.Namespace) -> int:
     from anytraj.benchmark.cross_embodiment import CrossEmbodimentConfig, run_cross_embodiment
 
     cfg = CrossEmbodimentConfig(task=args.task, source=args.source, target=args.target,
-                                source_videos=args.source_videos, labeled=args.labeled, preset=args.preset,
+                                source_videos=args.source_videos, labeled=args.labeled,
+                                held_out_target=args.held_out_target, preset=args.preset,
                                 seeds=args.seeds, benchmark=parse_params(args.set, "--set"),
                                 baselines=str(args.baselines) if args.baselines else None)  # fmt: skip
     results = run_cross_embodiment(cfg, args.out, results=args.results, workers=args.workers,
@@ -172,6 +173,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--target", default="UR5e", help="the arm of the labeled demos and the evaluation (default: UR5e)")
     p.add_argument("--source-videos", type=positive_int, default=160, help="source-arm training videos (paper: 160)")
     p.add_argument("--labeled", type=positive_int, default=10, help="labeled target demonstrations (paper: 10)")
+    p.add_argument("--held-out-target", type=positive_int, default=1, metavar="N",
+                   help="held-out target episodes, never trained on: the track and action errors on the target arm "
+                   "are measured on them (default: 1; e.g. 20 to diagnose)")  # fmt: skip
     p.add_argument("--preset", default="cpu", help="the benchmark scale: cpu (default), tiny, paper")
     p.add_argument("--seeds", type=positive_int, default=2)
     p.add_argument("--baselines", type=Path, default=None, metavar="DIR",
