@@ -16,8 +16,8 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src"
 PACKAGE = SRC / "anytraj"
 
-# Bottom up. viz sits with evaluation, which draws its rollout videos with it; viz itself imports
-# nothing above layer 2 (`viz predict` loads a track transformer), so it could sit as low as 2.
+# Bottom up. viz imports nothing above layer 2 (`viz predict` loads a track transformer), and policies draw
+# their own rollout frames with it (`Policy.video_frame`), so it sits at 2.
 LAYERS: dict[str, int] = {
     "atomic": 0,
     "config_io": 0,
@@ -29,9 +29,9 @@ LAYERS: dict[str, int] = {
     "text": 1,
     "training": 2,
     "models": 2,
+    "viz": 2,
     "policies": 3,
     "evaluation": 4,
-    "viz": 4,
     "interop": 4,
     "serving": 4,
     "benchmark": 5,
@@ -121,7 +121,7 @@ def test_no_module_imports_a_higher_layer():
 
 def test_an_upward_import_is_reported_with_both_modules_and_layers():
     (message,) = upward_imports([("anytraj.data.probe", 7, "anytraj.benchmark.pipeline"),
-                                 ("anytraj.viz.probe", 3, "anytraj.evaluation.rollout")])  # fmt: skip
+                                 ("anytraj.viz.probe", 3, "anytraj.models.modeling_track_transformer")])  # fmt: skip
     assert message == (
         "anytraj.data.probe (anytraj.data.probe:7; data, layer 0) imports anytraj.benchmark.pipeline (benchmark, layer 5)"
     )

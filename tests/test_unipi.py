@@ -552,20 +552,18 @@ def test_unipi_plans_once_and_moves_to_the_next_sub_goal_when_done(policies, vid
 
 
 def test_rollout_videos_show_the_sub_goal_and_the_plan(policies, videos):
-    from anytraj.evaluation.rollout import video_frame
-
     instruction, steps = _episode(videos)
     for name, height in (("unipi", 256 + 2 * 256 // 7), ("unipi_replan", 256)):
         policy = load_policy(policies[name])
         policy.reset(instruction)
+        assert policy.video_frame(steps[0]["agentview_rgb"]).shape == (256, 256, 3)  # no plan yet: the view alone
         policy.select_action(steps[0])
         extras = policy.extras()
-        frame = video_frame(steps[0]["agentview_rgb"], extras)  # 64 px upscaled 4x, the sub-goal beside it
+        frame = policy.video_frame(steps[0]["agentview_rgb"])  # 64 px upscaled 4x, the sub-goal beside it
         assert frame.shape == (height, 512, 3) and frame.dtype == np.uint8
         np.testing.assert_array_equal(frame[:256, :256], steps[0]["agentview_rgb"].repeat(4, 0).repeat(4, 1))
         goal = extras["goal"].repeat(8, 0).repeat(8, 1)  # 32 px sub-goal to 256 px
         np.testing.assert_array_equal(frame[40:256, 256:], goal[40:])  # below the label
-    assert video_frame(steps[0]["agentview_rgb"], {}).shape == (256, 256, 3)  # a policy that shows nothing
 
 
 def test_unipi_replan_predicts_the_frame_h_ahead_every_h_steps(policies, videos):

@@ -74,77 +74,21 @@ def _init_worker() -> None:
 
 
 def rollout(policy, env, seed: int, horizon: int, record: bool = False) -> tuple[bool, int, list[np.ndarray]]:
-    """One closed-loop episode: (success, steps, frames if `record`, with the policy's predicted tracks
-    drawn on when it shows any)."""
+    """One closed-loop episode: (success, steps, frames if `record`: each step's `Policy.video_frame`, e.g. the
+    policy's predicted tracks drawn on the first view)."""
     policy.reset(env.instruction)
     obs, _ = env.reset(seed=seed)
     frames = []
     for step in range(horizon):
         action = policy.select_action(obs)
         if record:
-            frames.append(video_frame(obs[f"{policy.views[0]}_rgb"], policy.extras()))
+            frames.append(policy.video_frame(obs[f"{policy.views[0]}_rgb"]))
         obs, _, terminated, truncated, info = env.step(action)
         if info["success"]:
             return True, step + 1, frames
         if terminated or truncated:
             break
     return False, horizon, frames
-
-
-def video_frame(image: np.ndarray, extras: dict[str, np.ndarray]) -> np.ndarray:
-    """A rollout video frame: the first view (H, W, 3) upscaled 4x, with what the policy shows of its
-    next step (`Policy.extras()`): predicted tracks drawn on it, or a generated plan beside it."""
-    frame = _frame(image, extras.get("tracks"))
-    if "plan" in extras and "goal" in extras:
-        frame = _with_plan(frame, extras["plan"], extras["goal"], extras.get("goal_index"))
-    return frame
-
-
-def _frame(image: np.ndarray, tracks: np.ndarray | None) -> np.ndarray:
-    """A video frame of the first view; with tracks (V, K, horizon, 2), the first view's grid points
-    and their predicted future drawn on an upscaled copy."""
-    from anytraj.viz.tracks import overlay_tracks
-
-    if tracks is None:
-        return np.ascontiguousarray(image.repeat(4, axis=0).repeat(4, axis=1))  # the same 4x upscale
-    future = tracks[0].transpose(1, 0, 2)  # (horizon, K, 2)
-    canvas = overlay_tracks(image[None], future[:1], np.ones((1, future.shape[1]), bool), tail=0)[0]
-    _draw_future(canvas, tracks[0])
-    return canvas
-
-
-def _with_plan(frame: np.ndarray, plan: np.ndarray, goal: np.ndarray, goal_index: np.ndarray | None) -> np.ndarray:
-    """The frame (S, S, 3) beside the sub-goal it follows (S, S, 3), above a strip of the generated plan
-    (N, s, s, 3) with the followed frame outlined when it has more than one: (S + 2 S // N, 2 S, 3)."""
-    import cv2
-
-    size = frame.shape[0]
-    goal_big = cv2.resize(np.ascontiguousarray(goal), (size, size), interpolation=cv2.INTER_NEAREST)
-    cv2.putText(goal_big, "sub-goal", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
-    top = np.concatenate([frame, goal_big], axis=1)
-    if len(plan) < 2:  # UniPi-Replan: the plan is the sub-goal
-        return top
-    cell = 2 * size // len(plan)
-    strip = np.zeros((cell, 2 * size, 3), dtype=np.uint8)
-    for i, planned in enumerate(plan):
-        strip[:, i * cell : (i + 1) * cell] = cv2.resize(np.ascontiguousarray(planned), (cell, cell))
-    if goal_index is not None and 0 <= int(goal_index) < len(plan):
-        x = int(goal_index) * cell
-        cv2.rectangle(strip, (x + 1, 1), (x + cell - 2, cell - 2), (255, 220, 0), 3)
-    return np.concatenate([top, strip], axis=0)
-
-
-def _draw_future(canvas: np.ndarray, tracks: np.ndarray) -> None:
-    """Predicted future (K, horizon, 2) of every grid point as a polyline on an upscaled frame."""
-    import cv2
-
-    from anytraj.viz.tracks import point_colors
-
-    size = np.array(canvas.shape[1::-1])
-    for k, color in enumerate(point_colors(len(tracks))):
-        cv2.polylines(
-            canvas, [(tracks[k] * size).astype(np.int32)], False, tuple(int(c) for c in color), 1, cv2.LINE_AA
-        )
 
 
 def _eval_unit(policy_path: str, task: str, episode: int, cfg_dict: dict, video_dir: str | None) -> dict:

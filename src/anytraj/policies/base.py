@@ -279,8 +279,17 @@ class Policy(nn.Module):
         return np.asarray(self.select_action(obs), dtype=np.float32)[None]
 
     def extras(self) -> dict[str, np.ndarray]:
-        """Optional things to display after `select_action`, e.g. {"tracks": (V, K, H, 2)}; empty by default."""
+        """Optional things to display after `select_action`; empty by default. The documented key: "tracks"
+        (V, K, H, 2) in [0, 1], the predicted tracks of the newest frame (drawn on rollout videos, sent by the
+        policy server)."""
         return {}
+
+    def video_frame(self, image: np.ndarray) -> np.ndarray:
+        """The rollout video frame after `select_action`: the first view (S, S, 3) upscaled 4x with `extras()`'s
+        "tracks" drawn on it. A policy with more to show (UniPi: its sub-goal and plan) overrides this."""
+        from anytraj.viz.tracks import rollout_frame
+
+        return rollout_frame(image, self.extras().get("tracks"))
 
     # -- offline diagnostics -----------------------------------------------------------------
     def offline_errors(

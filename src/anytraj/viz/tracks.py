@@ -261,3 +261,17 @@ def episode_track_video(
     figure = Path(out).with_suffix(".filtering.png")
     filtering_figure(frames[query_frame], grid[:, 1:], kept, queries[:, 1:], figure)
     return Path(video), figure, query_frame
+
+
+def rollout_frame(image: np.ndarray, tracks: np.ndarray | None = None) -> np.ndarray:
+    """A rollout video frame: the first view (S, S, 3) upscaled 4x; with predicted tracks (V, K, horizon, 2) in
+    [0, 1], the first view's grid points and each one's predicted future as a polyline drawn on it."""
+    if tracks is None:
+        return np.ascontiguousarray(image.repeat(4, axis=0).repeat(4, axis=1))  # the same 4x upscale
+    future = tracks[0].transpose(1, 0, 2)  # (horizon, K, 2)
+    canvas = overlay_tracks(image[None], future[:1], np.ones((1, future.shape[1]), bool), tail=0)[0]
+    size = np.array(canvas.shape[1::-1])
+    for k, color in enumerate(point_colors(len(tracks[0]))):
+        cv2.polylines(canvas, [(tracks[0][k] * size).astype(np.int32)], False, tuple(int(c) for c in color), 1,
+                      cv2.LINE_AA)  # fmt: skip
+    return canvas

@@ -286,6 +286,13 @@ class UniPiPolicy(Policy):
         return {"plan": image(self.plan), "goal": image(self.goal), "goal_index": np.asarray(self.goal_index),
                 "done": np.asarray(self.last_done, dtype=np.float32)}  # fmt: skip
 
+    def video_frame(self, image: np.ndarray) -> np.ndarray:
+        """The first view upscaled 4x beside the sub-goal it follows, above the generated plan (unipi) with the
+        followed frame outlined: (S + 2 S // N, 2 S, 3); the view alone before the first plan."""
+        frame = super().video_frame(image)
+        extras = self.extras()
+        return frame if not extras else with_plan(frame, extras["plan"], extras["goal"], extras["goal_index"])
+
     # -- offline diagnostics -----------------------------------------------------------------
     def offline_errors(
         self, dataset: Path, demos: list[str], progress: bool = False
@@ -341,3 +348,24 @@ def _load_run_video_model(meta: dict[str, Any], path: Path):
         raise CheckpointError(f"{path}: its video model {folder} is missing (the run folder should hold it)")
     model, _ = load_video_model(folder)
     return model
+
+
+def with_plan(frame: np.ndarray, plan: np.ndarray, goal: np.ndarray, goal_index: np.ndarray | None) -> np.ndarray:
+    """The frame (S, S, 3) beside the sub-goal it follows (s, s, 3), above a strip of the generated plan
+    (N, s, s, 3) with the followed frame outlined when it has more than one: (S + 2 S // N, 2 S, 3)."""
+    import cv2
+
+    size = frame.shape[0]
+    goal_big = cv2.resize(np.ascontiguousarray(goal), (size, size), interpolation=cv2.INTER_NEAREST)
+    cv2.putText(goal_big, "sub-goal", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
+    top = np.concatenate([frame, goal_big], axis=1)
+    if len(plan) < 2:  # UniPi-Replan: the plan is the sub-goal
+        return top
+    cell = 2 * size // len(plan)
+    strip = np.zeros((cell, 2 * size, 3), dtype=np.uint8)
+    for i, planned in enumerate(plan):
+        strip[:, i * cell : (i + 1) * cell] = cv2.resize(np.ascontiguousarray(planned), (cell, cell))
+    if goal_index is not None and 0 <= int(goal_index) < len(plan):
+        x = int(goal_index) * cell
+        cv2.rectangle(strip, (x + 1, 1), (x + cell - 2, cell - 2), (255, 220, 0), 3)
+    return np.concatenate([top, strip], axis=0)
