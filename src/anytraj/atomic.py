@@ -43,7 +43,7 @@ def is_stale(tmp: str | Path) -> bool:
     """Whether no other live process can be writing the temporary `tmp` (this process's own pid counts as
     dead: a reused pid must not protect an old leftover, so ask only before this process writes there)."""
     pid = writer_pid(tmp)
-    return pid is None or pid == os.getpid() or not _pid_alive(pid)
+    return pid is None or pid == os.getpid() or not pid_alive(pid)
 
 
 def fsync_file(path: str | Path) -> None:
@@ -124,7 +124,8 @@ def copy_folder(source: str | Path, target: str | Path) -> None:
         shutil.copytree(source, tmp, dirs_exist_ok=True)
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` of this host is alive (another user's counts as alive)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

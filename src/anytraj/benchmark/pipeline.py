@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from anytraj.atomic import copy_folder, write_json_atomic
+from anytraj.benchmark.claims import claim
 from anytraj.benchmark.health import assemble_health
 from anytraj.benchmark.methods import ABLATIONS, Method, method_by_name, methods_for
 from anytraj.benchmark.stages import FINGERPRINT_SCHEMA, StageRunner, fingerprint
@@ -297,6 +298,9 @@ class Step:
     outputs: list[Path]
     fn: Callable[[bool], None]
     restore: Callable[[], bool] | None = None  # copies stored outputs in; True when it did
+    # Made under a claim on the results folder (benchmark/claims.py): a stage that stores what it makes there,
+    # so that two runs sharing the folder make it once.
+    claim: bool = False
     fp: str = ""
 
     def __post_init__(self) -> None:
@@ -307,22 +311,30 @@ class Graph:
     """Runs steps on demand: a step whose record is current is skipped without touching its
     upstream; one that a results folder holds is restored; anything else runs after its upstream."""
 
-    def __init__(self, runner: StageRunner) -> None:
+    def __init__(self, runner: StageRunner, claims: Path | None = None) -> None:
         self.runner = runner
+        self.claims = claims  # the results folder whose claims `claim` steps are made under
         self._seen: set[str] = set()
 
     def ensure(self, step: Step) -> None:
         if step.name in self._seen:
             return
         done = self.runner.is_done(step.name, step.fp)
+        if not done and step.claim and self.claims is not None:
+            with claim(self.claims, f"{step.name}-{step.fp}", self.runner.log):  # another run may be making it
+                self._make(step, done)
+        else:
+            self._make(step, done)
+        self._seen.add(step.name)
+
+    def _make(self, step: Step, done: bool) -> None:
         if not done and step.restore is not None and step.restore():
             self.runner.record_restored(step.name, step.config, step.fp)
-        else:
-            if not done:
-                for upstream in step.upstream:
-                    self.ensure(upstream)
-            self.runner.run(step.name, step.config, step.outputs, step.fn, [u.fp for u in step.upstream])
-        self._seen.add(step.name)
+            return
+        if not done:
+            for upstream in step.upstream:
+                self.ensure(upstream)
+        self.runner.run(step.name, step.config, step.outputs, step.fn, [u.fp for u in step.upstream])
 
 
 def _noop(resume: bool) -> None:
@@ -402,7 +414,7 @@ def _run_plan(
 ) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "benchmark.json", cfg.to_dict())
-    graph = Graph(runner)
+    graph = Graph(runner, claims=store.root)
     if plan.track_eval is not None:
         graph.ensure(plan.track_eval)
     planned = {(m.name, seed): evaluation.fp for m, seed, _, evaluation, _ in plan.runs}
@@ -413,9 +425,11 @@ def _run_plan(
                      "trained on is not known to this run.")  # fmt: skip
     results: dict = {}
     for method, seed, train, evaluation, offline in plan.runs:
-        graph.ensure(evaluation)
-        graph.ensure(offline)
-        _store_entry(cfg, out, store, method, seed, train, evaluation, offline, plan.data, command)
+        # one claim for the whole entry: another run sharing the results folder waits, then restores it
+        with claim(store.root, f"entry-seed{seed}-{method.name}-{evaluation.fp}", runner.log):
+            graph.ensure(evaluation)
+            graph.ensure(offline)
+            _store_entry(cfg, out, store, method, seed, train, evaluation, offline, plan.data, command)
         # rewritten after every entry: a run cut short still has a report
         results = write_results(cfg, out, runner, plan.methods, command, store, planned, plan.protocol, notes,
                                 upstream={name: step.fp for name, step in plan.upstream.items()})  # fmt: skip
@@ -674,7 +688,7 @@ def _registered_step(
     def restore() -> bool:
         return _restore_upstream_checkpoint(store, name, step.fp, files)
 
-    step = Step(name, _with_precision(cfg, config), [data], [run_dir], run, restore)
+    step = Step(name, _with_precision(cfg, config), [data], [run_dir], run, restore, claim=True)
     return step
 
 
@@ -737,7 +751,7 @@ def _track_step(
     def restore() -> bool:
         return _restore_upstream_checkpoint(store, name, step.fp, files)
 
-    step = Step(name, _with_precision(cfg, config), [data], [run_dir], run, restore)
+    step = Step(name, _with_precision(cfg, config), [data], [run_dir], run, restore, claim=True)
     return step
 
 
@@ -807,7 +821,9 @@ def _track_eval_step(
         store.restore_upstream("track_eval", {"track_eval.json": path})
         return True
 
-    step = Step("track_eval", {"stride": cfg.track_eval_stride, "split": split}, [track], [path], run, restore)
+    step = Step(
+        "track_eval", {"stride": cfg.track_eval_stride, "split": split}, [track], [path], run, restore, claim=True
+    )
     return step
 
 

@@ -9,6 +9,7 @@
       results.json, report.md, report.html, success.png   rebuilt from every entry
       superseded/<method>-<date>/seed<S>/      entries of a method whose code has changed since (kept, not shown)
       superseded.json                          why each was set aside, and when
+      .claims/<key>.claim                      who is making an entry or stage now (benchmark/claims.py)
 
 A benchmark pointed at the folder (`--results DIR`) skips every (method, seed) whose entry carries
 the fingerprint it would compute, restores a stored upstream checkpoint instead of retraining it,

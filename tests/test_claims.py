@@ -1,0 +1,106 @@
+"""Claims on a results folder: one holder at a time across processes, released on any exit, taken over
+from a dead holder, waited for (and named) when held by another host."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from anytraj.benchmark.claims import claim
+
+HOLD = """
+import sys, time
+from anytraj.benchmark.claims import claim
+with claim(sys.argv[1], "seed0-atm-abc", log=lambda m: None, poll=0.05):
+    open(sys.argv[2], "w").write(str(time.time()))
+    time.sleep(1.5)
+    open(sys.argv[2], "a").write(" " + str(time.time()))
+"""
+
+
+def test_a_second_process_waits_until_the_first_releases(tmp_path):
+    marker = tmp_path / "held"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(tmp_path), str(marker)])
+    try:
+        while not marker.exists():
+            time.sleep(0.02)
+        said = []
+        with claim(tmp_path, "seed0-atm-abc", log=said.append, poll=0.05):
+            took = time.time()
+        holder.wait(timeout=30)
+    finally:
+        holder.kill()
+    start, end = map(float, marker.read_text().split())
+    assert took >= end > start  # never both at once
+    assert len(said) == 1 and f"waiting for pid {holder.pid}," in said[0] and "remove" in said[0]
+    assert not list((tmp_path / ".claims").iterdir())  # both released
+
+
+def test_the_claim_is_released_on_an_error_and_taken_over_from_a_dead_holder(tmp_path):
+    with pytest.raises(RuntimeError), claim(tmp_path, "a/b", log=print):
+        assert json.loads((tmp_path / ".claims" / "a__b.claim").read_text())["pid"] == os.getpid()
+        raise RuntimeError("the stage failed")
+    assert not (tmp_path / ".claims" / "a__b.claim").exists()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    path = tmp_path / ".claims" / "k.claim"
+    path.write_text(json.dumps({"host": os.uname().nodename, "pid": int(dead.stdout), "started": "earlier"}))
+    said = []
+    with claim(tmp_path, "k", log=said.append, poll=0.05):  # a killed run's claim does not block for ever
+        pass
+    assert not said
+    path.write_text('{"host": "x", "pi')  # torn long ago (a write takes an instant)
+    old = time.time() - 60
+    os.utime(path, (old, old))
+    with claim(tmp_path, "k", log=said.append, poll=0.05):
+        pass
+    assert not said
+
+
+def test_another_hosts_claim_is_waited_for_and_named(tmp_path):
+    path = tmp_path / ".claims" / "k.claim"
+    path.parent.mkdir()
+    path.write_text(json.dumps({"host": "node-7", "pid": 1, "started": "2026-12-24T10:00:00+00:00"}))
+    threading.Timer(0.3, path.unlink).start()  # that run finishes
+    said = []
+    start = time.time()
+    with claim(tmp_path, "k", log=said.append, poll=0.05):
+        assert time.time() - start >= 0.3
+    assert said == [f"[k] waiting for pid 1 on host node-7, which has been making it since "
+                    f"2026-12-24T10:00:00+00:00 (if that run is dead, remove {path})"]  # fmt: skip
+
+
+@pytest.mark.e2e
+def test_two_benchmarks_sharing_a_results_folder_make_each_entry_and_stage_once(tiny_dataset, tiny_tracks, tmp_path):
+    """Two `anytraj benchmark` processes started together on one results folder: the track transformer and
+    each (method, seed) are made by one of them and restored by the other; both report the same numbers."""
+    results = tmp_path / "results"
+    command = [sys.executable, "-m", "anytraj.cli", "benchmark", "--preset", "tiny", "--methods", "atm,bc", "--seeds",
+               "1", "--dataset", tiny_dataset, "--set", "labeled_per_task=1", "--results", str(results), "--quiet"]  # fmt: skip
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    runs = [subprocess.Popen([*command, "--out", str(tmp_path / name)], env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True) for name in ("a", "b")]  # fmt: skip
+    outputs = [run.communicate(timeout=900)[0] for run in runs]
+    assert [run.returncode for run in runs] == [0, 0], outputs
+
+    def records(name: str) -> dict[str, dict]:
+        folder = tmp_path / name / "stages"
+        return {p.stem.replace("__", "/"): json.loads(p.read_text()) for p in folder.glob("*.json")
+                if not p.name.endswith(".pending.json")}  # fmt: skip
+
+    a, b = records("a"), records("b")
+    for stage in ("track_transformer", "track_eval", "seed0/atm/train", "seed0/atm/eval", "seed0/bc/train",
+                  "seed0/bc/eval"):  # fmt: skip
+        # made by one run; the other restored it, or never needed it (a restored entry needs no policy)
+        made = [run for run in (a, b) if stage in run and run[stage].get("source") != "results"]
+        assert len(made) == 1, (stage, a.get(stage), b.get(stage))
+    for stage in ("seed0/atm/eval", "seed0/bc/eval"):
+        assert {a[stage].get("source"), b[stage].get("source")} == {None, "results"}
+    reports = [json.loads((tmp_path / name / "results.json").read_text()) for name in ("a", "b")]
+    assert reports[0]["methods"] == reports[1]["methods"] and list(reports[0]["methods"]) == ["atm", "bc"]
+    assert not list((results / ".claims").iterdir())
