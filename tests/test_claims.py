@@ -104,3 +104,31 @@ def test_two_benchmarks_sharing_a_results_folder_make_each_entry_and_stage_once(
     reports = [json.loads((tmp_path / name / "results.json").read_text()) for name in ("a", "b")]
     assert reports[0]["methods"] == reports[1]["methods"] and list(reports[0]["methods"]) == ["atm", "bc"]
     assert not list((results / ".claims").iterdir())
+
+
+@pytest.mark.e2e
+def test_the_benchmark_on_ray_makes_the_local_backends_entries(tiny_dataset, tiny_tracks, tmp_path):
+    """The tiny benchmark with each (method, seed) branch as a Ray task on a local instance (2 CPUs) stores the
+    same evaluations and held-out errors as the local backend, and a rerun restores every entry without Ray."""
+    from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
+
+    def bench(name: str, backend: str) -> dict:
+        cfg = benchmark_config("tiny", methods=["atm", "bc"], seeds=1, dataset=tiny_dataset, labeled_per_task=1,
+                               results=str(tmp_path / name / "results"), workers=2)  # fmt: skip
+        return run_benchmark(cfg, tmp_path / name / "run", progress=False, backend=backend)
+
+    local, ray = bench("local", "local"), bench("ray", "ray")
+    assert ray["methods"] == local["methods"] and ray["offline_action_mse"] == local["offline_action_mse"]
+    def timeless(value):  # wall times differ between any two runs
+        if isinstance(value, dict):
+            return {k: timeless(v) for k, v in value.items() if k != "seconds"}
+        return [timeless(v) for v in value] if isinstance(value, list) else value
+
+    for method in ("atm", "bc"):
+        entries = [tmp_path / name / "results" / "entries" / method / "seed0" for name in ("local", "ray")]
+        assert (entries[0] / "offline.json").read_bytes() == (entries[1] / "offline.json").read_bytes(), method
+        evals = [timeless(json.loads((entry / "eval.json").read_text())) for entry in entries]
+        assert evals[0] == evals[1] and evals[0]["episodes"], method  # every episode's steps and success
+    again = bench("ray", "ray")  # every entry stored: nothing left for a task, nothing made again
+    assert again["methods"] == local["methods"]
+    assert all(s["skipped"] for s in again["stages"])

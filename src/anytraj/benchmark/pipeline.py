@@ -50,6 +50,7 @@ from anytraj.envs.factory import DEFAULT_ENV
 from anytraj.policies.upstream import ConvergeRule, StageBudget
 from anytraj.training.config import TrainConfig
 from anytraj.training.precision import FIXED_PRECISIONS, pinned_precision
+from anytraj.workers import check_backend, map_unordered
 
 
 @dataclass
@@ -399,19 +400,41 @@ def plan_benchmark(
     return Plan(methods, dataset, data, split, upstream, track_eval, runs, protocol_fingerprint(cfg, data))
 
 
-def run_benchmark(cfg: BenchmarkConfig, out: str | Path, command: str = "", progress: bool = True) -> dict:
-    """Run (or resume) what the methods need; returns the results dict also written to results.json."""
+def run_benchmark(
+    cfg: BenchmarkConfig,
+    out: str | Path,
+    command: str = "",
+    progress: bool = True,
+    backend: str = "local",
+    ray_address: str | None = None,
+) -> dict:
+    """Run (or resume) what the methods need; returns the results dict also written to results.json.
+
+    backend "ray": the shared stages (data, upstream stages) run here, then every (method, seed) branch as one
+    Ray task (training, evaluation, held-out error, its entry), `cfg.workers` at a time on a local instance
+    started for the run, or on the cluster at `ray_address`; the entries are the local backend's."""
+    check_backend(backend, cfg.workers, ray_address)  # a bad backend or address fails before any output
     out = Path(out)
     store = ResultsStore(cfg.results or out)
     runner = StageRunner(out)
     plan = plan_benchmark(cfg, out, store, progress, runner.log)  # a bad input fails here, before any output
     with pinned_precision(cfg.precision):  # every stage, and the workers they start
-        return _run_plan(cfg, out, store, runner, plan, command)
+        return _run_plan(cfg, out, store, runner, plan, command, backend, ray_address, progress)
 
 
 def _run_plan(
-    cfg: BenchmarkConfig, out: Path, store: ResultsStore, runner: StageRunner, plan: Plan, command: str
+    cfg: BenchmarkConfig,
+    out: Path,
+    store: ResultsStore,
+    runner: StageRunner,
+    plan: Plan,
+    command: str,
+    backend: str = "local",
+    ray_address: str | None = None,
+    progress: bool = True,
 ) -> dict:
+    from tqdm.auto import tqdm
+
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "benchmark.json", cfg.to_dict())
     graph = Graph(runner, claims=store.root)
@@ -423,17 +446,53 @@ def _run_plan(
         notes.append(f"The track transformer was not trained in this run: it is `{cfg.tracks_checkpoint}` "
                      "(tracks_checkpoint). Its held-out track error is not evaluated here: which videos it was "
                      "trained on is not known to this run.")  # fmt: skip
+
+    def report() -> dict:  # rewritten after every entry: a run cut short still has a report
+        return write_results(cfg, out, runner, plan.methods, command, store, planned, plan.protocol, notes,
+                             upstream={name: step.fp for name, step in plan.upstream.items()})  # fmt: skip
+
     results: dict = {}
-    for method, seed, train, evaluation, offline in plan.runs:
-        # one claim for the whole entry: another run sharing the results folder waits, then restores it
-        with claim(store.root, f"entry-seed{seed}-{method.name}-{evaluation.fp}", runner.log):
-            graph.ensure(evaluation)
-            graph.ensure(offline)
-            _store_entry(cfg, out, store, method, seed, train, evaluation, offline, plan.data, command)
-        # rewritten after every entry: a run cut short still has a report
-        results = write_results(cfg, out, runner, plan.methods, command, store, planned, plan.protocol, notes,
-                                upstream={name: step.fp for name, step in plan.upstream.items()})  # fmt: skip
+    # with Ray, the entries the results folder holds are restored here; the others become tasks
+    missing = [] if backend == "local" else [r for r in plan.runs if store.matching(r[0].name, r[1], r[3].fp) is None]
+    as_tasks = {(method.name, seed) for method, seed, *_ in missing}
+    for method, seed, *_ in plan.runs:
+        if (method.name, seed) not in as_tasks:
+            _make_entry(cfg, out, store, runner, graph, plan, method.name, seed, command)
+            results = report()
+    if not missing:
+        return results
+    # every branch needs the data and its upstream stages: made here first, then the branches are independent
+    for _, _, train, *_ in missing:
+        for step in train.upstream:
+            graph.ensure(step)
+    jobs = [(cfg.to_dict(), str(out), command, method.name, seed) for method, seed, *_ in missing]
+    branches = map_unordered(make_entry_task, jobs, workers=cfg.workers, backend=backend, ray_address=ray_address)
+    for method, seed in tqdm(branches, total=len(jobs), desc="entries", unit="entry", disable=not progress):
+        runner.log(f"[seed{seed}/{method}] entry made by a {backend} task")
+        results = report()
     return results
+
+
+def _make_entry(cfg: BenchmarkConfig, out: Path, store: ResultsStore, runner: StageRunner, graph: Graph, plan: Plan,
+                method_name: str, seed: int, command: str) -> None:  # fmt: skip
+    """Train, evaluate and measure (method, seed) unless done or stored, and store its entry: under one claim on
+    the results folder, so that another run sharing it waits, then restores it."""
+    method, _, train, evaluation, offline = next(r for r in plan.runs if r[0].name == method_name and r[1] == seed)
+    with claim(store.root, f"entry-seed{seed}-{method.name}-{evaluation.fp}", runner.log):
+        graph.ensure(evaluation)
+        graph.ensure(offline)
+        _store_entry(cfg, out, store, method, seed, train, evaluation, offline, plan.data, command)
+
+
+def make_entry_task(cfg_dict: dict[str, Any], out: str, command: str, method: str, seed: int) -> tuple[str, int]:
+    """One (method, seed) branch in a worker process (a Ray task): the plan made again from the configuration
+    (deterministic: the same stages and fingerprints), then `_make_entry`. Its evaluation runs in this process."""
+    cfg = dataclasses.replace(dataclass_from_dict(BenchmarkConfig, cfg_dict, check_types=False), workers=1)
+    store, runner = ResultsStore(cfg.results or out), StageRunner(out, log=lambda message: None)
+    plan = plan_benchmark(cfg, Path(out), store, progress=False, log=runner.log)
+    with pinned_precision(cfg.precision):
+        _make_entry(cfg, Path(out), store, runner, Graph(runner, claims=store.root), plan, method, seed, command)
+    return method, seed
 
 
 def protocol_fingerprint(cfg: BenchmarkConfig, data: Step) -> str:

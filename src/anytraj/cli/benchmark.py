@@ -29,7 +29,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         overrides["tasks"] = None  # a suite on the command line replaces the preset's task list
     cfg = benchmark_config(args.preset, **overrides)  # env from the dataset, the suite's horizon: as from Python
     cfg.task_list()  # an unknown task or suite fails here, before the run folder is made
-    results = run_benchmark(cfg, args.out, command=command_line(args.argv), progress=not args.quiet)
+    results = run_benchmark(cfg, args.out, command=command_line(args.argv), progress=not args.quiet,
+                            backend=args.backend, ray_address=args.ray_address)  # fmt: skip
     _print_results(results, Path(args.out) / "report.html")
     return 0
 
@@ -152,7 +153,25 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "trained on the evaluated tasks' videos only / on the dataset's other tasks' videos only)",
     )
     p.add_argument(
-        "--workers", type=positive_int, default=None, help="processes for collection, annotation and evaluation"
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="processes for collection, annotation and evaluation; "
+        "with --backend ray, (method, seed) branches in flight",
+    )
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local: every stage in this process, one after another; ray: the shared stages here, then each "
+        "(method, seed) branch as a Ray task, on a local instance of --workers CPUs or the cluster at "
+        "--ray-address (default: %(default)s)",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        help="with --backend ray: the cluster ('auto': the one `ray start` runs on this machine; host:port; "
+        "default: $RAY_ADDRESS, else a new local instance)",
     )
     p.add_argument(
         "--set", action="append", metavar="FIELD=VALUE", help="override a BenchmarkConfig field (e.g. eval_episodes=10)"
