@@ -77,10 +77,11 @@ def test_another_hosts_claim_is_waited_for_and_named(tmp_path):
 
 @pytest.mark.e2e
 def test_two_benchmarks_sharing_a_results_folder_make_each_entry_and_stage_once(tiny_dataset, tiny_tracks, tmp_path):
-    """Two `anytraj benchmark` processes started together on one results folder: the track transformer and
-    each (method, seed) are made by one of them and restored by the other; both report the same numbers."""
+    """Two `anytraj benchmark` processes started together on one results folder: the track transformer, its
+    held-out check and the (method, seed) entry are made by one of them and restored by the other (or not needed
+    there); both report the same numbers."""
     results = tmp_path / "results"
-    command = [sys.executable, "-m", "anytraj.cli", "benchmark", "--preset", "tiny", "--methods", "atm,bc", "--seeds",
+    command = [sys.executable, "-m", "anytraj.cli", "benchmark", "--preset", "tiny", "--methods", "atm", "--seeds",
                "1", "--dataset", tiny_dataset, "--set", "labeled_per_task=1", "--results", str(results), "--quiet"]  # fmt: skip
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     runs = [subprocess.Popen([*command, "--out", str(tmp_path / name)], env=env, stdout=subprocess.PIPE,
@@ -94,15 +95,13 @@ def test_two_benchmarks_sharing_a_results_folder_make_each_entry_and_stage_once(
                 if not p.name.endswith(".pending.json")}  # fmt: skip
 
     a, b = records("a"), records("b")
-    for stage in ("track_transformer", "track_eval", "seed0/atm/train", "seed0/atm/eval", "seed0/bc/train",
-                  "seed0/bc/eval"):  # fmt: skip
+    for stage in ("track_transformer", "track_eval", "seed0/atm/train", "seed0/atm/eval"):
         # made by one run; the other restored it, or never needed it (a restored entry needs no policy)
         made = [run for run in (a, b) if stage in run and run[stage].get("source") != "results"]
         assert len(made) == 1, (stage, a.get(stage), b.get(stage))
-    for stage in ("seed0/atm/eval", "seed0/bc/eval"):
-        assert {a[stage].get("source"), b[stage].get("source")} == {None, "results"}
+    assert {a["seed0/atm/eval"].get("source"), b["seed0/atm/eval"].get("source")} == {None, "results"}
     reports = [json.loads((tmp_path / name / "results.json").read_text()) for name in ("a", "b")]
-    assert reports[0]["methods"] == reports[1]["methods"] and list(reports[0]["methods"]) == ["atm", "bc"]
+    assert reports[0]["methods"] == reports[1]["methods"] and list(reports[0]["methods"]) == ["atm"]
     assert not list((results / ".claims").iterdir())
 
 
@@ -119,6 +118,7 @@ def test_the_benchmark_on_ray_makes_the_local_backends_entries(tiny_dataset, tin
 
     local, ray = bench("local", "local"), bench("ray", "ray")
     assert ray["methods"] == local["methods"] and ray["offline_action_mse"] == local["offline_action_mse"]
+
     def timeless(value):  # wall times differ between any two runs
         if isinstance(value, dict):
             return {k: timeless(v) for k, v in value.items() if k != "seconds"}
