@@ -373,6 +373,24 @@ def test_stage_fingerprints_are_stable_and_follow_their_budget(tmp_path):
     assert cpu["max_steps"] == pretrain.MAX_STEPS  # mw10 trains the track transformer by epochs: R3M gets the cap
 
 
+def test_one_methods_overrides_change_only_its_fingerprints(tmp_path):
+    def train_fps(out: str, **overrides) -> dict[str, str]:
+        plan = plan_benchmark(benchmark_config("tiny", methods=["vpt", "bc"], seeds=1, **overrides), tmp_path / out,
+                              progress=False)  # fmt: skip
+        return {method.name: train.fp for method, _, train, *_ in plan.runs}
+
+    base = train_fps("a")
+    mixed = train_fps("b", method_overrides={"vpt": {"pseudo_ratio": 1.0}})
+    assert mixed["bc"] == base["bc"] and mixed["vpt"] != base["vpt"]
+    with pytest.raises(ValueError, match=r"method_overrides names \['dp'\], which this benchmark does not run"):
+        train_fps("c", method_overrides={"dp": {"unet_width": 32}})
+    with pytest.raises(ValueError, match="pseudo_ratio"):  # a field the method's config lacks, before any output
+        train_fps("d", method_overrides={"bc": {"pseudo_ratio": 1.0}})
+    with pytest.raises(ValueError, match="must map method names to dicts"):
+        benchmark_config("tiny", method_overrides={"vpt": 1.0})
+    assert not (tmp_path / "c").exists() and not (tmp_path / "d").exists()
+
+
 @pytest.mark.e2e
 def test_tiny_benchmark_runs_vpt_and_r3m_and_restores_their_stages(videos, tmp_path):
     store = tmp_path / "results"

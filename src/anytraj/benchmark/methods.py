@@ -11,7 +11,7 @@ section 4.3 are generated from the benchmark config.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from anytraj.policies import available_policies, policy_needs, policy_spec
@@ -80,10 +80,15 @@ def ablation_methods(cfg: Any) -> list[Method]:
 
 
 def methods_for(cfg: Any) -> list[Method]:
-    """The methods `cfg.methods` names (default ATM and BC), then the requested ablation variants."""
+    """The methods `cfg.methods` names (default ATM and BC), then the requested ablation variants; each with the
+    config fields `cfg.method_overrides` gives it (e.g. {"vpt": {"pseudo_ratio": 1.0}}) after its own."""
     methods = [method_by_name(name) for name in cfg.methods]
     methods += ablation_methods(cfg)
     names = [m.name for m in methods]
     if len(set(names)) != len(names):
         raise ValueError(f"methods {names} name a method twice")
-    return methods
+    given = getattr(cfg, "method_overrides", None) or {}
+    unknown = sorted(set(given) - set(names))
+    if unknown:
+        raise ValueError(f"method_overrides names {unknown}, which this benchmark does not run (methods: {names})")
+    return [replace(m, overrides=m.overrides + tuple(given.get(m.name, {}).items())) for m in methods]

@@ -100,6 +100,9 @@ class BenchmarkConfig:
     policy_preset: str = "small"
     # Policy config fields for every method (a method's own overrides win), e.g. {"frame_history": 2}.
     policy_overrides: dict[str, Any] = field(default_factory=dict)
+    # Policy config fields for one method each, after its own, e.g. {"vpt": {"pseudo_ratio": 1.0}} (part of that
+    # method's fingerprints, not of the protocol).
+    method_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     # 600 x 32 = ~2 passes over mw10's 100 labeled episodes: ~6 min per policy here (49 samples/s);
     # with two policies per seed and 15 min per 200-episode evaluation, a seed costs ~45 min.
     policy_max_steps: int = 600
@@ -166,6 +169,11 @@ class BenchmarkConfig:
             raise ValueError(f"BenchmarkConfig.early_stop_min_delta must be in [0, 1), got {self.early_stop_min_delta}")
         if self.precision not in FIXED_PRECISIONS:
             raise ValueError(f"BenchmarkConfig.precision must be one of {FIXED_PRECISIONS}, got {self.precision!r}")
+        if not isinstance(self.method_overrides, dict) or not all(
+            isinstance(v, dict) for v in self.method_overrides.values()
+        ):
+            raise ValueError(f"BenchmarkConfig.method_overrides must map method names to dicts of policy config "
+                             f"fields, got {self.method_overrides!r}")  # fmt: skip
         if not isinstance(self.tracker_params, dict):
             raise ValueError(f"BenchmarkConfig.tracker_params must be a dict, got {self.tracker_params!r}")
         from anytraj.tracking.annotate import check_tracker
