@@ -13,6 +13,7 @@ than s2 is in the embedding (chance: 0.5), next to the same for the untrained en
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -152,14 +153,9 @@ def time_contrastive_accuracy(
 
 
 @torch.no_grad()
-def held_out_loss(model: R3MModel, text_cfg: TextEncoderConfig, dataset: Path, demos: list[str], views: list[str],
-                  batch_size: int = 64, seed: int = 0) -> float:  # fmt: skip
-    """The R3M objective on held-out videos, each with one fixed triplet (and shift) drawn from `seed`, in fixed
-    batches (the other videos of a batch are the negatives): the same number for the same weights."""
-    with Dataset(dataset) as ds:
-        instructions = sorted({str(ds.attrs(d)["instruction"]) for d in demos})
-    embeddings = embed_instructions(instructions, text_cfg)
-    videos = R3MVideoDataset(dataset, demos, views, embeddings, seed=seed)
+def held_out_loss(model: R3MModel, videos: R3MVideoDataset, batch_size: int = 64) -> float:
+    """The R3M objective on held-out `videos` at epoch 0 of their seed (one fixed triplet and shift each), in
+    fixed batches (the other videos of a batch are the negatives): the same number for the same weights."""
     was_training = model.training
     model.eval()
     total, count = 0.0, 0
@@ -177,15 +173,20 @@ def held_out_validation(dataset: Path) -> Callable[[Path], dict[str, float]]:
     accuracy}: the converge rule's validation of the pre-training."""
     with Dataset(dataset) as ds:
         held_out, views = held_out_videos(ds), ds.views()
+        instructions = sorted({str(ds.attrs(d)["instruction"]) for d in held_out})
     if not held_out:
         raise ValueError(f"{dataset}: no held-out (valid) videos to validate R3M's pre-training on, which the "
                          "converge budget rule needs")  # fmt: skip
+    videos: dict[str, R3MVideoDataset] = {}  # text encoder -> the held-out videos: embedded once per run
 
     def validate(checkpoint: Path) -> dict[str, float]:
         model, meta = load_r3m(checkpoint)
+        key = json.dumps(meta["text_encoder"], sort_keys=True)
+        if key not in videos:
+            embeddings = embed_instructions(instructions, TextEncoderConfig(**meta["text_encoder"]))
+            videos[key] = R3MVideoDataset(dataset, held_out, views, embeddings, seed=0)
         accuracy = time_contrastive_accuracy(model, dataset, held_out, views)
-        loss = held_out_loss(model, TextEncoderConfig(**meta["text_encoder"]), dataset, held_out, views)
-        return {"loss": loss, "accuracy": accuracy["accuracy"]}
+        return {"loss": held_out_loss(model, videos[key]), "accuracy": accuracy["accuracy"]}
 
     return validate
 
@@ -200,8 +201,7 @@ def stage_config(budget: StageBudget) -> dict[str, Any]:
     (here, without native bf16, convolutions in bf16 autocast ran ~5x slower than in fp32)."""
     rule = budget.converge
     steps = min(budget.pretrain_steps or MAX_STEPS, MAX_STEPS)
-    length = {"max_steps": steps} if rule is None else {**rule.train_fields(MAX_EPOCHS),
-                                                        "eval_every_epochs": VALID_EVERY_EPOCHS}  # fmt: skip
+    length = {"max_steps": steps} if rule is None else rule.train_fields(MAX_EPOCHS, VALID_EVERY_EPOCHS)
     train_cfg = TrainConfig(out_dir="", **length, batch_size=budget.pretrain_batch_size, lr=budget.pretrain_lr,
                             warmup_epochs=budget.pretrain_warmup_epochs, precision="fp32", seed=0)  # fmt: skip
     config = {"preset": "small", "model": r3m_config_from_preset("small").to_dict(),

@@ -16,6 +16,7 @@ PNG strip and an mp4 of generated next to real frames inside the exported checkp
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -190,11 +191,15 @@ def held_out_validation(dataset: Path) -> Callable[[Path], dict[str, float]]:
         raise ValueError(f"{dataset}: no held-out (valid) videos to validate the video model on, which the converge "
                          "budget rule needs")  # fmt: skip
 
+    clips: dict[str, VideoClipDataset] = {}  # (text encoder, model shape) -> the held-out clips: made once per run
+
     def validate(checkpoint: Path) -> dict[str, float]:
         model, meta = load_checkpoint(checkpoint, expected_type=MODEL_TYPE)
-        embeddings = embed_instructions(instructions, TextEncoderConfig(**meta["text_encoder"]))
-        clips = VideoClipDataset(dataset, held_out, model.config, embeddings, seed=0)  # epoch 0: fixed clips
-        return held_out_loss(model, clips)
+        key = json.dumps([meta["text_encoder"], model.config.to_dict()], sort_keys=True)
+        if key not in clips:
+            embeddings = embed_instructions(instructions, TextEncoderConfig(**meta["text_encoder"]))
+            clips[key] = VideoClipDataset(dataset, held_out, model.config, embeddings, seed=0)  # epoch 0: fixed
+        return held_out_loss(model, clips[key])
 
     return validate
 
@@ -417,8 +422,7 @@ def stage_config(kind: str, budget: StageBudget) -> dict[str, Any]:
     are emulated and slower)."""
     rule = budget.converge
     steps = min(budget.pretrain_steps or MAX_STEPS, MAX_STEPS)
-    length = {"max_steps": steps} if rule is None else {**rule.train_fields(MAX_EPOCHS),
-                                                        "eval_every_epochs": VALID_EVERY_EPOCHS}  # fmt: skip
+    length = {"max_steps": steps} if rule is None else rule.train_fields(MAX_EPOCHS, VALID_EVERY_EPOCHS)
     train_cfg = TrainConfig(out_dir="", **length, batch_size=min(budget.pretrain_batch_size, MAX_BATCH),
                             lr=budget.pretrain_lr, warmup_steps=max(1, steps // 20), grad_clip=1.0, weight_decay=0.0,
                             precision="fp32", seed=0)  # fmt: skip
