@@ -93,8 +93,8 @@ def tiny_train_config():
 @pytest.fixture(scope="session")
 def tiny_policies(tiny_dataset, tiny_tracks, tiny_train_config, tmp_path_factory) -> dict:
     """A tiny track transformer and the ATM and BC policies trained on it for 4 steps: their run folders."""
+    from anytraj.models.training_track_transformer import train_track_transformer
     from anytraj.policies import train_policy
-    from anytraj.training.track_transformer import train_track_transformer
 
     root = tmp_path_factory.mktemp("policy")
     tt = train_track_transformer(tiny_dataset, tiny_train_config(root / "tt", 4), model_overrides=TINY_TT)

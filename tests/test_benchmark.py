@@ -9,11 +9,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from anytraj.benchmark.pipeline import ABLATIONS, BenchmarkConfig, benchmark_config, methods_for, run_benchmark
+from anytraj.benchmark.pipeline import BenchmarkConfig, benchmark_config, methods_for, run_benchmark
 from anytraj.benchmark.stages import StageRunner
 from anytraj.cli import main
 from anytraj.data.format import Dataset
 from anytraj.policies import load_policy
+from anytraj.policies.ablations import registered_ablations
 from anytraj.training.distributed import DistEnv
 
 
@@ -66,7 +67,7 @@ def test_config_errors():
         benchmark_config("tiny", epochs=3)
     with pytest.raises(ValueError, match="labeled_per_task"):
         BenchmarkConfig(episodes_per_task=5, labeled_per_task=6)
-    names = [m.name for m in methods_for(BenchmarkConfig(ablations=list(ABLATIONS)))]
+    names = [m.name for m in methods_for(BenchmarkConfig(ablations=registered_ablations()))]
     assert names[:2] == ["atm", "bc"] and len(names) == len(set(names)) == 11  # videos: atm_own/other_videos
 
 
@@ -336,7 +337,7 @@ def test_the_committed_mw10_results_are_current_and_extendable(tmp_path):
             current += 1
     assert current == len(store.entries())  # no stored entry is stale (a method still running has none yet)
     assert store.upstream("track_transformer", plan.upstream["track_transformer"].fp) is not None
-    assert store.upstream("track_eval", plan.track_eval.fp) is not None
+    assert store.upstream("track_eval", plan.evaluations["track_eval"].fp) is not None
     for kind, step in plan.upstream.items():  # every other stored pre-training stage is today's too
         if store.upstream_dir(kind).exists():
             assert store.upstream(kind, step.fp) is not None, kind

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from anytraj.benchmark.pipeline import benchmark_config, plan_benchmark, run_benchmark
+from anytraj.models.training_track_transformer import train_track_transformer
 from anytraj.training.config import TrainConfig
-from anytraj.training.track_transformer import train_track_transformer
 
 pytestmark = pytest.mark.e2e  # end to end: `make test-fast` leaves these out
 

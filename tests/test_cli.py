@@ -15,7 +15,7 @@ COMMANDS = [
     ["tasks"], ["collect"], ["info"], ["annotate"], ["import-videos"], ["train-tracks"], ["train-policy"],
     ["eval"], ["eval-offline"], ["eval-tracks"], ["benchmark"], ["cross-embodiment"], ["viz"], ["viz", "tracks"], ["viz", "predict"],
     ["viz", "attention"], ["bench"], ["bench", "collect"], ["bench", "tracking"], ["bench", "tracks"],
-    ["bench", "policy"], ["bench", "unipi"], ["bench", "training"], ["export-lerobot"], ["import-lerobot"], ["import-libero"], ["serve"], ["report"], ["supersede"],
+    ["bench", "policy"], ["bench", "unipi"], ["bench", "training"], ["export-lerobot"], ["import-lerobot"], ["import-libero"], ["serve"], ["report"], ["supersede"], ["train-upstream"],
 ]  # fmt: skip
 
 
@@ -41,8 +41,8 @@ def test_every_command_has_help(command, capsys):
 
 
 def test_help_shows_the_effective_training_defaults_and_the_registered_policies(capsys):
+    from anytraj.models.training_track_transformer import TRACK_TRAIN_DEFAULTS
     from anytraj.policies import POLICY_TRAIN_DEFAULTS, available_policies
-    from anytraj.training.track_transformer import TRACK_TRAIN_DEFAULTS
 
     with pytest.raises(SystemExit):
         main(["train-tracks", "--help"])

@@ -232,7 +232,7 @@ def test_the_committed_cross_embodiment_results_are_current_and_extendable(tmp_p
     assert "track_transformer" in stored
     for kind in stored:
         assert store.upstream(kind, plan.upstream[kind].fp) is not None, kind
-    assert store.upstream("track_eval", plan.track_eval.fp) is not None  # the held-out track error
+    assert store.upstream("track_eval", plan.evaluations["track_eval"].fp) is not None  # the held-out track error
     planned = {(m.name, seed): (evaluation, offline) for m, seed, _, evaluation, offline in plan.runs}
     entries = store.entries()
     assert entries, f"{results} holds no entry"

@@ -73,9 +73,9 @@ class Workspace:
 
 @pytest.fixture(scope="module")
 def sources(tiny_dataset, tiny_tracks, tmp_path_factory) -> Sources:
+    from anytraj.models.training_track_transformer import train_track_transformer
     from anytraj.policies import train_policy
     from anytraj.training.config import TrainConfig
-    from anytraj.training.track_transformer import train_track_transformer
 
     root = tmp_path_factory.mktemp("fuzz_ckpts")
 
@@ -1024,7 +1024,7 @@ def _failing_training(monkeypatch, module: str) -> None:
 @pytest.mark.parametrize("command", ["train-tracks", "train-policy"])
 def test_a_failed_training_run_removes_only_what_it_made(command, sources, tmp_path, monkeypatch, capsys):
     ws = Workspace(tmp_path, sources)
-    _failing_training(monkeypatch, {"train-tracks": "anytraj.training.track_transformer",
+    _failing_training(monkeypatch, {"train-tracks": "anytraj.models.training_track_transformer",
                                     "train-policy": "anytraj.policies.factory"}[command])  # fmt: skip
 
     def argv(out: Path) -> list[str]:

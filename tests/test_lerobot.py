@@ -298,9 +298,9 @@ def strip_to_plain_lerobot(root) -> None:
 
 @pytest.mark.e2e
 def test_an_imported_action_free_lerobot_dataset_is_annotated_and_trained_on(tiny_dataset, tiny_train_config, tmp_path):
+    from anytraj.models.training_track_transformer import train_track_transformer
     from anytraj.tracking.annotate import AnnotateConfig, annotate
     from anytraj.tracking.sampling import SamplingConfig
-    from anytraj.training.track_transformer import train_track_transformer
 
     root = tmp_path / "plain"
     export_lerobot(tiny_dataset, root, with_tracks=False, progress=False)

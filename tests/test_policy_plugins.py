@@ -3,6 +3,7 @@ real env; a toy policy registered here runs the tiny benchmark end to end withou
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -12,15 +13,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
 from anytraj.config_io import dataclass_from_dict
 from anytraj.envs import make
+from anytraj.models.training_track_transformer import train_track_transformer
 from anytraj.policies import (
     Policy,
     PolicyNeeds,
     available_policies,
+    labeled_demos,
     load_policy,
     make_policy,
     policy_config,
@@ -31,8 +35,16 @@ from anytraj.policies import (
     unregister_policy,
 )
 from anytraj.policies.factory import training_data
+from anytraj.policies.upstream import (
+    StageBudget,
+    StageEvaluation,
+    UpstreamRun,
+    UpstreamStage,
+    chosen_checkpoint,
+    register_upstream,
+    unregister_upstream,
+)
 from anytraj.training.config import TrainConfig
-from anytraj.training.track_transformer import train_track_transformer
 
 
 def tiny_preset(name: str) -> str:
@@ -158,6 +170,7 @@ class ConstantConfig:
     """One learned action for every observation."""
 
     action_dim: int = 4
+    from_upstream: bool = False  # start from the toy upstream stage's mean action
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -191,12 +204,20 @@ class ConstantPolicy(Policy):
         return loss, {"loss": loss.item()}
 
     @classmethod
+    def needs(cls, config: ConstantConfig) -> PolicyNeeds:
+        return PolicyNeeds(upstream=(TOY_KIND,) if config.from_upstream else ())
+
+    @classmethod
     def build_training(cls, make_config, data, upstream):
         from anytraj.data.format import Dataset
 
         with Dataset(data.dataset) as ds:
             actions = np.concatenate([data.action_norm.normalize(ds.episode(d, keys=[]).actions) for d in data.demos])
-        return cls(make_config()), _Actions(actions), {}
+        policy = cls(make_config())
+        if policy.config.from_upstream:  # the stage's mean action, normalized, as the starting point
+            mean = load_file(str(upstream[TOY_KIND] / "model.safetensors"))["mean_action"].numpy()
+            policy.action.data = torch.from_numpy(data.action_norm.normalize(mean).astype(np.float32))
+        return policy, _Actions(actions), {}
 
     def reset(self, instruction: str) -> None:
         pass
@@ -213,6 +234,50 @@ def constant_policy():
     unregister_policy("constant")
 
 
+# -- a toy upstream stage of the toy policy's, registered by this test only --------------------------
+
+TOY_KIND = "toy_mean_action"
+
+
+def _toy_stage_config(budget: StageBudget) -> dict:
+    return {"labeled_per_task": budget.labeled_per_task}
+
+
+def _toy_stage_run(run: UpstreamRun) -> dict:
+    """The mean action of each task's first labeled episodes, saved as a checkpoint folder."""
+    from anytraj.data.format import Dataset
+
+    with Dataset(run.dataset) as ds:
+        labeled = labeled_demos(ds, run.config["labeled_per_task"])
+        actions = np.concatenate([ds.episode(d, keys=[]).actions for d in labeled])
+    folder = run.run_dir / "last"
+    folder.mkdir(parents=True, exist_ok=True)
+    save_file({"mean_action": torch.from_numpy(actions.mean(0).astype(np.float32))}, str(folder / "model.safetensors"))
+    (folder / "config.json").write_text(json.dumps({"model_type": TOY_KIND}))
+    return {"metrics": {"labeled frames": len(actions)}, "note": "the toy stage"}
+
+
+def _toy_evaluation_run(checkpoint: Path, dataset: Path, config: dict) -> dict:
+    """The stored mean action's error on the held-out split's actions (none here: a finite number or None)."""
+    mean = load_file(str(checkpoint / "model.safetensors"))["mean_action"].numpy()
+    return {"split": config["split"], "results": {"mean action norm": float(np.linalg.norm(mean))}}
+
+
+@pytest.fixture
+def toy_upstream(constant_policy):
+    register_upstream(UpstreamStage(
+        kind=TOY_KIND, description="the labeled episodes' mean action (a test's toy stage)",
+        config=_toy_stage_config, run=_toy_stage_run, checkpoint=chosen_checkpoint,
+        evaluation=StageEvaluation(name="toy_eval", config=lambda budget, split: {"split": split},
+                                   run=_toy_evaluation_run, results_key="toy_mean_action_eval"),
+    ))  # fmt: skip
+    register_policy("constant_from_mean", ConstantPolicy, model_type="constant", fixed={"from_upstream": True},
+                    description="the toy policy started from the toy stage's mean action")  # fmt: skip
+    yield TOY_KIND
+    unregister_policy("constant_from_mean")
+    unregister_upstream(TOY_KIND)
+
+
 @pytest.mark.e2e
 def test_a_toy_policy_runs_the_tiny_benchmark(constant_policy, tmp_path):
     cfg = benchmark_config("tiny", methods=["constant", "bc"], seeds=1)
@@ -226,3 +291,24 @@ def test_a_toy_policy_runs_the_tiny_benchmark(constant_policy, tmp_path):
     assert "constant" in (tmp_path / "bench" / "report.md").read_text()
     policy = load_policy(tmp_path / "bench" / "policies" / "seed0" / "constant" / "last")
     assert isinstance(policy, ConstantPolicy)
+
+
+@pytest.mark.e2e
+def test_a_toy_policy_with_its_own_upstream_stage_runs_the_tiny_benchmark(toy_upstream, tmp_path):
+    """A new policy with a stage of its own is one registration each: the benchmark trains the stage, hands its
+    checkpoint to the policy, runs the evaluation it declares and reports both."""
+    cfg = benchmark_config("tiny", methods=["constant_from_mean"], seeds=1)
+    out = tmp_path / "bench"
+    results = run_benchmark(cfg, out, progress=False)
+    stages = {s["name"] for s in results["stages"]}
+    assert {TOY_KIND, "toy_eval", "seed0/constant_from_mean/train"} <= stages
+    assert "track_transformer" not in stages
+    assert results["toy_mean_action_eval"]["mean action norm"] > 0  # the declared evaluation, under its key
+    assert results["pretraining"][TOY_KIND]["summary"]["metrics"]["labeled frames"] > 0
+    entry = json.loads((out / "upstream" / TOY_KIND / "entry.json").read_text())
+    assert entry["checkpoint_dir"] == "last"
+    # a second run folder with the same results folder restores the stage instead of training it
+    again = run_benchmark(dataclasses.replace(cfg, results=str(out)), tmp_path / "again", progress=False)
+    restored = {s["name"]: s for s in again["stages"]}
+    assert restored[TOY_KIND]["source"] == "results" or restored[TOY_KIND]["skipped"]
+    assert (tmp_path / "again" / TOY_KIND / "last" / "model.safetensors").exists()

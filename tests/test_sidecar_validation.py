@@ -133,7 +133,7 @@ def test_a_sidecar_claiming_unwritten_tracks_is_refused_before_reading(copies):
 
 
 def test_eval_tracks_refuses_an_all_invisible_sidecar_instead_of_scoring_zero(copies):
-    from anytraj.evaluation.track_prediction import evaluate_track_model
+    from anytraj.models.evaluation_track_transformer import evaluate_track_model
 
     dataset, tracks = copies
     with h5py.File(tracks, "a") as f:

@@ -11,11 +11,11 @@ import torch
 
 from anytraj.cli import main
 from anytraj.data.format import Dataset
-from anytraj.evaluation.track_prediction import displacement_errors, evaluate_track_model
+from anytraj.models.evaluation_track_transformer import displacement_errors, evaluate_track_model
+from anytraj.models.training_track_transformer import load_track_transformer, train_track_transformer
 from anytraj.text.encoder import embed_instructions
 from anytraj.training.checkpoint import CheckpointError
 from anytraj.training.config import TrainConfig
-from anytraj.training.track_transformer import load_track_transformer, train_track_transformer
 
 TINY_MODEL = {"dim": 32, "depth": 1, "heads": 2, "dropout": 0.1}
 

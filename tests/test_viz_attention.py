@@ -112,7 +112,7 @@ def test_the_heat_map_lies_over_its_patch():
 
 @pytest.fixture(scope="module")
 def tt(tiny_dataset, tiny_tracks, tiny_train_config, tmp_path_factory):
-    from anytraj.training.track_transformer import train_track_transformer
+    from anytraj.models.training_track_transformer import train_track_transformer
 
     out = tmp_path_factory.mktemp("tt_attention")
     return str(train_track_transformer(tiny_dataset, tiny_train_config(out, 2), model_overrides=TINY_TT).last_path)

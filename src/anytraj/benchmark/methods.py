@@ -5,32 +5,25 @@ the upstream stages it is built on.
 
 reads "ATM, whose track transformer comes from the stage `track_transformer_nomask` instead of the
 default one". `--methods atm,bc,constant` picks methods by name: a name defined here, or any
-registered policy (then the method is that policy with its defaults). The ablations of the paper's
-section 4.3 are generated from the benchmark config.
+registered policy (then the method is that policy with its defaults). The ablations (the paper's
+section 4.3) are groups of variants their plug-ins register (`anytraj.policies.ablations`; ATM's in
+policies/atm/ablations.py), generated from the benchmark config.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, replace
 from typing import Any
 
 from anytraj.policies import available_policies, policy_needs, policy_spec
-
-# Ablation groups (paper section 4.3); each adds methods that reuse every shared stage.
-ABLATIONS = ("labeled", "track_length", "masking", "fusion", "videos")
+from anytraj.policies.ablations import Variant, ablation_variants, registered_ablations
 
 
 @dataclass(frozen=True)
-class Method:
-    """One policy variant: its name in results.json and how it is built."""
-
-    name: str
-    policy: str  # a registered policy name (`anytraj.policies.available_policies()`)
-    description: str = ""
-    overrides: tuple[tuple[str, Any], ...] = ()  # policy config fields
-    labeled_per_task: int | None = None  # None: the benchmark's labeled_per_task
-    # (kind, stage) pairs: where a needed upstream kind comes from when not from the stage of the same name
-    upstream: tuple[tuple[str, str], ...] = ()
+class Method(Variant):
+    """One policy variant (`anytraj.policies.ablations.Variant`: name, policy, overrides, labeled demos, upstream
+    sources) as the benchmark runs it."""
 
     def upstream_stages(self, preset: str, shared_overrides: dict[str, Any] | None = None) -> dict[str, str]:
         """kind -> stage name of every upstream stage this method's policy needs (with the benchmark's
@@ -52,31 +45,10 @@ def method_by_name(name: str) -> Method:
 
 
 def ablation_methods(cfg: Any) -> list[Method]:
-    """The variants of the ablation groups `cfg.ablations` asks for (ATM and BC based)."""
-    methods = []
-    if "labeled" in cfg.ablations:
-        for n in cfg.ablation_labeled:
-            methods.append(Method(f"atm_labeled{n}", "atm", f"ATM with {n} labeled demos per task", labeled_per_task=n))
-            methods.append(Method(f"bc_labeled{n}", "bc", f"BC with {n} labeled demos per task", labeled_per_task=n))
-    if "track_length" in cfg.ablations:
-        for n in cfg.ablation_track_lengths:
-            methods.append(Method(f"atm_track{n}", "atm", f"ATM given the first {n} of 16 track steps",
-                                  overrides=(("track_length", n),)))  # fmt: skip
-    if "masking" in cfg.ablations:
-        methods.append(Method("atm_nomask", "atm", "ATM whose track transformer was trained without image masking",
-                              upstream=(("track_transformer", "track_transformer_nomask"),)))  # fmt: skip
-    if "fusion" in cfg.ablations:
-        methods.append(Method("atm_early", "atm", "ATM, tracks only as spatial tokens (early fusion)",
-                              overrides=(("late_fusion", False),)))  # fmt: skip
-        methods.append(Method("atm_late", "atm", "ATM, tracks only at the action head (late fusion)",
-                              overrides=(("early_fusion", False),)))  # fmt: skip
-    if "videos" in cfg.ablations:  # which videos the track transformer learns from (paper section 4.2)
-        methods.append(Method("atm_own_videos", "atm", "ATM whose track transformer saw only the evaluated tasks' "
-                              "videos", upstream=(("track_transformer", "track_transformer_own_videos"),)))  # fmt: skip
-        methods.append(Method("atm_other_videos", "atm", "ATM whose track transformer saw only the other tasks' "
-                              "videos (e.g. another arm's)",
-                              upstream=(("track_transformer", "track_transformer_other_videos"),)))  # fmt: skip
-    return methods
+    """The variants of the ablation groups `cfg.ablations` asks for, as their plug-ins declare them, in the groups'
+    registration order."""
+    groups = [g for g in registered_ablations() if g in cfg.ablations]
+    return [Method(**dataclasses.asdict(v)) for group in groups for v in ablation_variants(group, cfg)]
 
 
 def methods_for(cfg: Any) -> list[Method]:

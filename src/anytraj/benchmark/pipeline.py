@@ -42,13 +42,13 @@ from typing import Any
 from anytraj.atomic import copy_folder, write_json_atomic
 from anytraj.benchmark.claims import claim
 from anytraj.benchmark.health import assemble_health
-from anytraj.benchmark.methods import ABLATIONS, Method, method_by_name, methods_for
+from anytraj.benchmark.methods import Method, method_by_name, methods_for
 from anytraj.benchmark.stages import FINGERPRINT_SCHEMA, StageRunner, fingerprint
 from anytraj.benchmark.store import MAX_STORED_CHECKPOINT_BYTES, ResultsStore, without_superseded
 from anytraj.config_io import dataclass_from_dict
 from anytraj.envs.factory import DEFAULT_ENV
-from anytraj.policies.upstream import ConvergeRule, StageBudget
-from anytraj.training.config import TrainConfig
+from anytraj.policies.ablations import registered_ablations
+from anytraj.policies.upstream import ConvergeRule, StageBudget, UpstreamRun, registered_upstream, upstream_stage
 from anytraj.training.precision import FIXED_PRECISIONS, pinned_precision
 from anytraj.workers import check_backend, map_unordered
 
@@ -150,9 +150,9 @@ class BenchmarkConfig:
             raise ValueError("BenchmarkConfig.methods is empty: name at least one method (e.g. atm,bc)")
         for name in self.methods:
             method_by_name(name)  # an unknown name fails here, before anything is written
-        unknown = sorted(set(self.ablations) - set(ABLATIONS))
+        unknown = sorted(set(self.ablations) - set(registered_ablations()))
         if unknown:
-            raise ValueError(f"unknown ablation(s) {unknown}; expected some of {list(ABLATIONS)}")
+            raise ValueError(f"unknown ablation(s) {unknown}; expected some of {registered_ablations()}")
         for name in ("episodes_per_task", "seeds", "eval_episodes", "horizon", "policy_max_steps", "workers"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"BenchmarkConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -359,7 +359,7 @@ class Plan:
     data: Step
     split: str
     upstream: dict[str, Step]  # stage name -> step
-    track_eval: Step | None
+    evaluations: dict[str, Step]  # name -> the held-out evaluation a trained upstream stage declares
     runs: list[tuple[Method, int, Step, Step, Step]]  # (method, seed, train, eval, offline) in run order
     protocol: str
 
@@ -380,10 +380,10 @@ def plan_benchmark(
     methods = methods_for(cfg)
     stages = upstream_stages(cfg)
     # The annotated dataset is every method's data step (so a method's fingerprints do not depend on which
-    # others run beside it); only a benchmark given its track transformer, with no other trained on
-    # tracks, skips the annotation.
-    trained_on_tracks = [s for s in stages if s in UPSTREAM_STAGES and not _given_tracks(cfg, s)]
-    with_tracks = not cfg.tracks_checkpoint or bool(trained_on_tracks)
+    # others run beside it); only a benchmark given a trained stage (e.g. its track transformer), with no
+    # other stage trained on tracks, skips the annotation.
+    trained_on_tracks = [s for s in stages if upstream_stage(s).reads_tracks and not _given_checkpoint(cfg, s)]
+    with_tracks = not _given_fields(cfg) or bool(trained_on_tracks)
     dataset, data, split = _data_steps(cfg, out, tasks, progress, with_tracks=with_tracks)
     if cfg.converges and split == "all":
         raise ValueError(f"budget 'converge' chooses checkpoints on held-out episodes, and {dataset} has no "
@@ -392,9 +392,11 @@ def plan_benchmark(
     upstream: dict[str, Step] = {}
     for stage in stages:
         upstream[stage] = _upstream_step(cfg, out, store, dataset, data, stage, progress)
-    track_eval = None
-    if "track_transformer" in upstream and not _given_tracks(cfg, "track_transformer"):
-        track_eval = _track_eval_step(cfg, out, store, dataset, upstream["track_transformer"], split)
+    evaluations = {}  # the held-out evaluations the trained stages declare (the track transformer's track error)
+    for stage, step in upstream.items():
+        if upstream_stage(stage).evaluation is not None and not _given_checkpoint(cfg, stage):
+            evaluation = _evaluation_step(cfg, out, store, dataset, step, split)
+            evaluations[evaluation.name] = evaluation
     # The main methods over every seed first (a cut-short run still answers the main question), then the ablations
     main = len(cfg.methods)
     order = [(m, s) for m in methods for s in range(cfg.seeds)]
@@ -405,7 +407,7 @@ def plan_benchmark(
         evaluation = _eval_step(cfg, out, store, method, seed, tasks, train, progress, log)
         offline = _offline_step(cfg, out, store, dataset, method, seed, train, split)
         runs.append((method, seed, train, evaluation, offline))
-    return Plan(methods, dataset, data, split, upstream, track_eval, runs, protocol_fingerprint(cfg, data))
+    return Plan(methods, dataset, data, split, upstream, evaluations, runs, protocol_fingerprint(cfg, data))
 
 
 def run_benchmark(
@@ -446,14 +448,14 @@ def _run_plan(
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "benchmark.json", cfg.to_dict())
     graph = Graph(runner, claims=store.root)
-    if plan.track_eval is not None:
-        graph.ensure(plan.track_eval)
+    for step in plan.evaluations.values():
+        graph.ensure(step)
     planned = {(m.name, seed): evaluation.fp for m, seed, _, evaluation, _ in plan.runs}
     notes = []
-    if cfg.tracks_checkpoint:
-        notes.append(f"The track transformer was not trained in this run: it is `{cfg.tracks_checkpoint}` "
-                     "(tracks_checkpoint). Its held-out track error is not evaluated here: which videos it was "
-                     "trained on is not known to this run.")  # fmt: skip
+    for field_name, path in _given_fields(cfg).items():
+        notes.append(f"{_given_stage(field_name)} was not trained in this run: it is `{path}` ({field_name}). "
+                     "Its held-out evaluation is not run here: which videos it was trained on is not known to "
+                     "this run.")  # fmt: skip
 
     def report() -> dict:  # rewritten after every entry: a run cut short still has a report
         return write_results(cfg, out, runner, plan.methods, command, store, planned, plan.protocol, notes,
@@ -664,29 +666,17 @@ def _recorded_annotate_config(sidecar: Path, dataset: Path, bench: BenchmarkConf
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
-# Upstream stages by name -> track transformer overrides (every upstream kind a policy needs so far is a
-# track transformer). A method may take its track transformer from another of them (the masking ablation).
-UPSTREAM_STAGES: dict[str, dict[str, Any]] = {
-    "track_transformer": {},
-    "track_transformer_nomask": {"mask_ratio": 0.0},
-    "track_transformer_own_videos": {},
-    "track_transformer_other_videos": {},
-}
-# Track transformers trained on part of the dataset's videos (the videos ablation): those of the evaluated
-# tasks only, or those of the dataset's other tasks only (e.g. another arm doing the same task).
-VIDEO_SUBSETS: dict[str, str] = {"track_transformer_own_videos": "evaluated", "track_transformer_other_videos": "other"}
-
-
 def video_tasks(cfg: BenchmarkConfig, subset: str) -> list[str]:
-    """The tasks whose videos a VIDEO_SUBSETS stage trains on: the evaluated ones, or the given dataset's others."""
+    """The tasks whose videos a stage of `UpstreamStage.videos` `subset` trains on: the evaluated ones, or the
+    given dataset's others."""
     from anytraj.data.format import Dataset
 
     evaluated = cfg.task_list()
     if subset == "evaluated":
         return evaluated
     if cfg.dataset is None:
-        raise ValueError("the videos ablation (track transformer on other tasks' videos) needs --dataset: a dataset "
-                         "holding videos of tasks besides the evaluated ones (e.g. `anytraj cross-embodiment` makes one)")  # fmt: skip
+        raise ValueError("a stage on other tasks' videos (the videos ablation) needs --dataset: a dataset holding "
+                         "videos of tasks besides the evaluated ones (e.g. `anytraj cross-embodiment` makes one)")  # fmt: skip
     with Dataset(cfg.dataset) as ds:
         others = sorted({str(ds.attrs(d)["task"]) for d in ds.demo_names} - set(evaluated))
     if not others:
@@ -698,19 +688,14 @@ def video_tasks(cfg: BenchmarkConfig, subset: str) -> list[str]:
 def _upstream_step(
     cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, data: Step, name: str, progress: bool
 ) -> Step:
-    """The stage that makes upstream `name`: a track transformer (UPSTREAM_STAGES), else the stage a policy
-    folder registered for that kind (`anytraj.policies.upstream`)."""
-    from anytraj.policies.upstream import registered_upstream
-
-    if name in VIDEO_SUBSETS:
-        tasks = video_tasks(cfg, VIDEO_SUBSETS[name])
-        return _track_step(cfg, out, store, dataset, data, name, progress, video_tasks=tasks)
-    if name in UPSTREAM_STAGES:
-        return _track_step(cfg, out, store, dataset, data, name, progress, **UPSTREAM_STAGES[name])
-    if name in registered_upstream():
-        return _registered_step(cfg, out, store, dataset, data, name, progress)
-    known = sorted([*UPSTREAM_STAGES, *registered_upstream()])
-    raise ValueError(f"no benchmark stage makes {name!r}; known upstream stages: {known}")
+    """The stage that makes upstream `name`, as its policy folder registered it (`anytraj.policies.upstream`):
+    trained, or the trained checkpoint the stage's `given_by` field names."""
+    if name not in registered_upstream():
+        raise ValueError(f"no benchmark stage makes {name!r}; known upstream stages: {registered_upstream()}")
+    spec = upstream_stage(name)
+    if _given_checkpoint(cfg, name):
+        return _given_step(spec, Path(_given_checkpoint(cfg, name)), out / name)
+    return _registered_step(cfg, out, store, dataset, data, name, progress)
 
 
 def stage_budget(cfg: BenchmarkConfig) -> StageBudget:
@@ -723,7 +708,8 @@ def stage_budget(cfg: BenchmarkConfig) -> StageBudget:
                        policy_batch_size=cfg.policy_batch_size, policy_lr=cfg.policy_lr,
                        pretrain_steps=cfg.tracks_max_steps, pretrain_epochs=cfg.tracks_epochs,
                        pretrain_batch_size=cfg.tracks_batch_size, pretrain_lr=cfg.tracks_lr,
-                       pretrain_warmup_epochs=cfg.tracks_warmup_epochs, converge=rule)  # fmt: skip
+                       pretrain_warmup_epochs=cfg.tracks_warmup_epochs, converge=rule,
+                       pretrain_preset=cfg.tracks_preset, held_out_stride=cfg.track_eval_stride)  # fmt: skip
 
 
 def _registered_step(
@@ -731,95 +717,79 @@ def _registered_step(
 ) -> Step:
     """A registered upstream stage: trained once (seed 0) into out/<name>, its checkpoint (when small) and
     summary stored in the results folder's upstream/<name>/ and restored from there when the fingerprint matches."""
-    from anytraj.policies.upstream import UpstreamRun, upstream_stage
-
     spec = upstream_stage(name)
     run_dir = out / name
     config = json.loads(json.dumps(spec.config(stage_budget(cfg))))  # as stored: tuples become lists
-    checkpoint = spec.checkpoint(run_dir)
-    files = {
-        "checkpoint": checkpoint,
-        "metrics.jsonl": run_dir / "metrics.jsonl",
-        "summary.json": run_dir / "summary.json",
-    }
+    if spec.videos is not None:  # only then: the other stages' fingerprints stay as they were
+        config["video_tasks"] = video_tasks(cfg, spec.videos)
+    metrics = {"metrics.jsonl": run_dir / "metrics.jsonl", "summary.json": run_dir / "summary.json"}
 
     def run(resume: bool) -> None:
         summary = spec.run(UpstreamRun(dataset, run_dir, config, resume=resume, progress=progress))
         write_json_atomic(run_dir / "summary.json", {"description": spec.description, "summary": summary})
-        stored = dict(files)
+        checkpoint = spec.checkpoint(run_dir)  # chosen now that it has trained (best/ or last/)
+        stored = {"checkpoint": checkpoint, **metrics}
         if (checkpoint / "model.safetensors").stat().st_size > MAX_STORED_CHECKPOINT_BYTES:
             stored.pop("checkpoint")  # too big to commit: only its fingerprint and summary are kept
         store.save_upstream(name, step.fp, stored, {"config": config, "date": date.today().isoformat(),
-                                                    "description": spec.description, "summary": summary})  # fmt: skip
+                                                    "description": spec.description, "summary": summary,
+                                                    "checkpoint_dir": checkpoint.relative_to(run_dir).as_posix()})  # fmt: skip
 
     def restore() -> bool:
-        return _restore_upstream_checkpoint(store, name, step.fp, files)
+        folder = store.upstream(name, step.fp)
+        if folder is None or not (folder / "checkpoint" / "model.safetensors").exists():
+            return False
+        # back where it was chosen from (entries stored before that was recorded: where the stage would choose now)
+        chosen = json.loads((folder / "entry.json").read_text()).get("checkpoint_dir")
+        store.restore_upstream(
+            name, {"checkpoint": run_dir / chosen if chosen else spec.checkpoint(run_dir), **metrics}
+        )
+        return True
 
     step = Step(name, _with_precision(cfg, config), [data], [run_dir], run, restore, claim=True)
     return step
-
-
-def _restore_upstream_checkpoint(store: ResultsStore, name: str, fp: str, files: dict[str, Path]) -> bool:
-    """Copy upstream stage `name`'s stored outputs to `files` when the results folder holds its checkpoint
-    under fingerprint `fp`; False when it does not (the stage then trains)."""
-    folder = store.upstream(name, fp)
-    if folder is None or not (folder / "checkpoint" / "model.safetensors").exists():
-        return False
-    store.restore_upstream(name, files)
-    return True
 
 
 def upstream_checkpoint(out: Path, stage: str) -> Path:
     """The checkpoint a policy gets from upstream stage `stage` of run folder `out`."""
-    from anytraj.policies.upstream import registered_upstream, upstream_stage
-
-    if stage not in UPSTREAM_STAGES and stage in registered_upstream():
-        return upstream_stage(stage).checkpoint(out / stage)
-    return track_checkpoint(out / stage)
+    return upstream_stage(stage).checkpoint(out / stage)
 
 
-def _track_step(
-    cfg: BenchmarkConfig,
-    out: Path,
-    store: ResultsStore,
-    dataset: Path,
-    data: Step,
-    name: str,
-    progress: bool,
-    video_tasks: list[str] | None = None,
-    **model_overrides: Any,
-) -> Step:
-    from anytraj.models.configuration_track_transformer import config_from_preset
-    from anytraj.training.track_transformer import track_train_config, train_track_transformer
+def train_upstream(
+    cfg: BenchmarkConfig, kind: str, out: str | Path, resume: bool = False, progress: bool = True
+) -> dict[str, Any]:
+    """Train upstream stage `kind` alone on `cfg.dataset` into `out`, with the config `cfg`'s benchmark would give
+    it (`anytraj train-upstream`), then the held-out evaluation it declares. Returns (and writes to
+    out/stage.json) {"kind", "description", "config", "checkpoint", "summary", "evaluation"} (the evaluation's
+    name; its results in out/<name>.json), and the evaluation's results under "evaluation_results"."""
+    from anytraj.data.splits import held_out_split
+    from anytraj.data.tracks_sidecar import sidecar_path
 
-    if not model_overrides and video_tasks is None and _given_tracks(cfg, name):
-        return _given_track_step(Path(cfg.tracks_checkpoint), out / name, name)
-    run_dir = out / name
-    train_cfg = track_train_config(run_dir, epochs=cfg.tracks_epochs, max_steps=cfg.tracks_max_steps,
-                                   batch_size=cfg.tracks_batch_size, lr=cfg.tracks_lr,
-                                   warmup_epochs=cfg.tracks_warmup_epochs, seed=0, progress=progress,
-                                   **_early_stop(cfg))  # fmt: skip
-    model = config_from_preset(cfg.tracks_preset, **model_overrides).to_dict()  # preset defaults included
-    config = {"preset": cfg.tracks_preset, "overrides": model_overrides, "model": model,
-              "train": _recorded_train_config(train_cfg)}  # fmt: skip
-    if video_tasks is not None:  # only then: the other stages' fingerprints stay as they were
-        config["video_tasks"] = list(video_tasks)
-    files = {"checkpoint": run_dir / "best", "metrics.jsonl": run_dir / "metrics.jsonl"}
-
-    def run(resume: bool) -> None:
-        resume = resume and (run_dir / "resume" / "training_state.pt").exists()
-        train_track_transformer(dataset, train_cfg, preset=cfg.tracks_preset, model_overrides=model_overrides,
-                                resume=resume, tasks=video_tasks)  # fmt: skip
-        stored = {"checkpoint": track_checkpoint(run_dir), "metrics.jsonl": run_dir / "metrics.jsonl"}
-        if (stored["checkpoint"] / "model.safetensors").stat().st_size > MAX_STORED_CHECKPOINT_BYTES:
-            stored.pop("checkpoint")  # too big to commit: only its fingerprint is kept
-        store.save_upstream(name, step.fp, stored, {"config": config, "date": date.today().isoformat()})
-
-    def restore() -> bool:
-        return _restore_upstream_checkpoint(store, name, step.fp, files)
-
-    step = Step(name, _with_precision(cfg, config), [data], [run_dir], run, restore, claim=True)
-    return step
+    if kind not in registered_upstream():
+        raise ValueError(f"unknown upstream stage {kind!r}; registered: {', '.join(registered_upstream())}")
+    if cfg.dataset is None or not Path(cfg.dataset).is_file():
+        raise FileNotFoundError(f"dataset {cfg.dataset}: no such file (expected an anytraj HDF5 dataset)")
+    spec, out, dataset = upstream_stage(kind), Path(out), Path(cfg.dataset)
+    if spec.reads_tracks and not sidecar_path(dataset).is_file():
+        raise FileNotFoundError(f"{sidecar_path(dataset)}: stage {kind!r} trains on point tracks, and {dataset} has "
+                                f"none: run `anytraj annotate {dataset}` first")  # fmt: skip
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise FileExistsError(f"--out {out} is not empty: pass --resume to continue that run, or another --out")
+    split = held_out_split(dataset)  # as the benchmark: "all" when nothing is held out (tiny datasets)
+    config = json.loads(json.dumps(spec.config(stage_budget(cfg))))
+    if spec.videos is not None:
+        config["video_tasks"] = video_tasks(cfg, spec.videos)
+    with pinned_precision(cfg.precision):
+        summary = spec.run(UpstreamRun(dataset, out, config, resume=resume, progress=progress))
+        checkpoint = spec.checkpoint(out)
+        evaluation = None
+        if spec.evaluation is not None:
+            evaluation = spec.evaluation.run(checkpoint, dataset, spec.evaluation.config(stage_budget(cfg), split))
+            write_json_atomic(out / f"{spec.evaluation.name}.json", evaluation)
+    record = {"kind": kind, "description": spec.description, "config": config, "checkpoint": str(checkpoint),
+              "summary": summary, "evaluation": spec.evaluation.name if evaluation is not None else None}  # fmt: skip
+    write_json_atomic(out / "stage.json", record)
+    return {**record, "evaluation_results": evaluation}
 
 
 def _early_stop(cfg: BenchmarkConfig) -> dict[str, Any]:
@@ -829,32 +799,33 @@ def _early_stop(cfg: BenchmarkConfig) -> dict[str, Any]:
     return {"early_stop_patience": cfg.early_stop_patience, "early_stop_min_delta": cfg.early_stop_min_delta}
 
 
-def _recorded_train_config(train_cfg: TrainConfig) -> dict[str, Any]:
-    """A stage's TrainConfig as its fingerprint records it: without the fields that do not change what it
-    computes (`to_dict` already leaves out early stopping when off)."""
-    return {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}
+def _given_checkpoint(cfg: BenchmarkConfig, stage: str) -> str | None:
+    """The trained checkpoint stage `stage` takes instead of training (the field its `given_by` names), or None."""
+    field_name = upstream_stage(stage).given_by
+    return getattr(cfg, field_name) if field_name else None
 
 
-def _given_tracks(cfg: BenchmarkConfig, stage: str) -> bool:
-    """Whether stage `stage` takes the user's `tracks_checkpoint` instead of training."""
-    return bool(cfg.tracks_checkpoint) and stage == "track_transformer"
+def _given_fields(cfg: BenchmarkConfig) -> dict[str, str]:
+    """field -> checkpoint of every stage-giving BenchmarkConfig field this config sets."""
+    fields = {upstream_stage(kind).given_by for kind in registered_upstream()} - {None}
+    return {f: getattr(cfg, f) for f in sorted(fields) if getattr(cfg, f)}
 
 
-def _given_track_step(source: Path, run_dir: Path, name: str) -> Step:
-    """The stage that copies a given track transformer into the run folder (as `best/`). Its fingerprint is
-    the checkpoint's content, not its path: the same weights fingerprint alike on every machine."""
+def _given_step(spec: Any, source: Path, run_dir: Path) -> Step:
+    """The stage that copies a given trained checkpoint into the run folder (as `best/`). Its fingerprint is the
+    checkpoint's content, not its path: the same weights fingerprint alike on every machine."""
     from anytraj.training.checkpoint import WEIGHTS_FILE, read_config
 
     weights = source / WEIGHTS_FILE
     if not weights.is_file():
         raise FileNotFoundError(
-            f"tracks_checkpoint {source}: expected a track transformer checkpoint folder (config.json + "
+            f"{spec.given_by} {source}: expected a {spec.model_type} checkpoint folder (config.json + "
             f"{WEIGHTS_FILE}); a relative path starts at the current folder ({Path.cwd()}). "
-            "`--set tracks_checkpoint=null` trains one instead"
+            f"`--set {spec.given_by}=null` trains one instead"
         )
     model_type = read_config(source).get("model_type")
-    if model_type != "track_transformer":
-        raise ValueError(f"tracks_checkpoint {source}: holds a {model_type!r} model, expected a track_transformer")
+    if spec.model_type is not None and model_type != spec.model_type:
+        raise ValueError(f"{spec.given_by} {source}: holds a {model_type!r} model, expected a {spec.model_type}")
     digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
 
     def run(resume: bool) -> None:
@@ -862,35 +833,31 @@ def _given_track_step(source: Path, run_dir: Path, name: str) -> Step:
         if not (target / WEIGHTS_FILE).exists():
             copy_folder(source, target)
 
-    return Step(name, {"given": digest}, [], [run_dir], run)
+    return Step(spec.kind, {"given": digest}, [], [run_dir], run)
 
 
-def track_checkpoint(run_dir: Path) -> Path:
-    """The best-validation checkpoint of a track transformer run; the last one when it had no validation split."""
-    return run_dir / "best" if (run_dir / "best" / "model.safetensors").exists() else run_dir / "last"
-
-
-def _track_eval_step(
-    cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, track: Step, split: str
+def _evaluation_step(
+    cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, stage: Step, split: str
 ) -> Step:
-    path = out / "track_eval.json"
+    """The held-out evaluation a stage declares (`UpstreamStage.evaluation`) of its checkpoint, stored in the
+    results folder's upstream/<evaluation name>/."""
+    spec = upstream_stage(stage.name)
+    evaluation = spec.evaluation
+    name = evaluation.name
+    path = out / f"{name}.json"
+    config = evaluation.config(stage_budget(cfg), split)
 
     def run(resume: bool) -> None:
-        from anytraj.evaluation.track_prediction import evaluate_checkpoint
-
-        checkpoint = track_checkpoint(out / "track_transformer")
-        write_json_atomic(path, evaluate_checkpoint(checkpoint, dataset, split, stride=cfg.track_eval_stride))
-        store.save_upstream("track_eval", step.fp, {"track_eval.json": path}, {"date": date.today().isoformat()})
+        write_json_atomic(path, evaluation.run(spec.checkpoint(out / stage.name), dataset, config))
+        store.save_upstream(name, step.fp, {path.name: path}, {"date": date.today().isoformat()})
 
     def restore() -> bool:
-        if store.upstream("track_eval", step.fp) is None:
+        if store.upstream(name, step.fp) is None:
             return False
-        store.restore_upstream("track_eval", {"track_eval.json": path})
+        store.restore_upstream(name, {path.name: path})
         return True
 
-    step = Step(
-        "track_eval", {"stride": cfg.track_eval_stride, "split": split}, [track], [path], run, restore, claim=True
-    )
+    step = Step(name, config, [stage], [path], run, restore, claim=True)
     return step
 
 
@@ -1105,7 +1072,7 @@ def write_results(
         "config": cfg.to_dict(),
         "versions": software_versions(),
         "methods": {},
-        "track_prediction": None,
+        **{e.results_key: None for e in _stage_evaluations().values()},  # "track_prediction": the track error
         "offline_action_mse": {},  # method -> seed -> {"split", "errors": {task | "all": {"mse", ...}}}
         "stages": runner.stage_times(),
         "protocol_fingerprint": protocol,
@@ -1137,11 +1104,12 @@ def write_results(
         training = {str(seed): e["training"] for seed, e in sorted(chosen[name].items()) if e.get("training")}
         if training:  # where each policy stopped (entries made before this record have none)
             results.setdefault("training", {})[name] = training
-    track_eval = out / "track_eval.json"
-    if not track_eval.exists() and (store.upstream_dir("track_eval") / "track_eval.json").exists():
-        track_eval = store.upstream_dir("track_eval") / "track_eval.json"
-    if track_eval.exists() and not cfg.tracks_checkpoint:  # a given track transformer is not evaluated
-        results["track_prediction"] = json.loads(track_eval.read_text())["results"]
+    for stage, evaluation in _stage_evaluations().items():  # this run's, else the results folder's
+        found = out / f"{evaluation.name}.json"
+        if not found.exists():
+            found = store.upstream_dir(evaluation.name) / f"{evaluation.name}.json"
+        if found.exists() and not _given_checkpoint(cfg, stage):  # a given stage is not evaluated
+            results[evaluation.results_key] = json.loads(found.read_text())["results"]
     used = {
         stage
         for seeds in chosen.values()
@@ -1160,6 +1128,17 @@ def write_results(
         write_json_atomic(out / "results.json", here)
         write_report(here, out)
     return results
+
+
+def _stage_evaluations() -> dict[str, Any]:
+    """stage -> its StageEvaluation, for every registered upstream stage that declares one."""
+    return {k: upstream_stage(k).evaluation for k in registered_upstream() if upstream_stage(k).evaluation}
+
+
+def _given_stage(field_name: str) -> str:
+    """'The <stage> stage' that BenchmarkConfig field `field_name` gives."""
+    kinds = [k for k in registered_upstream() if upstream_stage(k).given_by == field_name]
+    return f"The {', '.join(kinds)} stage"
 
 
 def _stage_summaries(store: ResultsStore, planned: dict[str, str], used: set[str]) -> dict[str, dict[str, Any]]:

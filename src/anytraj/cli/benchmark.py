@@ -35,6 +35,33 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_upstream(args: argparse.Namespace) -> int:
+    import json
+
+    from anytraj.benchmark.pipeline import benchmark_config, train_upstream
+
+    overrides = parse_params(args.set, "--set")
+    if not args.dataset.is_file():
+        raise FileNotFoundError(f"dataset {args.dataset}: no such file (expected an anytraj HDF5 dataset)")
+    tasks = name_list(args.tasks, "--tasks") or _dataset_tasks(args.dataset)
+    cfg = benchmark_config(args.preset, **{**overrides, "dataset": str(args.dataset), "tasks": ",".join(tasks)})
+    result = train_upstream(cfg, args.kind, args.out, resume=args.resume, progress=not args.quiet)
+    print(f"trained {args.kind}: {result['checkpoint']}")
+    if result["summary"]:
+        print(json.dumps(result["summary"].get("metrics", result["summary"]), default=str))
+    if result["evaluation"] is not None:
+        split = result["evaluation_results"].get("split")
+        print(f"{result['evaluation']} on split {split!r}: {Path(args.out) / (result['evaluation'] + '.json')}")
+    return 0
+
+
+def _dataset_tasks(dataset: Path) -> list[str]:
+    from anytraj.data.format import Dataset
+
+    with Dataset(dataset) as ds:
+        return sorted({str(ds.attrs(d)["task"]) for d in ds.demo_names})
+
+
 def _print_results(results: dict, report: Path) -> None:
     """The success table, the one-line reading of it, and where the report is."""
     from anytraj.benchmark.report import format_table, headline
@@ -115,6 +142,28 @@ def read_results(folder: Path) -> dict:
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
     from anytraj.envs import DEFAULT_ENV, available_envs
+    from anytraj.policies.upstream import registered_upstream, upstream_stage
+
+    kinds = registered_upstream()
+    p = sub.add_parser(
+        "train-upstream",
+        help="train one upstream stage (a track transformer, an inverse dynamics model, ...) as the benchmark would",
+        epilog="stages:\n" + "\n".join(f"  {k}: {upstream_stage(k).description}" for k in kinds),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("kind", metavar="KIND", choices=kinds, help=f"one of {', '.join(kinds)}")
+    p.add_argument("dataset", type=Path, help="an anytraj dataset (annotated, for a stage that reads tracks)")
+    p.add_argument("--out", type=Path, required=True, help="run folder: checkpoints, metrics.jsonl, stage.json")
+    p.add_argument(
+        "--preset", default="cpu", help="the benchmark scale whose budget it gets: cpu (default), tiny, paper"
+    )
+    p.add_argument("--tasks", default=None, help="the evaluated tasks, for a stage on some tasks' videos only "
+                   "(default: every task of the dataset)")  # fmt: skip
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                   help="override a BenchmarkConfig field, e.g. budget=converge or tracks_epochs=20")  # fmt: skip
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train_upstream)
 
     p = sub.add_parser(
         "benchmark", help="the paper's experiment end to end: collect, annotate, train, evaluate the methods, report"

@@ -25,7 +25,7 @@ def _policies() -> str:
 
 
 def _track_train_defaults() -> Any:
-    from anytraj.training.track_transformer import track_train_config
+    from anytraj.models.training_track_transformer import track_train_config
 
     return track_train_config("")
 

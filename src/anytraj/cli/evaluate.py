@@ -59,7 +59,11 @@ def cmd_eval_offline(args: argparse.Namespace) -> int:
 
 def cmd_eval_tracks(args: argparse.Namespace) -> int:
     from anytraj.atomic import write_text_atomic
-    from anytraj.evaluation.track_prediction import evaluate_checkpoint, format_track_errors, track_report_markdown
+    from anytraj.models.evaluation_track_transformer import (
+        evaluate_checkpoint,
+        format_track_errors,
+        track_report_markdown,
+    )
 
     evaluation = evaluate_checkpoint(
         args.checkpoint,

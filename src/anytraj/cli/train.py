@@ -46,7 +46,7 @@ def check_track_training(args: argparse.Namespace, views: list[str] | None, over
 
 
 def cmd_train_tracks(args: argparse.Namespace) -> int:
-    from anytraj.training.track_transformer import track_train_config, train_track_transformer
+    from anytraj.models.training_track_transformer import track_train_config, train_track_transformer
 
     overrides = parse_params(args.set, "--set")
     views = name_list(args.views, "--views")

@@ -58,9 +58,13 @@ def bench_training(
     dataset: Path, models: tuple[str, ...] = MODELS, steps: int = 8, num_workers: int = 0, precision: str = "fp32"
 ) -> dict[str, Any]:
     """One row per model: FLOPs per sample, samples/s of data, compute and training, MFU."""
+    from anytraj.models.training_track_transformer import (
+        prepare_track_training,
+        track_train_config,
+        train_track_transformer,
+    )
     from anytraj.policies.factory import prepare_policy_training
     from anytraj.training.config import TrainConfig
-    from anytraj.training.track_transformer import prepare_track_training, track_train_config, train_track_transformer
 
     peaks = {"fp32": matmul_peak(torch.float32)}
     if precision == "bf16":

@@ -18,8 +18,10 @@ when small and restored from there when the fingerprint matches, and the summary
 (a few held-out numbers) is stored beside it for the report. The budget comes from the
 benchmark's scale (`StageBudget`), so a tiny benchmark makes tiny stages.
 
-The track transformer (ATM's upstream kind) predates this registry and is made by the
-benchmark's own stage code (benchmark/pipeline.py), with the fingerprints of the committed results.
+A stage may also declare which videos it learns from (`videos`), that it trains on the dataset's
+point tracks (`reads_tracks`: the benchmark then annotates), a benchmark field that can hand it a
+trained checkpoint instead (`given_by`), and a held-out evaluation run as its own cached step
+(`evaluation`). ATM's track transformer uses all four (policies/atm/stage.py).
 """
 
 from __future__ import annotations
@@ -69,6 +71,8 @@ class StageBudget:
     # The "converge" rule when the benchmark trains by it; None: the fixed lengths above (a stage's config, and so
     # its fingerprint, is then what it was before the rule existed).
     converge: ConvergeRule | None = None
+    pretrain_preset: str = "small"  # the video pre-training's model preset (the track transformer's)
+    held_out_stride: int = 8  # a stage evaluation's query frames this far apart on the held-out episodes
 
 
 @dataclass(frozen=True)
@@ -83,6 +87,26 @@ class UpstreamRun:
 
 
 @dataclass(frozen=True)
+class StageEvaluation:
+    """A held-out evaluation of a stage's checkpoint, run as its own cached step once the stage has trained (the
+    track transformer's track error against "every point stays where it is"). The benchmark writes what `run`
+    returns to `<name>.json` in the run folder, stores it in the results folder's `upstream/<name>/`, and puts its
+    "results" in results.json under `results_key`."""
+
+    name: str
+    # (budget, the held-out split) -> the evaluation's config (JSON; its fingerprint)
+    config: Callable[[StageBudget, str], dict[str, Any]]
+    # (checkpoint, dataset, config) -> {"results": ..., ...}
+    run: Callable[[Path, Path, dict[str, Any]], dict[str, Any]]
+    results_key: str
+
+
+# Which videos a stage may learn from (UpstreamStage.videos): the evaluated tasks' only, or only the given
+# dataset's other tasks' (e.g. another arm doing the same task). None: every episode's.
+VIDEO_SUBSETS = ("evaluated", "other")
+
+
+@dataclass(frozen=True)
 class UpstreamStage:
     kind: str
     description: str
@@ -92,8 +116,21 @@ class UpstreamStage:
     # trains (or resumes) into run.run_dir; returns a summary for the report, e.g.
     # {"metrics": {"held-out MSE": 0.1, ...}, "note": "..."}, or None.
     run: Callable[[UpstreamRun], dict[str, Any] | None]
-    # run_dir -> the checkpoint folder passed to the policy's build_training under `kind`.
+    # run_dir -> the checkpoint folder passed to the policy's build_training under `kind` (called once the stage
+    # has run: it may choose best/ or last/).
     checkpoint: Callable[[Path], Path]
+    # One of VIDEO_SUBSETS: the benchmark resolves it into the task list config["video_tasks"]. None: all videos.
+    videos: str | None = None
+    reads_tracks: bool = False  # trains on the dataset's point tracks: the benchmark annotates the dataset for it
+    # A BenchmarkConfig field that may name a trained checkpoint (a folder holding a `model_type` model) to use
+    # instead of training: it is copied into run_dir/best, fingerprinted by its weights, and not evaluated.
+    given_by: str | None = None
+    model_type: str | None = None
+    evaluation: StageEvaluation | None = None
+
+    def __post_init__(self) -> None:
+        if self.videos is not None and self.videos not in VIDEO_SUBSETS:
+            raise ValueError(f"upstream {self.kind!r}: videos {self.videos!r}, expected one of {VIDEO_SUBSETS}")
 
 
 _STAGES: dict[str, UpstreamStage] = {}
@@ -106,6 +143,11 @@ def register_upstream(stage: UpstreamStage) -> UpstreamStage:
         raise ValueError(f"upstream kind {stage.kind!r} is already registered ({known.description!r})")
     _STAGES[stage.kind] = stage
     return stage
+
+
+def unregister_upstream(kind: str) -> None:
+    """Forget a registered stage (a test's toy stage); unknown kinds are ignored."""
+    _STAGES.pop(kind, None)
 
 
 def registered_upstream() -> list[str]:

@@ -185,9 +185,9 @@ def attention_figure(
     from anytraj.data.format import Dataset
     from anytraj.data.track_windows import TRACK_RANGE, visible_candidates
     from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
+    from anytraj.models.training_track_transformer import load_track_transformer
     from anytraj.text.encoder import TextEncoderConfig, embed_instructions
     from anytraj.tracking.sampling import fixed_policy_grid
-    from anytraj.training.track_transformer import load_track_transformer
 
     out = Path(out)
     want = ".png" if frame is not None else ".mp4"

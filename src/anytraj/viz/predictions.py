@@ -46,8 +46,8 @@ def prediction_video(
     num_points: int = 32,
     fps: int = 10,
 ) -> Path:
+    from anytraj.models.training_track_transformer import load_track_transformer
     from anytraj.text.encoder import TextEncoderConfig, embed_instructions
-    from anytraj.training.track_transformer import load_track_transformer
 
     model, meta = load_track_transformer(checkpoint)
     with Dataset(dataset) as ds, TrackSidecar(sidecar_path(dataset), ds) as sidecar:

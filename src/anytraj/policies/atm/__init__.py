@@ -1,13 +1,37 @@
-"""ATM (paper section 3.2) and BC, its tracks-zeroed preset with the instruction as input (paper 4.1)."""
+"""ATM (paper section 3.2) and BC, its tracks-zeroed preset with the instruction as input (paper 4.1), and the
+track transformer's upstream stages (stage.py)."""
 
+from anytraj.models import TRACK_TRANSFORMER_TYPE
+from anytraj.policies.ablations import register_ablation
+from anytraj.policies.atm import stage
+from anytraj.policies.atm.ablations import ABLATION_GROUPS
 from anytraj.policies.atm.configuration_atm import PRESETS, TrackPolicyConfig
 from anytraj.policies.atm.policy import ATMPolicy
 from anytraj.policies.factory import register_policy
+from anytraj.policies.upstream import UpstreamStage, register_upstream
 
 # "track_policy" is the checkpoint type ATM and BC runs have always been saved under.
 register_policy("atm", ATMPolicy, model_type="track_policy", presets=PRESETS,
                 description="ATM: track-guided policy (early + late fusion, track length 16)")  # fmt: skip
 register_policy("bc", ATMPolicy, model_type="track_policy", presets=PRESETS, fixed={"bc_mode": True},
                 description="BC: the same network, tracks zeroed, the instruction as input")  # fmt: skip
+
+_DESCRIPTIONS = {
+    "track_transformer": "the track transformer, on every episode's video (seed 0)",
+    "track_transformer_nomask": "the track transformer without the image-masking objective (the masking ablation)",
+    "track_transformer_own_videos": "the track transformer on the evaluated tasks' videos only",
+    "track_transformer_other_videos": "the track transformer on the dataset's other tasks' videos only",
+}
+for _kind, (_, _videos) in stage.TRACK_STAGES.items():
+    _main = _kind == "track_transformer"  # only the main stage can be given a trained one, and is evaluated
+    register_upstream(UpstreamStage(
+        kind=_kind, description=_DESCRIPTIONS[_kind], config=stage.config_of(_kind),
+        run=stage.run_stage, checkpoint=stage.track_checkpoint, videos=_videos, reads_tracks=True,
+        given_by=stage.GIVEN_BY if _main else None, model_type=TRACK_TRANSFORMER_TYPE,
+        evaluation=stage.TRACK_EVALUATION if _main else None,
+    ))  # fmt: skip
+
+for _group, _variants in ABLATION_GROUPS.items():
+    register_ablation(_group, _variants)
 
 __all__ = ["ATMPolicy", "TrackPolicyConfig"]

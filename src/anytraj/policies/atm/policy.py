@@ -170,8 +170,8 @@ def load_run_track_transformer(meta: dict[str, Any], path: Path, required: bool)
     """The frozen track transformer a policy checkpoint at `path` names in its config.json (field
     "track_transformer", a path inside the policy's run folder), or None when it names none and
     none is `required`. Shared by every policy that acts on predicted tracks (ATM, ATM-DP)."""
+    from anytraj.models.training_track_transformer import load_track_transformer
     from anytraj.training.checkpoint import CONFIG_FILE, WEIGHTS_FILE, CheckpointError
-    from anytraj.training.track_transformer import load_track_transformer
 
     where = path / CONFIG_FILE
     entry = meta.get("track_transformer")
@@ -205,7 +205,7 @@ def frozen_track_predictions(
     and the config.json fields that name the run folder's own copy of it. Without `needed` (the
     tracks-zeroed baselines): no cache, the default horizon 16 and no track transformer named.
     `missing` is the error when it is needed and upstream has none."""
-    from anytraj.training.track_transformer import load_track_transformer
+    from anytraj.models.training_track_transformer import load_track_transformer
 
     if not needed:
         return None, 16, {"track_transformer": None, "track_transformer_source": None}

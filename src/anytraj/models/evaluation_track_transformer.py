@@ -150,8 +150,8 @@ def evaluate_checkpoint(
     """A trained track transformer's errors on a split of `dataset`, as `eval-tracks` and the benchmark
     report them: {"checkpoint", "split", "episodes", "views", "results": evaluate_track_model(...)}."""
     from anytraj.data.splits import split_demos
+    from anytraj.models.training_track_transformer import load_track_transformer
     from anytraj.text.encoder import TextEncoderConfig, embed_instructions
-    from anytraj.training.track_transformer import load_track_transformer
 
     model, meta = load_track_transformer(checkpoint)
     views = views or meta["dataset"]["views"]
