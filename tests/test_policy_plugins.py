@@ -310,5 +310,13 @@ def test_a_toy_policy_with_its_own_upstream_stage_runs_the_tiny_benchmark(toy_up
     # a second run folder with the same results folder restores the stage instead of training it
     again = run_benchmark(dataclasses.replace(cfg, results=str(out)), tmp_path / "again", progress=False)
     restored = {s["name"]: s for s in again["stages"]}
-    assert restored[TOY_KIND]["source"] == "results" or restored[TOY_KIND]["skipped"]
-    assert (tmp_path / "again" / TOY_KIND / "last" / "model.safetensors").exists()
+    # the held-out evaluation and the policy's results come back without the stage being trained again
+    assert restored["toy_eval"]["source"] == "results"
+    assert all(s["source"] == "results" for s in again["stages"]), again["stages"]
+    assert again["toy_mean_action_eval"] == results["toy_mean_action_eval"]
+    assert not (tmp_path / "again" / TOY_KIND / "metrics.jsonl").exists()  # nothing of the stage ran again
+    # a new seed trains a policy, which needs the stage: restored from the results folder where it was chosen
+    more = run_benchmark(dataclasses.replace(cfg, results=str(out), seeds=2), tmp_path / "more", progress=False)
+    sources = {s["name"]: s["source"] for s in more["stages"]}
+    assert sources[TOY_KIND] == "results" and sources["seed1/constant_from_mean/train"] != "results"
+    assert (tmp_path / "more" / TOY_KIND / "last" / "model.safetensors").exists()
