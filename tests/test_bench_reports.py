@@ -59,8 +59,9 @@ def test_bench_training_times_data_compute_and_the_loop(tiny_dataset, tiny_track
 def test_bench_training_refuses_unknown_models_and_missing_data(tiny_dataset, tmp_path):
     from anytraj.cli import main
 
-    with pytest.raises(SystemExit, match=r"--models takes atm, bc, track_transformer, got \['dp'\]"):
-        main(["bench", "training", "--dataset", tiny_dataset, "--models", "dp"])
+    # every registered policy that needs no upstream stage but the track transformer; VPT needs inverse dynamics
+    with pytest.raises(SystemExit, match=r"--models takes atm, atm_dp, bc, dp, track_transformer, got \['vpt'\]"):
+        main(["bench", "training", "--dataset", tiny_dataset, "--models", "vpt"])
     with pytest.raises(SystemExit, match=r"missing\.h5 does not exist"):
         main(["bench", "training", "--dataset", str(tmp_path / "missing.h5"), "--out", str(tmp_path / "t.md")])
     assert not (tmp_path / "t.md").exists()

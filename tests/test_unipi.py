@@ -706,7 +706,7 @@ def test_tiny_benchmark_runs_unipi_and_unipi_replan_and_restores_their_stages(vi
 
 @pytest.mark.e2e
 def test_the_computation_table_compares_atm_unipi_and_unipi_replan(tmp_path):
-    from anytraj.evaluation.bench_unipi import PAPER_V100, bench_unipi, write_unipi_report
+    from anytraj.policies.unipi.bench import PAPER_V100, bench_unipi, write_unipi_report
 
     result = bench_unipi(tt_presets=("small",), video_presets=("tiny",), repeats=1, episode_steps=20)
     rows = {r["method"]: r for r in result["rows"]}

@@ -33,6 +33,7 @@ from anytraj.benchmark.pipeline import BenchmarkConfig, benchmark_config, run_be
 from anytraj.data.compose import merge_datasets
 from anytraj.envs.collect import CollectConfig, collect, splits_for
 from anytraj.envs.robosuite.tasks import ROBOTS, TASK_INSTRUCTIONS, VIEW_ONLY_EMBODIMENTS
+from anytraj.policies.ablations import experiment_methods
 
 ENV = "robosuite"
 
@@ -50,7 +51,7 @@ class CrossEmbodimentConfig:
     preset: str = "cpu"  # the benchmark's scale (training lengths, image size, evaluation episodes)
     seeds: int = 2
     benchmark: dict[str, Any] = field(default_factory=dict)  # further BenchmarkConfig overrides (--set)
-    baselines: str | None = None  # results folder of this experiment with another source: its SOURCE_FREE_METHODS
+    baselines: str | None = None  # results folder of this experiment with another source: its source-free methods
 
     def __post_init__(self) -> None:
         if self.task not in TASK_INSTRUCTIONS:
@@ -120,10 +121,10 @@ def json_ready(value: Any) -> Any:
     return json.loads(json.dumps(value))
 
 
-# The methods whose inputs hold none of the source's videos: the target's labeled demonstrations, and a track
-# transformer trained on the target's own videos. With the same target data and protocol they are the same
-# computation in every experiment, whatever the source.
-SOURCE_FREE_METHODS = ("bc", "atm_own_videos")
+# The experiment's methods, as the plug-in whose claim it tests declares them (policies/atm/__init__.py). Its
+# source-free methods read none of the source's videos (e.g. the target's labeled demonstrations alone): with the
+# same target data and protocol they are the same computation in every experiment, whatever the source.
+EXPERIMENT = "cross_embodiment"
 # Benchmark settings that may differ between two experiments whose source-free methods are the same.
 _NOT_SHARED = ("dataset", "results", "workers", "methods", "ablations")
 
@@ -162,19 +163,23 @@ def experiment_benchmark_config(
     """The shared benchmark's configuration for the merged dataset: the four methods on the target task
     (only `atm` when the experiment takes the others from its baselines)."""
     # Exact ray-cast tracks: no result of this experiment predates them (the mw10 benchmark keeps its pixel ones).
-    methods, ablations = (["atm"], []) if cfg.baselines else (["atm", "bc"], ["videos"])
+    declared = experiment_methods(EXPERIMENT)
+    methods, ablations = declared.trained_beside_reused, ()
+    if not cfg.baselines:
+        methods, ablations = declared.methods, declared.ablations
     return benchmark_config(cfg.preset, **{
         "tracker_params": {"geometry": "ray"}, **cfg.benchmark, "env": ENV, "dataset": str(merged), "tasks": cfg.target_task,
-        "methods": methods, "ablations": ablations, "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
+        "methods": list(methods), "ablations": list(ablations), "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
         "workers": workers, "results": str(results) if results else None})  # fmt: skip
 
 
 def load_baselines(cfg: CrossEmbodimentConfig, bench: BenchmarkConfig) -> dict:
     """The results.json of `cfg.baselines`, checked to be this experiment with another source: the same task,
     target and benchmark settings (so the same target data, training budget and evaluation), with finished
-    entries of every SOURCE_FREE_METHODS method."""
+    entries of every source-free method the experiment declares."""
     import json
 
+    source_free = experiment_methods(EXPERIMENT).source_free
     folder = Path(cfg.baselines)
     path = folder / "results.json"
     if not path.is_file():
@@ -196,12 +201,12 @@ def load_baselines(cfg: CrossEmbodimentConfig, bench: BenchmarkConfig) -> dict:
                if k not in _NOT_SHARED and recorded.get(k) != ours.get(k)}  # fmt: skip
     if differ:
         found = ", ".join(f"{k}: {a!r} there, {b!r} here" for k, (a, b) in differ.items())
-        raise ValueError(f"{path}: another experiment ({found}); its {', '.join(SOURCE_FREE_METHODS)} would not "
+        raise ValueError(f"{path}: another experiment ({found}); its {', '.join(source_free)} would not "
                          "be this one's")  # fmt: skip
     if experiment.get("source") == cfg.source:
         raise ValueError(f"{path}: the same source ({cfg.source}); the baselines come from another source's run")
     methods = theirs.get("methods") or {}
-    short = [m for m in SOURCE_FREE_METHODS if len((methods.get(m) or {}).get("seeds") or {}) < cfg.seeds]
+    short = [m for m in source_free if len((methods.get(m) or {}).get("seeds") or {}) < cfg.seeds]
     if short:
         raise ValueError(
             f"{path}: fewer than {cfg.seeds} finished seeds of {short}; run that experiment to the end first"
@@ -230,14 +235,15 @@ def _with_figures(
 
 
 def with_baselines(results: dict, baselines: dict, baselines_folder: Path, folder: Path) -> dict:
-    """`results` with the SOURCE_FREE_METHODS of `baselines` (read from `baselines_folder`) after its own
+    """`results` with the source-free methods of `baselines` (read from `baselines_folder`) after its own
     methods, their video links made relative to `folder`, and a note saying where they come from."""
     import copy
     import os
 
     results = copy.deepcopy(results)
     source = baselines["experiment"]["source"]
-    for method in SOURCE_FREE_METHODS:
+    source_free = experiment_methods(EXPERIMENT).source_free
+    for method in source_free:
         entry = copy.deepcopy(baselines["methods"][method])
         entry["description"] += (
             f" (from the {source} experiment, {baselines_folder}: it reads none of the source videos)"
@@ -251,7 +257,7 @@ def with_baselines(results: dict, baselines: dict, baselines_folder: Path, folde
         if method in (baselines.get("offline_action_mse") or {}):
             results.setdefault("offline_action_mse", {})[method] = baselines["offline_action_mse"][method]
     results["notes"] = [*(results.get("notes") or []),
-                        f"{' and '.join(SOURCE_FREE_METHODS)} are the {source} experiment's ({baselines_folder}), not "
+                        f"{' and '.join(source_free)} are the {source} experiment's ({baselines_folder}), not "
                         "trained again: they read none of the source videos, and that experiment has this one's task, "
                         "target demonstrations, training budget and evaluation (checked on its results.json)."]  # fmt: skip
     return results

@@ -47,7 +47,7 @@ from anytraj.benchmark.stages import FINGERPRINT_SCHEMA, StageRunner, fingerprin
 from anytraj.benchmark.store import MAX_STORED_CHECKPOINT_BYTES, ResultsStore, without_superseded
 from anytraj.config_io import dataclass_from_dict
 from anytraj.envs.factory import DEFAULT_ENV
-from anytraj.policies.ablations import registered_ablations
+from anytraj.policies.ablations import experiment_methods, registered_ablations
 from anytraj.policies.upstream import ConvergeRule, StageBudget, UpstreamRun, registered_upstream, upstream_stage
 from anytraj.training.precision import FIXED_PRECISIONS, pinned_precision
 from anytraj.workers import check_backend, map_unordered
@@ -58,7 +58,7 @@ class BenchmarkConfig:
     """Every knob of the benchmark; `to_dict()` goes into results.json."""
 
     # -- methods (registered policy names; see benchmark/methods.py) --
-    methods: list[str] = field(default_factory=lambda: ["atm", "bc"])
+    methods: list[str] = field(default_factory=lambda: list(experiment_methods("comparison").methods))
     # A results folder meant to be committed (e.g. docs/results/mw10): finished entries are stored
     # and reused there. None: the run folder.
     results: str | None = None

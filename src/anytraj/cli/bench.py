@@ -54,13 +54,19 @@ def cmd_bench_policy(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_training(args: argparse.Namespace) -> int:
-    from anytraj.evaluation.bench_training import MODELS, bench_dataset, bench_training, write_training_report
+    from anytraj.evaluation.bench_training import (
+        bench_dataset,
+        bench_training,
+        benchable_models,
+        default_models,
+        write_training_report,
+    )
     from anytraj.training.precision import cpu_has_native_bf16
 
-    models = tuple(name_list(args.models, "--models"))
-    bad = sorted(set(models) - set(MODELS))
+    models = tuple(name_list(args.models, "--models")) if args.models else default_models()
+    bad = sorted(set(models) - set(benchable_models()))
     if bad:
-        raise SystemExit(f"anytraj bench training: --models takes {', '.join(MODELS)}, got {bad}")
+        raise SystemExit(f"anytraj bench training: --models takes {', '.join(benchable_models())}, got {bad}")
     if args.precision == "bf16" and not cpu_has_native_bf16():
         raise SystemExit("anytraj bench training: this CPU has no native bf16 (it would be emulated, ~10x slower)")
     if args.dataset is not None and not args.dataset.exists():
@@ -72,7 +78,7 @@ def cmd_bench_training(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_unipi(args: argparse.Namespace) -> int:
-    from anytraj.evaluation.bench_unipi import bench_unipi, write_unipi_report
+    from anytraj.policies.unipi.bench import bench_unipi, write_unipi_report
     from anytraj.training.precision import cpu_has_native_bf16
 
     precisions = tuple(args.precisions.split(",")) if args.precisions else (
@@ -142,7 +148,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", type=Path, default=None,
                    help="a dataset with a tracks sidecar (default: a small one made once under --data-dir)")  # fmt: skip
     p.add_argument("--data-dir", type=Path, default=Path("runs/bench_training"))
-    p.add_argument("--models", default=",".join(("atm", "bc", "track_transformer")))
+    p.add_argument("--models", default=None,
+                   help="policies (those needing no upstream stage but the track transformer) and/or "
+                        "track_transformer (default: the benchmark's default methods and the track transformer)")  # fmt: skip
     p.add_argument("--steps", type=positive_int, default=8, help="timed steps per measurement")
     p.add_argument("--num-workers", type=int, default=0, help="DataLoader workers (0: load in the main process)")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")

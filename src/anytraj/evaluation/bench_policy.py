@@ -9,21 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
-from anytraj.models.bench import cpu_description, matmul_peak, median_latency, write_cpu_section
+from anytraj.models.bench import call_flops, cpu_description, matmul_peak, median_ms, write_cpu_section
 from anytraj.training.rng import preserved_global_state
-
-
-def _median_ms(fn, repeats: int) -> float:
-    return 1e3 * median_latency(fn, repeats)
-
-
-def _flops(fn) -> float:
-    """Floating-point operations of one call of `fn` (matmuls and convolutions, as torch counts them)."""
-    with FlopCounterMode(display=False) as counter:
-        fn()
-    return float(counter.get_total_flops())
 
 
 @torch.inference_mode()
@@ -47,7 +35,7 @@ def bench_policy(
         if terminated or truncated:
             obs, _ = env.reset(seed=0)
 
-    env_ms = _median_ms(env_step, repeats * 3)
+    env_ms = median_ms(env_step, repeats * 3)
     env.close()
     dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
     peaks = {p: matmul_peak(dtypes[p]) for p in precisions}
@@ -94,8 +82,8 @@ def _bench_preset(
         policy.encode_frames(batch["images"][0, :1], frame_tracks, None)  # ATM: no text token (BC has one)
         policy.decode_actions(encodings, batch["proprio"], window_tracks)
 
-    flops = {"track_transformer": _flops(track_transformer), "policy_full": _flops(policy_full),
-             "policy_incremental": _flops(policy_step)}  # fmt: skip
+    flops = {"track_transformer": call_flops(track_transformer), "policy_full": call_flops(policy_full),
+             "policy_incremental": call_flops(policy_step)}  # fmt: skip
     rows = []
     for precision in precisions:
         bf16 = precision == "bf16"
@@ -105,7 +93,7 @@ def _bench_preset(
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     fn()
 
-            return _median_ms(run, repeats)
+            return median_ms(run, repeats)
 
         tt_ms, full_ms, step_ms = timed(track_transformer), timed(policy_full), timed(policy_step)
         peak = peaks[precision]
@@ -169,7 +157,7 @@ def _bench_diffusion_method(
     def infer() -> None:
         policy.sample_chunk(net.condition(frames, proprio, tracks, text))
 
-    flops = {"encode": _flops(encode), "inference": _flops(infer)}
+    flops = {"encode": call_flops(encode), "inference": call_flops(infer)}
     rows = []
     for precision in precisions:
         bf16 = precision == "bf16"
@@ -179,7 +167,7 @@ def _bench_diffusion_method(
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     fn()
 
-            return _median_ms(run, repeats)
+            return median_ms(run, repeats)
 
         encode_ms, infer_ms = timed(encode), timed(infer)
         track_ms = 0.0 if cfg.bc_mode else tt_ms[(name, precision)]  # ATM-DP: the TT on every frame

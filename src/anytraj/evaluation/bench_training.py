@@ -32,9 +32,24 @@ from torch.utils.flop_counter import FlopCounterMode
 from anytraj.models.bench import cpu_description, matmul_peak, write_cpu_section
 from anytraj.training.rng import preserved_global_state
 
-MODELS = ("atm", "bc", "track_transformer")
-# The batch each is trained with by default (benchmark policy_batch_size, TRACK_TRAIN_DEFAULTS).
-BATCH = {"atm": 32, "bc": 32, "track_transformer": 64}
+TRACK_MODEL = "track_transformer"  # the model name that times the track transformer itself
+POLICY_BATCH = 32  # the benchmark's policy_batch_size; the track transformer's is TRACK_TRAIN_DEFAULTS'
+
+
+def benchable_models() -> tuple[str, ...]:
+    """What `--models` takes: the track transformer, and every registered policy that needs no upstream stage
+    but the track transformer (a 1-step one is trained for those that need it: their weights do not matter)."""
+    from anytraj.policies import available_policies, policy_needs
+
+    policies = [p for p in available_policies() if set(policy_needs(p, "small").upstream) <= {TRACK_MODEL}]
+    return (*policies, TRACK_MODEL)
+
+
+def default_models() -> tuple[str, ...]:
+    """The benchmark's default comparison (ATM and BC) and the track transformer."""
+    from anytraj.policies.ablations import experiment_methods
+
+    return (*experiment_methods("comparison").methods, TRACK_MODEL)
 
 
 def bench_dataset(root: Path, progress: bool = True) -> Path:
@@ -55,16 +70,26 @@ def bench_dataset(root: Path, progress: bool = True) -> Path:
 
 @preserved_global_state()
 def bench_training(
-    dataset: Path, models: tuple[str, ...] = MODELS, steps: int = 8, num_workers: int = 0, precision: str = "fp32"
+    dataset: Path, models: tuple[str, ...] = (), steps: int = 8, num_workers: int = 0, precision: str = "fp32"
 ) -> dict[str, Any]:
-    """One row per model: FLOPs per sample, samples/s of data, compute and training, MFU."""
+    """One row per model (`benchable_models()`; default `default_models()`): FLOPs per sample, samples/s of data,
+    compute and training, MFU."""
     from anytraj.models.training_track_transformer import (
+        TRACK_TRAIN_DEFAULTS,
         prepare_track_training,
         track_train_config,
         train_track_transformer,
     )
+    from anytraj.policies import policy_needs
     from anytraj.policies.factory import prepare_policy_training
     from anytraj.training.config import TrainConfig
+
+    models = models or default_models()
+    unknown = sorted(set(models) - set(benchable_models()))
+    if unknown:
+        raise ValueError(f"bench training: cannot time {unknown}; it times {', '.join(benchable_models())}")
+    batch = {name: TRACK_TRAIN_DEFAULTS["batch_size"] if name == TRACK_MODEL else POLICY_BATCH for name in models}
+    with_tracks = {m for m in models if m != TRACK_MODEL and TRACK_MODEL in policy_needs(m, "small").upstream}
 
     peaks = {"fp32": matmul_peak(torch.float32)}
     if precision == "bf16":
@@ -74,21 +99,21 @@ def bench_training(
         root = Path(tmp)
 
         def config(name: str, **values: Any) -> TrainConfig:
-            return TrainConfig(out_dir=str(root / name), max_steps=steps + 2, batch_size=BATCH[name], lr=1e-4,
+            return TrainConfig(out_dir=str(root / name), max_steps=steps + 2, batch_size=batch[name], lr=1e-4,
                                warmup_steps=1, precision=precision, progress=False, tensorboard=False,
                                log_every=10**6, num_workers=num_workers, seed=0, **values)  # fmt: skip
 
         upstream: dict[str, Path] = {}
-        if "atm" in models:  # ATM trains on a track transformer's predictions: a 1-step one (weights do not matter)
+        if with_tracks:  # ATM trains on a track transformer's predictions: a 1-step one (weights do not matter)
             tt_cfg = track_train_config(root / "tt_upstream", max_steps=1, batch_size=8, progress=False,
                                         tensorboard=False, precision="fp32")  # fmt: skip
-            upstream["track_transformer"] = train_track_transformer(dataset, tt_cfg).last_path
+            upstream[TRACK_MODEL] = train_track_transformer(dataset, tt_cfg).last_path
         for name in models:
             cfg = config(name)
-            if name == "track_transformer":
+            if name == TRACK_MODEL:
                 model, train_set, _, _ = prepare_track_training(dataset, cfg)
             else:
-                needs = upstream if name == "atm" else {}
+                needs = upstream if name in with_tracks else {}
                 model, train_set, _, _ = prepare_policy_training(name, dataset, cfg, needs, labeled_per_task=None)
             rows.append({"model": name, "batch_size": cfg.batch_size, "train_samples": len(train_set),
                          **_time_model(model, train_set, cfg, steps)})  # fmt: skip

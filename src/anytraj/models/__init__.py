@@ -1,4 +1,6 @@
-"""The track transformer (configuration + modeling); it registers with the checkpoint registry on import."""
+"""The track transformer: its configuration and model, its trainer (training_track_transformer.py), its held-out
+evaluation (evaluation_track_transformer.py) and its latency bench (bench.py). ATM's plug-in makes it a benchmark
+stage (policies/atm/stage.py). The model registers with the checkpoint registry on import."""
 
 from anytraj.models.configuration_track_transformer import TrackTransformerConfig
 from anytraj.models.modeling_track_transformer import TrackTransformer

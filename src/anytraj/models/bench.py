@@ -88,6 +88,18 @@ def median_latency(fn, repeats: int) -> float:
     return times[len(times) // 2]  # median, seconds
 
 
+def median_ms(fn, repeats: int) -> float:
+    """`median_latency` in milliseconds."""
+    return 1e3 * median_latency(fn, repeats)
+
+
+def call_flops(fn) -> float:
+    """Floating-point operations of one call of `fn` (matmuls, convolutions, attention, as torch counts them)."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return float(counter.get_total_flops())
+
+
 @torch.inference_mode()
 @preserved_global_state()  # seeds torch for the random weights; the caller's RNG is restored
 def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repeats: int = 30) -> dict:

@@ -7,6 +7,12 @@ method variants it adds, computed from the benchmark's configuration (e.g. its `
 
 The benchmark turns each variant into a method (benchmark/methods.py) that reuses every stage it shares with
 the main methods. Groups keep their registration order, and so do the variants in results.json.
+
+The experiments' method lists are declared the same way, by the plug-in whose claim the experiment tests:
+
+    register_experiment("cross_embodiment", ExperimentMethods(methods=("atm", "bc"), ablations=("videos",), ...))
+
+so that the benchmark's and the experiments' code name no method (`experiment_methods(name)` reads them).
 """
 
 from __future__ import annotations
@@ -55,3 +61,36 @@ def ablation_variants(group: str, config: Any) -> list[Variant]:
     if group not in _GROUPS:
         raise ValueError(f"unknown ablation {group!r}; expected one of {registered_ablations()}")
     return list(_GROUPS[group](config))
+
+
+@dataclass(frozen=True)
+class ExperimentMethods:
+    """The methods an experiment compares, as the plug-in whose claim it tests declares them."""
+
+    methods: tuple[str, ...]  # registered policies, trained in a full run
+    ablations: tuple[str, ...] = ()  # ablation groups whose variants join them
+    # Methods whose inputs hold none of the experiment's varied data (e.g. cross-embodiment: none of the source's
+    # videos): the same computation in every run of the experiment, so a run may take them from another's results.
+    source_free: tuple[str, ...] = ()
+    trained_beside_reused: tuple[str, ...] = ()  # what a run trains when it takes `source_free` from another run
+
+
+_EXPERIMENTS: dict[str, ExperimentMethods] = {}
+
+
+def register_experiment(name: str, methods: ExperimentMethods) -> None:
+    """Declare the methods of experiment `name` ("comparison": the benchmark's default methods). The same
+    declaration again is a no-op; another one under a taken name is refused."""
+    known = _EXPERIMENTS.get(name)
+    if known is not None and known != methods:
+        raise ValueError(f"experiment {name!r} already declares its methods: {known}")
+    _EXPERIMENTS[name] = methods
+
+
+def experiment_methods(name: str) -> ExperimentMethods:
+    """What experiment `name`'s plug-in declared (importing `anytraj.policies` registers the built-in ones)."""
+    import anytraj.policies  # noqa: F401  (the plug-ins register on import)
+
+    if name not in _EXPERIMENTS:
+        raise ValueError(f"no plug-in declares the methods of experiment {name!r}; declared: {sorted(_EXPERIMENTS)}")
+    return _EXPERIMENTS[name]

@@ -2,7 +2,7 @@
 track transformer's upstream stages (stage.py)."""
 
 from anytraj.models import TRACK_TRANSFORMER_TYPE
-from anytraj.policies.ablations import register_ablation
+from anytraj.policies.ablations import ExperimentMethods, register_ablation, register_experiment
 from anytraj.policies.atm import stage
 from anytraj.policies.atm.ablations import ABLATION_GROUPS
 from anytraj.policies.atm.configuration_atm import PRESETS, TrackPolicyConfig
@@ -33,5 +33,13 @@ for _kind, (_, _videos) in stage.TRACK_STAGES.items():
 
 for _group, _variants in ABLATION_GROUPS.items():
     register_ablation(_group, _variants)
+
+# The benchmark's default comparison, and the cross-embodiment experiment (the paper's section 4.4): ATM and BC
+# with the videos ablation. BC and ATM on the target's own videos read none of the source's videos.
+register_experiment("comparison", ExperimentMethods(methods=("atm", "bc")))
+register_experiment("cross_embodiment", ExperimentMethods(
+    methods=("atm", "bc"), ablations=("videos",), source_free=("bc", "atm_own_videos"),
+    trained_beside_reused=("atm",),
+))  # fmt: skip
 
 __all__ = ["ATMPolicy", "TrackPolicyConfig"]

@@ -20,8 +20,7 @@ from pathlib import Path
 import torch
 
 from anytraj.atomic import write_text_atomic
-from anytraj.evaluation.bench_policy import _flops, _median_ms
-from anytraj.models.bench import cpu_description, matmul_peak
+from anytraj.models.bench import call_flops, cpu_description, matmul_peak, median_ms
 from anytraj.training.rng import preserved_global_state
 
 # The paper's Table (appendix, V100): TFLOPs and seconds per generation.
@@ -74,7 +73,7 @@ def bench_unipi(
                                model.num_parameters(), steps))  # fmt: skip
     rows = []
     for method, preset, description, per_episode, fn, params, steps in models:
-        flops = _flops(fn)
+        flops = call_flops(fn)
         for precision in precisions:
             bf16 = precision == "bf16"
 
@@ -82,7 +81,7 @@ def bench_unipi(
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     fn()
 
-            ms = _median_ms(run, repeats)
+            ms = median_ms(run, repeats)
             rows.append({"method": method, "preset": preset, "precision": precision, "what": description,
                          "params": params, "flops": flops, "ms": ms, "per_episode": per_episode, "sample_steps": steps,
                          "peak_share": flops / (ms / 1e3) / peaks[precision]})  # fmt: skip
