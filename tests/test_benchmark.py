@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from anytraj.benchmark.pipeline import BenchmarkConfig, benchmark_config, methods_for, run_benchmark
+from anytraj.benchmark.config import BenchmarkConfig, benchmark_config
+from anytraj.benchmark.pipeline import methods_for, run_benchmark
 from anytraj.benchmark.stages import StageRunner
 from anytraj.cli import main
 from anytraj.data.format import Dataset
@@ -74,7 +75,8 @@ def test_config_errors():
 def test_the_benchmark_annotates_with_the_pixel_geometry_unless_told(tmp_path):
     """The committed results' tracks came from the sim tracker's "pixel" geometry: the benchmark keeps it
     (with the fingerprints it had), and the exact "ray" geometry is a new annotation."""
-    from anytraj.benchmark.pipeline import benchmark_tracker_params, plan_benchmark
+    from anytraj.benchmark.config import benchmark_tracker_params
+    from anytraj.benchmark.pipeline import plan_benchmark
 
     assert benchmark_tracker_params(BenchmarkConfig()) == ({"geometry": "pixel"}, {})
     assert benchmark_tracker_params(BenchmarkConfig(tracker_params={"geometry": "pixel"})) == (
@@ -227,11 +229,12 @@ def test_the_converge_budget_selects_on_held_out_data_and_records_where_it_stopp
 def test_a_given_dataset_is_used_as_it_is_or_annotated(tmp_path, tiny_dataset, tiny_tracks):
     import shutil
 
-    from anytraj.benchmark.pipeline import Graph, _data_steps
+    from anytraj.benchmark.data_steps import data_steps
+    from anytraj.benchmark.graph import Graph
 
     cfg = benchmark_config("tiny", dataset=tiny_dataset, tasks="reach,button-press-topdown")
     runner = StageRunner(tmp_path / "run", log=quiet)
-    dataset, step, split = _data_steps(cfg, tmp_path / "run", cfg.task_list(), progress=False)
+    dataset, step, split = data_steps(cfg, tmp_path / "run", cfg.task_list(), progress=False)
     assert str(dataset) == str(Path(tiny_dataset).resolve()) and split in ("valid", "all")
     Graph(runner).ensure(step)
     # collected by anytraj: the same stage (and fingerprint) as the benchmark's own collection; its tracks
@@ -239,21 +242,21 @@ def test_a_given_dataset_is_used_as_it_is_or_annotated(tmp_path, tiny_dataset, t
     assert [r.name for r in runner.records] == ["collect", "tracks"]
     with Dataset(tiny_dataset) as ds:
         assert step.upstream[0].config == json.loads(json.dumps(ds.env_args["collect"]))
-    assert _data_steps(cfg, tmp_path / "run", cfg.task_list(), progress=False)[1].fp == step.fp
+    assert data_steps(cfg, tmp_path / "run", cfg.task_list(), progress=False)[1].fp == step.fp
 
     bare = tmp_path / "bare.h5"
     shutil.copy(tiny_dataset, bare)  # no sidecar: the benchmark annotates it
     cfg = benchmark_config("tiny", dataset=str(bare))
     runner = StageRunner(tmp_path / "run2", log=quiet)
-    _, annotated, _ = _data_steps(cfg, tmp_path / "run2", cfg.task_list(), progress=False)
+    _, annotated, _ = data_steps(cfg, tmp_path / "run2", cfg.task_list(), progress=False)
     Graph(runner).ensure(annotated)
     assert [r.name for r in runner.records] == ["collect", "annotate"]
     assert (tmp_path / "bare.tracks.h5").exists() and annotated.upstream[0].fp == step.upstream[0].fp
     # the sidecar the benchmark made is recognized as its own on another machine (a fresh run folder)
-    _, again, _ = _data_steps(cfg, tmp_path / "run3", cfg.task_list(), progress=False)
+    _, again, _ = data_steps(cfg, tmp_path / "run3", cfg.task_list(), progress=False)
     assert again.name == "annotate" and again.fp == annotated.fp
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        _data_steps(benchmark_config("tiny", dataset=str(tmp_path / "nope.h5")), tmp_path, [], False)
+        data_steps(benchmark_config("tiny", dataset=str(tmp_path / "nope.h5")), tmp_path, [], False)
     # the dataset changed since its tracks were made: refused at planning, naming the sidecar
     import h5py
 
@@ -261,7 +264,7 @@ def test_a_given_dataset_is_used_as_it_is_or_annotated(tmp_path, tiny_dataset, t
         env_args = json.loads(f["data"].attrs["env_args"])
         f["data"].attrs["env_args"] = json.dumps({**env_args, "note": "edited"})
     with pytest.raises(ValueError, match=r"bare\.tracks\.h5.*made for another dataset"):
-        _data_steps(cfg, tmp_path / "run4", cfg.task_list(), progress=False)
+        data_steps(cfg, tmp_path / "run4", cfg.task_list(), progress=False)
     assert not (tmp_path / "run4").exists()
 
 

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from anytraj.benchmark.pipeline import benchmark_config, plan_benchmark, run_benchmark
+from anytraj.benchmark.config import benchmark_config
+from anytraj.benchmark.pipeline import plan_benchmark, run_benchmark
 from anytraj.models.training_track_transformer import train_track_transformer
 from anytraj.training.config import TrainConfig
 

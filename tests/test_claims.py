@@ -109,7 +109,8 @@ def test_two_benchmarks_sharing_a_results_folder_make_each_entry_and_stage_once(
 def test_the_benchmark_on_ray_makes_the_local_backends_entries(tiny_dataset, tiny_tracks, tmp_path):
     """The tiny benchmark with each (method, seed) branch as a Ray task on a local instance (2 CPUs) stores the
     same evaluations and held-out errors as the local backend, and a rerun restores every entry without Ray."""
-    from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
+    from anytraj.benchmark.config import benchmark_config
+    from anytraj.benchmark.pipeline import run_benchmark
 
     def bench(name: str, backend: str) -> dict:
         cfg = benchmark_config("tiny", methods=["atm", "bc"], seeds=1, dataset=tiny_dataset, labeled_per_task=1,

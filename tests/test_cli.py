@@ -123,7 +123,7 @@ def test_tasks_lists_one_env_when_asked(capsys):
 
 def test_a_suite_with_a_customary_budget_sets_the_benchmark_horizon(tiny_dataset):
     """Resolved by the API itself, so that Python and the command line evaluate with the same budget."""
-    from anytraj.benchmark.pipeline import benchmark_config
+    from anytraj.benchmark.config import benchmark_config
 
     assert benchmark_config("cpu", env="libero", suite="libero_goal").horizon == 300
     assert benchmark_config("cpu", env="libero", suite="libero_10").horizon == 520

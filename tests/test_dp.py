@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
+from anytraj.benchmark.config import benchmark_config
+from anytraj.benchmark.pipeline import run_benchmark
 from anytraj.data.format import Dataset
 from anytraj.data.policy_windows import Normalizer, PolicyWindowConfig
 from anytraj.policies import load_policy, policy_config, train_policy

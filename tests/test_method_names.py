@@ -7,7 +7,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-from anytraj.benchmark.pipeline import BenchmarkConfig
+from anytraj.benchmark.config import BenchmarkConfig
 from anytraj.policies import available_policies
 from anytraj.policies.ablations import ablation_variants, registered_ablations
 
@@ -18,7 +18,10 @@ PLUGINS = ("atm", "dp", "r3m", "unipi", "vpt")  # the built-in plug-in folders u
 STILL_NAMED = {
     "cli/bench.py": {"unipi", "anytraj.policies.unipi"},  # `bench unipi`, not yet a policy hook
     "cli/train.py": {"bc"},  # `train-policy --bc`, the documented alias of `--policy bc`
-    "evaluation/bench_policy.py": {"dp", "atm_dp", "bc_mode", "anytraj.policies.atm"},  # not yet a policy hook
+    "evaluation/bench_policy.py": {"dp", "atm_dp", "bc_mode"},  # not yet a policy hook
+    # the shared network's tracks-off switch (BC = ATM's network, tracks zeroed) is still named after BC
+    "policies/common/configuration_track_policy.py": {"bc_mode"},
+    "policies/common/modeling_track_policy.py": {"bc_mode"},
     "policies/factory.py": {"atm"},  # DEFAULT_POLICY: what `train-policy` trains without --policy
 }
 

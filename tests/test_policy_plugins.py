@@ -16,7 +16,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
+from anytraj.benchmark.config import benchmark_config
+from anytraj.benchmark.pipeline import run_benchmark
 from anytraj.config_io import dataclass_from_dict
 from anytraj.envs import make
 from anytraj.models.training_track_transformer import train_track_transformer

@@ -7,8 +7,8 @@ import itertools
 import pytest
 import torch
 
-from anytraj.policies.atm.configuration_atm import PRESETS, TrackPolicyConfig, policy_config_from_preset
-from anytraj.policies.atm.modeling_atm import TrackPolicy
+from anytraj.policies.common.configuration_track_policy import PRESETS, TrackPolicyConfig, policy_config_from_preset
+from anytraj.policies.common.modeling_track_policy import TrackPolicy
 
 TINY = dict(
     image_size=16,

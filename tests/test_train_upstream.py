@@ -8,7 +8,8 @@ import shutil
 
 import pytest
 
-from anytraj.benchmark.pipeline import benchmark_config, plan_benchmark, stage_budget, train_upstream
+from anytraj.benchmark.config import benchmark_config, stage_budget
+from anytraj.benchmark.pipeline import plan_benchmark, train_upstream
 from anytraj.cli import main
 from anytraj.policies.upstream import upstream_stage
 

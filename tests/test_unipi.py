@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from anytraj.benchmark.pipeline import benchmark_config, plan_benchmark, run_benchmark, stage_budget
+from anytraj.benchmark.config import benchmark_config, stage_budget
+from anytraj.benchmark.pipeline import plan_benchmark, run_benchmark
 from anytraj.data.format import Dataset
 from anytraj.data.policy_windows import Normalizer, PolicyWindowConfig
 from anytraj.data.splits import held_out_videos, training_videos

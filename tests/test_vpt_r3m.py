@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from anytraj.benchmark.pipeline import benchmark_config, plan_benchmark, run_benchmark, stage_budget
+from anytraj.benchmark.config import benchmark_config, stage_budget
+from anytraj.benchmark.pipeline import plan_benchmark, run_benchmark
 from anytraj.data.format import Dataset
 from anytraj.data.policy_windows import Normalizer, PolicyWindowConfig, PolicyWindowDataset
 from anytraj.data.splits import action_free_training_demos, held_out_videos, training_videos

@@ -29,7 +29,8 @@ from pathlib import Path
 from typing import Any
 
 from anytraj.atomic import write_bytes_atomic
-from anytraj.benchmark.pipeline import BenchmarkConfig, benchmark_config, run_benchmark, upstream_stages
+from anytraj.benchmark.config import BenchmarkConfig, benchmark_config
+from anytraj.benchmark.pipeline import run_benchmark, upstream_stages
 from anytraj.data.compose import merge_datasets
 from anytraj.envs.collect import CollectConfig, collect, splits_for
 from anytraj.envs.robosuite.tasks import ROBOTS, TASK_INSTRUCTIONS, VIEW_ONLY_EMBODIMENTS

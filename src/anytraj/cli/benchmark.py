@@ -9,7 +9,8 @@ from anytraj.cli.common import command_line, name_list, parse_params, positive_i
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
-    from anytraj.benchmark.pipeline import benchmark_config, run_benchmark
+    from anytraj.benchmark.config import benchmark_config
+    from anytraj.benchmark.pipeline import run_benchmark
 
     overrides = parse_params(args.set, "--set")
     tasks = name_list(args.tasks, "--tasks")
@@ -38,7 +39,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
 def cmd_train_upstream(args: argparse.Namespace) -> int:
     import json
 
-    from anytraj.benchmark.pipeline import benchmark_config, train_upstream
+    from anytraj.benchmark.config import benchmark_config
+    from anytraj.benchmark.pipeline import train_upstream
 
     overrides = parse_params(args.set, "--set")
     if not args.dataset.is_file():

@@ -44,7 +44,7 @@ def _policy_recipes() -> str:
 
 
 def _benchmark_methods() -> str:
-    from anytraj.benchmark.pipeline import BenchmarkConfig
+    from anytraj.benchmark.config import BenchmarkConfig
 
     return ",".join(BenchmarkConfig().methods)
 

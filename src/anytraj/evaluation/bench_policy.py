@@ -51,8 +51,8 @@ def _bench_preset(
     """One row per precision for the track transformer + policy presets `name`, random weights."""
     from anytraj.models.configuration_track_transformer import config_from_preset
     from anytraj.models.modeling_track_transformer import TrackTransformer
-    from anytraj.policies.atm.configuration_atm import policy_config_from_preset
-    from anytraj.policies.atm.modeling_atm import TrackPolicy
+    from anytraj.policies.common.configuration_track_policy import policy_config_from_preset
+    from anytraj.policies.common.modeling_track_policy import TrackPolicy
 
     tt = TrackTransformer(config_from_preset(name)).eval()
     policy = TrackPolicy(policy_config_from_preset(name)).eval()

@@ -5,8 +5,8 @@ from anytraj.models import TRACK_TRANSFORMER_TYPE
 from anytraj.policies.ablations import ExperimentMethods, register_ablation, register_experiment
 from anytraj.policies.atm import stage
 from anytraj.policies.atm.ablations import ABLATION_GROUPS
-from anytraj.policies.atm.configuration_atm import PRESETS, TrackPolicyConfig
 from anytraj.policies.atm.policy import ATMPolicy
+from anytraj.policies.common.configuration_track_policy import PRESETS, TrackPolicyConfig
 from anytraj.policies.factory import register_policy
 from anytraj.policies.upstream import UpstreamStage, register_upstream
 

@@ -1,6 +1,6 @@
 """ATM (and BC, its tracks-zeroed preset) behind the policy interface: training data, acting, diagnostics.
 
-The network is `TrackPolicy` (modeling_atm.py). Around it: ATM trains on windows whose tracks
+The network is `TrackPolicy` (policies/common/modeling_track_policy.py, which the baselines build on too). Around it: ATM trains on windows whose tracks
 come from the frozen track transformer's predictions, cached once per frame and view; in closed
 loop it runs the track transformer on the newest frame of every view, keeps the frame history
 and returns the action in the env's range. The run folder carries its own copy of the track
@@ -21,10 +21,10 @@ from torch.utils.data import DataLoader
 
 from anytraj.atomic import copy_folder
 from anytraj.data.policy_windows import PolicyWindowConfig, PolicyWindowDataset
-from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
-from anytraj.policies.atm.modeling_atm import TrackPolicy
 from anytraj.policies.atm.track_cache import build_track_cache, predict_grid_tracks
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
+from anytraj.policies.common.configuration_track_policy import TrackPolicyConfig
+from anytraj.policies.common.modeling_track_policy import TrackPolicy
 
 TRACK_MODEL_DIR = "track_transformer"
 NUM_POINTS = 32  # the fixed grid per view (paper)

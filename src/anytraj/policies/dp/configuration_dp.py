@@ -22,8 +22,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from anytraj.config_io import dataclass_from_dict
-from anytraj.policies.atm.configuration_atm import PRESETS as TRACK_POLICY_PRESETS
-from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
+from anytraj.policies.common.configuration_track_policy import PRESETS as TRACK_POLICY_PRESETS
+from anytraj.policies.common.configuration_track_policy import TrackPolicyConfig
 
 VISION_ENCODERS = ("resnet18_gn", "track_policy")
 # The small preset's ResNet width. Measured here (AVX2 CPU, 2 cores, fp32, forward + backward of 64 images at

@@ -24,7 +24,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from anytraj.policies.atm.modeling_atm import TrackPolicy, check_policy_batch, policy_tracks
+from anytraj.policies.common.modeling_track_policy import TrackPolicy, check_policy_batch, policy_tracks
 from anytraj.policies.dp.configuration_dp import DiffusionPolicyConfig
 from anytraj.policies.dp.resnet_gn import ResNet18GN
 from anytraj.policies.dp.unet1d import ConditionalUnet1D

@@ -1,7 +1,7 @@
 """R3M-finetune (Nair et al. 2023; paper section 4.1): a ResNet-18-style encoder pre-trained in-domain
 with the R3M objective on every training video, then BC with that encoder, fine-tuned end to end."""
 
-from anytraj.policies.atm.configuration_atm import PRESETS
+from anytraj.policies.common.configuration_track_policy import PRESETS
 from anytraj.policies.factory import register_policy
 from anytraj.policies.r3m import pretrain
 from anytraj.policies.r3m.configuration_r3m import R3MConfig, R3MPolicyConfig

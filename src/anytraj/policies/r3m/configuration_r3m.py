@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from anytraj.config_io import dataclass_from_dict
-from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
+from anytraj.policies.common.configuration_track_policy import TrackPolicyConfig
 
 # The encoder's total stride: stem conv (2) x max-pool (2) x three strided stages (2 each).
 ENCODER_STRIDE = 32

@@ -26,7 +26,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from anytraj.policies.atm.modeling_atm import IMAGENET_MEAN, IMAGENET_STD
+from anytraj.policies.common.modeling_track_policy import IMAGENET_MEAN, IMAGENET_STD
 from anytraj.policies.common.resnet import ResNetTrunk
 from anytraj.policies.r3m.configuration_r3m import R3MConfig
 

@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from anytraj.config_io import dataclass_from_dict
-from anytraj.policies.atm.configuration_atm import PRESETS as TRACK_POLICY_PRESETS
-from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
+from anytraj.policies.common.configuration_track_policy import PRESETS as TRACK_POLICY_PRESETS
+from anytraj.policies.common.configuration_track_policy import TrackPolicyConfig
 
 
 @dataclass

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from torch import nn
 
-from anytraj.policies.atm.modeling_atm import TrackPolicy
+from anytraj.policies.common.modeling_track_policy import TrackPolicy
 from anytraj.policies.unipi.configuration_unipi import UniPiPolicyConfig, VideoModelConfig
 
 

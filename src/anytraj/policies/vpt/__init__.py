@@ -1,7 +1,7 @@
 """VPT (Baker et al. 2022; paper section 4.1): an inverse dynamics model pseudo-labels the action-free
 videos, then BC (the same network and budget as `bc`) trains on labeled + pseudo-labeled episodes."""
 
-from anytraj.policies.atm.configuration_atm import PRESETS
+from anytraj.policies.common.configuration_track_policy import PRESETS
 from anytraj.policies.factory import register_policy
 from anytraj.policies.upstream import UpstreamStage, register_upstream
 from anytraj.policies.vpt import idm

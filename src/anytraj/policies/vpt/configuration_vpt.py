@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from anytraj.config_io import dataclass_from_dict
-from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
+from anytraj.policies.common.configuration_track_policy import TrackPolicyConfig
 
 
 @dataclass

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from torch import nn
 
-from anytraj.policies.atm.modeling_atm import IMAGENET_MEAN, IMAGENET_STD, Block
+from anytraj.policies.common.modeling_track_policy import IMAGENET_MEAN, IMAGENET_STD, Block
 from anytraj.policies.vpt.configuration_vpt import InverseDynamicsConfig
 
 

@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from torch import nn
 
-from anytraj.policies.atm.configuration_atm import TrackPolicyConfig
+from anytraj.policies.common.configuration_track_policy import TrackPolicyConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
