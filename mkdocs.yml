@@ -54,6 +54,7 @@ nav:
       - mw10 track transformer: results/mw10/track_transformer.md
       - mw10 track transformer (MSE loss): results/mw10/track_transformer_mse.md
       - "Pilot: Diffusion Policy's encoder": results/pilots/dp_encoder/README.md
+      - "Pilot: BC on PickPlaceCan": results/pilots/pickplace_bc/README.md
       - Cross-embodiment (Lift): results/cross_embodiment/README.md
       - Cross-embodiment report: results/cross_embodiment/report.md
       - Cross-embodiment attention: results/cross_embodiment/attention.md
