@@ -248,6 +248,15 @@ def _upstream_step(
     return _registered_step(cfg, out, store, dataset, data, name, progress)
 
 
+def stage_config(cfg: BenchmarkConfig, spec: Any) -> dict[str, Any]:
+    """The config (and so the fingerprint) `cfg` gives registered upstream stage `spec`, as stored: tuples become
+    lists; the video tasks only for a stage that learns from a subset (the other stages' stay as they were)."""
+    config = json.loads(json.dumps(spec.config(stage_budget(cfg))))
+    if spec.videos is not None:
+        config["video_tasks"] = video_tasks(cfg, spec.videos)
+    return config
+
+
 def _registered_step(
     cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, data: Step, name: str, progress: bool
 ) -> Step:
@@ -255,9 +264,7 @@ def _registered_step(
     summary stored in the results folder's upstream/<name>/ and restored from there when the fingerprint matches."""
     spec = upstream_stage(name)
     run_dir = out / name
-    config = json.loads(json.dumps(spec.config(stage_budget(cfg))))  # as stored: tuples become lists
-    if spec.videos is not None:  # only then: the other stages' fingerprints stay as they were
-        config["video_tasks"] = video_tasks(cfg, spec.videos)
+    config = stage_config(cfg, spec)
     metrics = {"metrics.jsonl": run_dir / "metrics.jsonl", "summary.json": run_dir / "summary.json"}
 
     def run(resume: bool) -> None:
@@ -312,9 +319,7 @@ def train_upstream(
     if out.exists() and any(out.iterdir()) and not resume:
         raise FileExistsError(f"--out {out} is not empty: pass --resume to continue that run, or another --out")
     split = held_out_split(dataset)  # as the benchmark: "all" when nothing is held out (tiny datasets)
-    config = json.loads(json.dumps(spec.config(stage_budget(cfg))))
-    if spec.videos is not None:
-        config["video_tasks"] = video_tasks(cfg, spec.videos)
+    config = stage_config(cfg, spec)
     with pinned_precision(cfg.precision):
         summary = spec.run(UpstreamRun(dataset, out, config, resume=resume, progress=progress))
         checkpoint = spec.checkpoint(out)

@@ -8,7 +8,7 @@ from anytraj.policies.atm.ablations import ABLATION_GROUPS
 from anytraj.policies.atm.policy import ATMPolicy
 from anytraj.policies.common.configuration_track_policy import PRESETS, TrackPolicyConfig
 from anytraj.policies.factory import register_policy
-from anytraj.policies.upstream import UpstreamStage, register_upstream
+from anytraj.policies.upstream import UpstreamStage, chosen_checkpoint, register_upstream
 
 # "track_policy" is the checkpoint type ATM and BC runs have always been saved under.
 register_policy("atm", ATMPolicy, model_type="track_policy", presets=PRESETS,
@@ -26,7 +26,7 @@ for _kind, (_, _videos) in stage.TRACK_STAGES.items():
     _main = _kind == "track_transformer"  # only the main stage can be given a trained one, and is evaluated
     register_upstream(UpstreamStage(
         kind=_kind, description=_DESCRIPTIONS[_kind], config=stage.config_of(_kind),
-        run=stage.run_stage, checkpoint=stage.track_checkpoint, videos=_videos, reads_tracks=True,
+        run=stage.run_stage, checkpoint=chosen_checkpoint, videos=_videos, reads_tracks=True,
         given_by=stage.GIVEN_BY if _main else None, model_type=TRACK_TRANSFORMER_TYPE,
         evaluation=stage.TRACK_EVALUATION if _main else None,
     ))  # fmt: skip

@@ -87,11 +87,6 @@ def held_out_summary(metrics: Path) -> dict[str, Any] | None:
     return {"metrics": metrics_out, "note": note}
 
 
-def track_checkpoint(run_dir: Path) -> Path:
-    """The best-validation checkpoint of a track transformer run; the last one when it had no validation split."""
-    return run_dir / "best" if (run_dir / "best" / "model.safetensors").exists() else run_dir / "last"
-
-
 def evaluation_config(budget: StageBudget, split: str) -> dict[str, Any]:
     return {"stride": budget.held_out_stride, "split": split}
 
