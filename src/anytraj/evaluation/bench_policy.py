@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from anytraj.models.bench import call_flops, cpu_description, matmul_peak, median_ms, write_cpu_section
+from anytraj.models.bench import call_flops, cpu_description, latency_stats, matmul_peak, median_ms, write_cpu_section
+from anytraj.training.bf16_inference import inference_autocast
 from anytraj.training.rng import preserved_global_state
 
 
@@ -39,23 +40,25 @@ def bench_policy(
     env.close()
     dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
     peaks = {p: matmul_peak(dtypes[p]) for p in precisions}
-    rows = [row for name in presets for row in _bench_preset(name, repeats, peaks, env_ms, precisions)]
-    tt_ms = {(r["preset"], r["precision"]): r["track_transformer_ms"] for r in rows}
+    timings = [row for name in presets for row in _bench_preset(name, repeats, env_ms, precisions)]
+    tt_ms = {(r["preset"], r["precision"]): r["track_transformer_ms"] for r in timings}
     diffusion = [row for name in presets for row in _bench_diffusion(name, repeats, precisions, tt_ms, env_ms)]
+    # the peak again at the end, the faster of the two kept: a slow phase of the host at the start is not the peak
+    peaks = {p: max(peak, matmul_peak(dtypes[p])) for p, peak in peaks.items()}
+    rows = [_with_peak_shares(row, peaks) for row in timings]
     return {"rows": rows, "diffusion": diffusion, "threads": torch.get_num_threads(), "task": task, "peaks": peaks}
 
 
-def _bench_preset(
-    name: str, repeats: int, peaks: dict[str, float], env_ms: float, precisions: tuple[str, ...]
-) -> list[dict]:
+def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str, ...]) -> list[dict]:
     """One row per precision for the track transformer + policy presets `name`, random weights."""
     from anytraj.models.configuration_track_transformer import config_from_preset
     from anytraj.models.modeling_track_transformer import TrackTransformer
     from anytraj.policies.common.configuration_track_policy import policy_config_from_preset
     from anytraj.policies.common.modeling_track_policy import TrackPolicy
 
-    tt = TrackTransformer(config_from_preset(name)).eval()
-    policy = TrackPolicy(policy_config_from_preset(name)).eval()
+    with torch.inference_mode(False):  # ordinary weights, as a loaded policy has (bf16_weights caches their casts)
+        tt = TrackTransformer(config_from_preset(name)).eval()
+        policy = TrackPolicy(policy_config_from_preset(name)).eval()
     cfg = policy.config
     V, F, S, L = cfg.num_views, cfg.frame_history, cfg.image_size, cfg.track_length
     images = torch.rand(V, 3, S, S)
@@ -86,35 +89,42 @@ def _bench_preset(
              "policy_incremental": call_flops(policy_step)}  # fmt: skip
     rows = []
     for precision in precisions:
-        bf16 = precision == "bf16"
 
-        def timed(fn, bf16: bool = bf16) -> float:
+        def timed(fn, precision: str = precision) -> tuple[float, float]:
             def run() -> None:
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                with inference_autocast(precision, tt, policy):  # as the policies run it
                     fn()
 
-            return median_ms(run, repeats)
+            median, fastest = latency_stats(run, repeats)
+            return 1e3 * median, 1e3 * fastest
 
-        tt_ms, full_ms, step_ms = timed(track_transformer), timed(policy_full), timed(policy_step)
-        peak = peaks[precision]
-        profile = _profile(lambda: (track_transformer(), policy_step()), bf16, repeats) if name == "small" else []
+        (tt_ms, tt_best), (full_ms, _), (step_ms, step_best) = timed(track_transformer), timed(policy_full), timed(policy_step)  # fmt: skip
+        both = (tt, policy)
+        profile = _profile(lambda: (track_transformer(), policy_step()), precision, both, repeats) if name == "small" else []  # fmt: skip
         rows.append({"preset": name, "precision": precision, "track_transformer_ms": tt_ms, "profile": profile,
                      "policy_full_ms": full_ms, "policy_ms": step_ms, "env_ms": env_ms,
                      "step_ms": tt_ms + step_ms, "total_ms": tt_ms + step_ms + env_ms,
-                     "tt_peak_share": flops["track_transformer"] / (tt_ms / 1e3) / peak,
-                     "policy_peak_share": flops["policy_incremental"] / (step_ms / 1e3) / peak,
+                     "tt_fastest_ms": tt_best, "policy_fastest_ms": step_best,
                      "flops": flops, "tt_params": tt.num_parameters(), "policy_params": policy.num_parameters(),
                      "frames": F})  # fmt: skip
     return rows
 
 
-def _profile(step, bf16: bool, repeats: int, top: int = 10) -> list[dict]:
+def _with_peak_shares(row: dict, peaks: dict[str, float]) -> dict:
+    """The row with the TT's and the policy step's FLOP/s as fractions of this run's matmul peak (fastest call
+    against fastest matmul: a slow phase of the host counts against neither)."""
+    peak, flops = peaks[row["precision"]], row["flops"]
+    return {**row, "tt_peak_share": flops["track_transformer"] / (row["tt_fastest_ms"] / 1e3) / peak,
+            "policy_peak_share": flops["policy_incremental"] / (row["policy_fastest_ms"] / 1e3) / peak}  # fmt: skip
+
+
+def _profile(step, precision: str, modules: tuple, repeats: int, top: int = 10) -> list[dict]:
     """The operators that take the most time in `step` (self CPU time per step), for a model too small to be
     compute-bound: where its time goes besides the matmuls."""
     from torch.profiler import ProfilerActivity, profile
 
     def run() -> None:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with inference_autocast(precision, *modules):
             step()
 
     run()
@@ -142,7 +152,8 @@ def _bench_diffusion_method(
 ) -> list[dict]:  # fmt: skip
     from anytraj.policies import make_policy
 
-    policy = make_policy(method, name).eval()
+    with torch.inference_mode(False):  # ordinary weights, as a loaded policy has
+        policy = make_policy(method, name).eval()
     net, cfg = policy.acting_net, policy.config
     V, S = cfg.num_views, cfg.image_size
     images = torch.rand(1, V, 3, S, S)
@@ -160,11 +171,10 @@ def _bench_diffusion_method(
     flops = {"encode": call_flops(encode), "inference": call_flops(infer)}
     rows = []
     for precision in precisions:
-        bf16 = precision == "bf16"
 
-        def timed(fn, bf16: bool = bf16) -> float:
+        def timed(fn, precision: str = precision) -> float:
             def run() -> None:
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                with inference_autocast(precision, policy, net):  # as DiffusionPolicy.select_action runs it
                     fn()
 
             return median_ms(run, repeats)
@@ -193,9 +203,12 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
         f"(Meta-World {result['task']}). The policy runs incrementally, as `select_action` does: only the newest "
         "frame goes through its spatial encoder, the earlier frames' encodings are cached (the full recomputation of "
         "the window is shown beside it). Random weights (latency does not depend on training). Medians. "
-        "Matmul peak measured in the same run (2048x2048): "
+        "Matmul peak measured in the same run (the fastest 2048x2048 matmul, at its start and end): "
         + ", ".join(f"{p} {v / 1e9:.0f} GFLOP/s" for p, v in result["peaks"].items())
-        + "; 'share' = the model's FLOP/s as a fraction of it.",
+        + "; 'share' = the model's FLOP/s in its fastest call as a fraction of it (the hosts slow down for seconds at "
+        "a time; fastest against fastest counts such a phase against neither). bf16 runs as the policies run it: "
+        "weights cast once, attention as bf16 matmuls (training/bf16_inference.py; ANYTRAJ_BF16_FAST_PATH=0 for plain "
+        "autocast).",
         "",
         "| preset | precision | frames | TT (ms) | TT share | policy step (ms) | policy share | policy, full window (ms) "
         "| TT + policy (ms) | env (ms) | total (ms) | steps/s |",

@@ -6,6 +6,7 @@ achieved FLOP/s of the model can be read as a fraction of what this machine can 
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import time
@@ -16,6 +17,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from anytraj.atomic import write_text_atomic
+from anytraj.training.bf16_inference import inference_autocast
 from anytraj.training.rng import preserved_global_state
 
 # Training samples per epoch of the mw10 `train` split (550 episodes x 2 views x every frame),
@@ -24,14 +26,18 @@ MW10_TRAIN_SAMPLES = 1390 * 64
 
 
 def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
-    """Sustained FLOP/s of an n x n matmul in `dtype`."""
+    """FLOP/s of the fastest of `repeats` n x n matmuls in `dtype`, after two warm-up ones. The fastest, not
+    the mean: these hosts slow down by up to 2x for seconds at a time (measured: 318-657 GFLOP/s bf16 within
+    one minute), and a slow phase is the neighbours' load, not the CPU's peak."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     for _ in range(2):
         a @ b
-    start = time.perf_counter()
+    fastest = math.inf
     for _ in range(repeats):
+        start = time.perf_counter()
         a @ b
-    return 2 * n**3 * repeats / (time.perf_counter() - start)
+        fastest = min(fastest, time.perf_counter() - start)
+    return 2 * n**3 / fastest
 
 
 def cpu_description() -> str:
@@ -75,8 +81,10 @@ def write_cpu_section(out: Path, title: str, body: str) -> str:
     return text
 
 
-def median_latency(fn, repeats: int) -> float:
-    """Median seconds of `fn()` over `repeats` calls, after 3 warm-up calls."""
+def latency_stats(fn, repeats: int) -> tuple[float, float]:
+    """(median, fastest) seconds of `fn()` over `repeats` calls, after 3 warm-up calls. The median is the
+    latency a user sees; the fastest is what a share of the peak is computed from (the peak being the fastest
+    matmul of the same run), so that a slow phase of the host counts against neither."""
     for _ in range(3):
         fn()
     times = []
@@ -85,7 +93,12 @@ def median_latency(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - start)
     times.sort()
-    return times[len(times) // 2]  # median, seconds
+    return times[len(times) // 2], times[0]
+
+
+def median_latency(fn, repeats: int) -> float:
+    """Median seconds of `fn()` over `repeats` calls, after 3 warm-up calls."""
+    return latency_stats(fn, repeats)[0]
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -94,8 +107,12 @@ def median_ms(fn, repeats: int) -> float:
 
 
 def call_flops(fn) -> float:
-    """Floating-point operations of one call of `fn` (matmuls, convolutions, attention, as torch counts them)."""
-    with FlopCounterMode(display=False) as counter:
+    """Floating-point operations of one call of `fn` (matmuls, convolutions, attention, as torch counts them).
+    Attention runs on SDPA's math backend here: torch's counter has no formula for the fused CPU kernel, which
+    would leave attention's matmuls (8 % of the paper track transformer) out of the count."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    with FlopCounterMode(display=False) as counter, sdpa_kernel([SDPBackend.MATH]):
         fn()
     return float(counter.get_total_flops())
 
@@ -111,21 +128,22 @@ def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repea
     rows = []
     for name in presets:
         cfg = config_from_preset(name)
-        model = TrackTransformer(cfg).eval()
+        with torch.inference_mode(False):  # ordinary weights, as a loaded model has (bf16_weights caches their casts)
+            model = TrackTransformer(cfg).eval()
         for views in (1, 2):
             image = torch.rand(views, 3, cfg.image_size, cfg.image_size)
             text = torch.randn(views, cfg.text_dim)
             points = torch.rand(views, cfg.num_points, 2)
-            with FlopCounterMode(display=False) as counter:
-                model.predict(image, text, points)
-            flops = counter.get_total_flops()
+            flops = call_flops(
+                lambda model=model, image=image, text=text, points=points: model.predict(image, text, points)
+            )
             for precision in ("fp32", "bf16"):
 
                 def run(precision=precision, image=image, text=text, points=points, model=model):
-                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+                    with inference_autocast(precision, model):
                         return model.predict(image, text, points)
 
-                seconds = median_latency(run, repeats)
+                seconds, fastest = latency_stats(run, repeats)
                 rows.append(
                     {
                         "preset": name,
@@ -135,10 +153,15 @@ def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repea
                         "gflops": flops / 1e9,
                         "latency_ms": seconds * 1e3,
                         "achieved_gflops_s": flops / seconds / 1e9,
-                        "fraction_of_peak": flops / seconds / peaks[precision],
+                        "fraction_of_peak": flops / fastest / peaks[precision],
                     }
                 )
     training = [train_throughput(name, precision) for name in presets for precision in ("fp32", "bf16")]
+    peaks_end = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    for row in rows:  # the faster of the start's and the end's peak
+        p = row["precision"]
+        row["fraction_of_peak"] *= peaks[p] / max(peaks[p], peaks_end[p])
+    peaks = {p: max(peaks[p], peaks_end[p]) for p in peaks}
     return {
         "peaks_gflops_s": {k: v / 1e9 for k, v in peaks.items()},
         "rows": rows,
@@ -185,10 +208,14 @@ def write_track_transformer_report(result: dict, out: Path, command: str) -> str
         f"Load average (1 min) when the report was written: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
         "(other jobs on the machine slow the throughput numbers).  ",
         f"Machine: {platform.machine()}, {cpu_description()}, {result['threads']} torch threads, torch {torch.__version__}  ",
-        f"Matmul peak measured in the same run (2048x2048): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s.",
+        f"Matmul peak measured in the same run (the fastest 2048x2048 matmul, at its start and end): fp32 {peaks['fp32']:.0f} "
+        f"GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s.",
         "",
         "One generation = one `predict` call: images (one per view) + instruction + 32 query points -> 16 future steps. "
-        "Batch 1 per view; two views are one batch of 2. FLOPs from `torch.utils.flop_counter`; latency is the median.",
+        "Batch 1 per view; two views are one batch of 2. FLOPs from `torch.utils.flop_counter` (attention's matmuls "
+        "included); latency and achieved GFLOP/s are from the median call, 'of matmul peak' from the fastest call "
+        "against the fastest matmul (the hosts slow down for seconds at a time: such a phase counts against neither). "
+        "bf16 runs as the policies run it: weights cast once, attention as bf16 matmuls (training/bf16_inference.py).",
         "",
         "| preset | params | views | precision | GFLOPs | latency (ms) | achieved GFLOP/s | of matmul peak |",
         "|---|---:|---:|---|---:|---:|---:|---:|",

@@ -25,6 +25,7 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from torch import nn
 
 from anytraj.models.configuration_track_transformer import TrackTransformerConfig
+from anytraj.training.bf16_inference import attention
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -78,9 +79,7 @@ class SelfAttention(nn.Module):
         q = q.view(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
         k = k.view(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
         v = v.view(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
-        y = F.scaled_dot_product_attention(
-            q, k, v, dropout_p=self.attn_dropout if self.training else 0.0
-        )  # (B, h, N, D/h)
+        y = attention(q, k, v, dropout_p=self.attn_dropout if self.training else 0.0)  # (B, h, N, D/h)
         y = y.transpose(1, 2).reshape(B, N, D)  # (B, N, D)
         return self.resid_dropout(self.proj(y))
 

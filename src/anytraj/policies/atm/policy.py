@@ -25,6 +25,7 @@ from anytraj.policies.atm.track_cache import build_track_cache, predict_grid_tra
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.policies.common.configuration_track_policy import TrackPolicyConfig
 from anytraj.policies.common.modeling_track_policy import TrackPolicy
+from anytraj.training.bf16_inference import inference_autocast
 
 TRACK_MODEL_DIR = "track_transformer"
 NUM_POINTS = 32  # the fixed grid per view (paper)
@@ -106,7 +107,7 @@ class ATMPolicy(TrackPolicy, Policy):
         was_training = self.training
         self.eval()
         try:
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            with inference_autocast(self.precision, self):
                 frame = {
                     "images": torch.from_numpy(images.transpose(0, 3, 1, 2))[None, None],  # (1, 1, V, 3, H, W)
                     "tracks": torch.from_numpy(raw_tracks)[None, None],  # (1, 1, V, K, H_track, 2)
@@ -159,7 +160,7 @@ class ATMPolicy(TrackPolicy, Policy):
                 inputs = dict(batch)
                 if variant == "mse_static_tracks":  # each point's track = its current position repeated
                     inputs["tracks"] = batch["tracks"][..., :1, :].expand_as(batch["tracks"])
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+                with inference_autocast(self.precision, self):
                     pred = self.predict_actions(inputs)  # (B, F, A)
                 # the window's newest frame is the one the closed loop acts on
                 sq_err[variant].append((pred[:, -1].float() - batch["actions"][:, -1]).pow(2).mean(-1).numpy())

@@ -15,7 +15,8 @@ from tqdm.auto import tqdm
 
 from anytraj.data.format import Dataset
 from anytraj.tracking.sampling import fixed_policy_grid
-from anytraj.training.precision import autocast, measured_precision, model_key
+from anytraj.training.bf16_inference import inference_autocast
+from anytraj.training.precision import measured_precision, model_key
 
 
 @torch.no_grad()
@@ -36,7 +37,7 @@ def predict_grid_tracks(
 
     def predict(p: str, chunk: torch.Tensor) -> torch.Tensor:
         B = len(chunk)
-        with autocast(p, chunk.device):
+        with inference_autocast(p, model):
             return model.predict(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
 
     out = []

@@ -31,6 +31,7 @@ import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
 from torch import nn
 
 from anytraj.policies.common.configuration_track_policy import TrackPolicyConfig
+from anytraj.training.bf16_inference import attention
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -59,7 +60,7 @@ class SelfAttention(nn.Module):
         # No dropout on the attention weights: any p > 0 sends SDPA down its slow unfused path on
         # CPU (a third of a training step in the track transformer); outputs keep their dropout.
         p = 0.0
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)  # (B, h, N, hd)
+        y = attention(q, k, v, mask, dropout_p=p)  # (B, h, N, hd)
         y = y.transpose(1, 2).reshape(B, N, h * hd)  # (B, N, h*hd)
         return self.resid_dropout(self.proj(y))  # (B, N, D)
 

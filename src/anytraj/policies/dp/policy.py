@@ -32,6 +32,7 @@ from anytraj.policies.atm.track_cache import build_track_cache, predict_grid_tra
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.policies.dp.configuration_dp import DiffusionPolicyConfig
 from anytraj.policies.dp.modeling_dp import DiffusionPolicyNet, ema_decay, ema_update
+from anytraj.training.bf16_inference import inference_autocast
 
 
 class ChunkWindowDataset(PolicyWindowDataset):
@@ -205,7 +206,7 @@ class DiffusionPolicy(Policy):
         was_training = self.training
         self.eval()
         try:
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            with inference_autocast(self.precision, self, net):
                 frame = {
                     "images": torch.from_numpy(images.transpose(0, 3, 1, 2))[None, None],  # (1, 1, V, 3, H, W)
                     "tracks": torch.from_numpy(raw_tracks)[None, None],  # (1, 1, V, K, H_track, 2)
@@ -272,7 +273,7 @@ class DiffusionPolicy(Policy):
         try:
             for batch in tqdm(DataLoader(data, batch_size=batch_size, shuffle=False), desc="offline", unit="batch",
                               disable=not progress):  # fmt: skip
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+                with inference_autocast(self.precision, self, self.acting_net):
                     chunk = self.sample_chunk(self._encode_window(self.acting_net, batch), generator)  # (B, H, A)
                 errors.append((chunk[:, 0].float() - batch["action_chunk"][:, 0]).pow(2).mean(-1).numpy())
         finally:

@@ -42,6 +42,7 @@ from anytraj.policies.unipi.video_model import (
     unit,
 )
 from anytraj.policies.upstream import require_upstream
+from anytraj.training.bf16_inference import inference_autocast
 
 VIDEO_MODEL_DIR = "video_model"
 
@@ -251,7 +252,7 @@ class UniPiPolicy(Policy):
         was_training = self.training
         self.eval()
         try:
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            with inference_autocast(self.precision, self):
                 goal = self.goal[None]  # (1, 3, s, s)
                 if self._encoded_with != self.goal_changes:  # a new goal: the whole window again
                     frames = torch.cat([f for f, _ in self._history])  # (T, V, 3, H, W)
