@@ -70,6 +70,7 @@ nav:
       - Tracking: benchmarks/tracking.md
       - Track transformer: benchmarks/track_transformer.md
       - Policy control step: benchmarks/policy.md
+      - bf16 inference paths: benchmarks/bf16_paths.md
       - Training throughput: benchmarks/training.md
       - Serving: benchmarks/serving.md
       - UniPi: benchmarks/unipi.md

@@ -113,3 +113,25 @@ def test_track_transformer_bf16_paths_stay_close_to_fp32(monkeypatch, fast):
         assert ours_err < 1.5 * plain_err
     with inference_autocast("fp32", model):
         assert torch.equal(model.predict(image, text, query), exact)
+
+
+def test_compiled_track_transformer_predicts_as_eager(monkeypatch):
+    """ANYTRAJ_COMPILE_INFERENCE=1: predict_grid_tracks through torch.compile gives the eager tracks (fp32: up to
+    reduction order), and off it is the model's own method."""
+    import numpy as np
+
+    from anytraj.policies.atm.track_cache import predict_grid_tracks
+    from anytraj.training.bf16_inference import COMPILE_ENV, compiled
+
+    torch.manual_seed(0)
+    model = TrackTransformer(config_from_preset("small")).eval()
+    nn.init.normal_(model.track_head.weight, std=0.05)
+    frames = np.random.default_rng(0).integers(0, 256, (2, 128, 128, 3), dtype=np.uint8)
+    text = np.random.default_rng(1).standard_normal(model.config.text_dim).astype(np.float32)
+    monkeypatch.setenv(COMPILE_ENV, "0")
+    assert compiled(model, "predict") == model.predict
+    eager = predict_grid_tracks(model, frames, text, precision="fp32")
+    monkeypatch.setenv(COMPILE_ENV, "1")
+    ours = predict_grid_tracks(model, frames, text, precision="fp32")
+    assert np.abs(ours - eager).max() < 1e-5
+    assert np.abs(eager - eager[:, :, :1]).max() > 1e-3  # the tracks move: the comparison can fail

@@ -120,7 +120,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = bench.add_parser(
         "policy", help="one control step split into track transformer, policy and env time (ATM, BC, DP, ATM-DP)"
     )
-    p.add_argument("--repeats", type=positive_int, default=10)
+    p.add_argument("--repeats", type=positive_int, default=20)
     p.add_argument(
         "--precisions", default=None, help="fp32,bf16 (default: bf16 too only where the CPU computes it natively)"
     )

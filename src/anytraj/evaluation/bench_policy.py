@@ -10,7 +10,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from anytraj.models.bench import call_flops, cpu_description, latency_stats, matmul_peak, median_ms, write_cpu_section
+from anytraj.models.bench import (
+    PeakProbe,
+    call_flops,
+    cpu_description,
+    interleaved_stats,
+    median_ms,
+    write_cpu_section,
+)
 from anytraj.training.bf16_inference import inference_autocast
 from anytraj.training.rng import preserved_global_state
 
@@ -38,18 +45,16 @@ def bench_policy(
 
     env_ms = median_ms(env_step, repeats * 3)
     env.close()
-    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
-    peaks = {p: matmul_peak(dtypes[p]) for p in precisions}
-    timings = [row for name in presets for row in _bench_preset(name, repeats, env_ms, precisions)]
+    probe = PeakProbe(precisions)
+    timings = [row for name in presets for row in _bench_preset(name, repeats, env_ms, precisions, probe)]
     tt_ms = {(r["preset"], r["precision"]): r["track_transformer_ms"] for r in timings}
     diffusion = [row for name in presets for row in _bench_diffusion(name, repeats, precisions, tt_ms, env_ms)]
-    # the peak again at the end, the faster of the two kept: a slow phase of the host at the start is not the peak
-    peaks = {p: max(peak, matmul_peak(dtypes[p])) for p, peak in peaks.items()}
+    peaks = dict(probe.peaks)  # the fastest matmul sampled between the timings
     rows = [_with_peak_shares(row, peaks) for row in timings]
     return {"rows": rows, "diffusion": diffusion, "threads": torch.get_num_threads(), "task": task, "peaks": peaks}
 
 
-def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str, ...]) -> list[dict]:
+def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str, ...], probe: PeakProbe) -> list[dict]:
     """One row per precision for the track transformer + policy presets `name`, random weights."""
     from anytraj.models.configuration_track_transformer import config_from_preset
     from anytraj.models.modeling_track_transformer import TrackTransformer
@@ -87,18 +92,21 @@ def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str,
 
     flops = {"track_transformer": call_flops(track_transformer), "policy_full": call_flops(policy_full),
              "policy_incremental": call_flops(policy_step)}  # fmt: skip
+
+    def as_run(fn, precision: str):
+        def run() -> None:
+            with inference_autocast(precision, tt, policy):  # as the policies run it
+                fn()
+
+        return run
+
+    parts = {"tt": track_transformer, "full": policy_full, "step": policy_step}
+    stats = interleaved_stats({(part, p): as_run(fn, p) for p in precisions for part, fn in parts.items()}, repeats, probe)  # fmt: skip
     rows = []
     for precision in precisions:
-
-        def timed(fn, precision: str = precision) -> tuple[float, float]:
-            def run() -> None:
-                with inference_autocast(precision, tt, policy):  # as the policies run it
-                    fn()
-
-            median, fastest = latency_stats(run, repeats)
-            return 1e3 * median, 1e3 * fastest
-
-        (tt_ms, tt_best), (full_ms, _), (step_ms, step_best) = timed(track_transformer), timed(policy_full), timed(policy_step)  # fmt: skip
+        (tt_ms, tt_best), (full_ms, _), (step_ms, step_best) = [
+            (1e3 * stats[part, precision][0], 1e3 * stats[part, precision][1]) for part in parts
+        ]
         both = (tt, policy)
         profile = _profile(lambda: (track_transformer(), policy_step()), precision, both, repeats) if name == "small" else []  # fmt: skip
         rows.append({"preset": name, "precision": precision, "track_transformer_ms": tt_ms, "profile": profile,
@@ -169,17 +177,19 @@ def _bench_diffusion_method(
         policy.sample_chunk(net.condition(frames, proprio, tracks, text))
 
     flops = {"encode": call_flops(encode), "inference": call_flops(infer)}
+
+    def as_run(fn, precision: str):
+        def run() -> None:
+            with inference_autocast(precision, policy, net):  # as DiffusionPolicy.select_action runs it
+                fn()
+
+        return run
+
+    parts = {"encode": encode, "infer": infer}
+    stats = interleaved_stats({(part, p): as_run(fn, p) for p in precisions for part, fn in parts.items()}, repeats)
     rows = []
     for precision in precisions:
-
-        def timed(fn, precision: str = precision) -> float:
-            def run() -> None:
-                with inference_autocast(precision, policy, net):  # as DiffusionPolicy.select_action runs it
-                    fn()
-
-            return median_ms(run, repeats)
-
-        encode_ms, infer_ms = timed(encode), timed(infer)
+        encode_ms, infer_ms = (1e3 * stats[part, precision][0] for part in parts)
         track_ms = 0.0 if cfg.bc_mode else tt_ms[(name, precision)]  # ATM-DP: the TT on every frame
         per_step = track_ms + encode_ms + infer_ms / cfg.action_steps
         rows.append({"preset": name, "precision": precision, "method": method, "track_transformer_ms": track_ms,
@@ -202,8 +212,9 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
         "32 grid points each) + the policy + one env step with two 128 px cameras "
         f"(Meta-World {result['task']}). The policy runs incrementally, as `select_action` does: only the newest "
         "frame goes through its spatial encoder, the earlier frames' encodings are cached (the full recomputation of "
-        "the window is shown beside it). Random weights (latency does not depend on training). Medians. "
-        "Matmul peak measured in the same run (the fastest 2048x2048 matmul, at its start and end): "
+        "the window is shown beside it). Random weights (latency does not depend on training). Medians, the parts "
+        "and precisions timed in interleaved rounds (so a slow phase of the host falls on all alike). "
+        "Matmul peak measured in the same run (the fastest 2048x2048 matmul, sampled between the timings): "
         + ", ".join(f"{p} {v / 1e9:.0f} GFLOP/s" for p, v in result["peaks"].items())
         + "; 'share' = the model's FLOP/s in its fastest call as a fraction of it (the hosts slow down for seconds at "
         "a time; fastest against fastest counts such a phase against neither). bf16 runs as the policies run it: "

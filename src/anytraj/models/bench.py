@@ -10,6 +10,7 @@ import math
 import os
 import platform
 import time
+from collections.abc import Callable
 from datetime import date
 from pathlib import Path
 
@@ -38,6 +39,19 @@ def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 10) -> float:
         a @ b
         fastest = min(fastest, time.perf_counter() - start)
     return 2 * n**3 / fastest
+
+
+class PeakProbe:
+    """The fastest matmul of each precision seen over a run, sampled between its timed measurements (`sample`),
+    so that a share of the peak compares the model's fastest call with the peak of the same phases of the host."""
+
+    def __init__(self, precisions: tuple[str, ...] = ("fp32", "bf16")) -> None:
+        self.peaks = dict.fromkeys(precisions, 0.0)
+
+    def sample(self) -> None:
+        for p in self.peaks:
+            dtype = torch.bfloat16 if p == "bf16" else torch.float32
+            self.peaks[p] = max(self.peaks[p], matmul_peak(dtype, repeats=3))
 
 
 def cpu_description() -> str:
@@ -96,6 +110,26 @@ def latency_stats(fn, repeats: int) -> tuple[float, float]:
     return times[len(times) // 2], times[0]
 
 
+def interleaved_stats(
+    fns: dict[str, Callable[[], object]], repeats: int, probe: PeakProbe | None = None
+) -> dict[str, tuple[float, float]]:
+    """{name: (median, fastest) seconds} of each of `fns` over `repeats` rounds, one call of each per round (after
+    3 warm-up rounds), the peak probe sampled every few rounds: the host's slow phases fall on every function
+    alike, so their ratios (fp32 against bf16, model against peak) hold even when the absolute times drift."""
+    for _ in range(3):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for i in range(repeats):
+        if probe is not None and i % 3 == 0:
+            probe.sample()
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: (sorted(t)[len(t) // 2], min(t)) for name, t in times.items()}
+
+
 def median_latency(fn, repeats: int) -> float:
     """Median seconds of `fn()` over `repeats` calls, after 3 warm-up calls."""
     return latency_stats(fn, repeats)[0]
@@ -124,7 +158,8 @@ def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repea
     from anytraj.models.modeling_track_transformer import TrackTransformer
 
     torch.manual_seed(0)
-    peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    probe = PeakProbe()
+    probe.sample()
     rows = []
     for name in presets:
         cfg = config_from_preset(name)
@@ -137,13 +172,15 @@ def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repea
             flops = call_flops(
                 lambda model=model, image=image, text=text, points=points: model.predict(image, text, points)
             )
-            for precision in ("fp32", "bf16"):
 
-                def run(precision=precision, image=image, text=text, points=points, model=model):
-                    with inference_autocast(precision, model):
-                        return model.predict(image, text, points)
+            def run(precision, image=image, text=text, points=points, model=model):
+                with inference_autocast(precision, model):
+                    return model.predict(image, text, points)
 
-                seconds, fastest = latency_stats(run, repeats)
+            precisions = ("fp32", "bf16")
+            stats = interleaved_stats({p: lambda p=p: run(p) for p in precisions}, repeats, probe)
+            for precision in precisions:
+                seconds, fastest = stats[precision]
                 rows.append(
                     {
                         "preset": name,
@@ -153,15 +190,14 @@ def bench_track_transformer(presets: tuple[str, ...] = ("small", "paper"), repea
                         "gflops": flops / 1e9,
                         "latency_ms": seconds * 1e3,
                         "achieved_gflops_s": flops / seconds / 1e9,
-                        "fraction_of_peak": flops / fastest / peaks[precision],
+                        "fastest_s": fastest,
                     }
                 )
     training = [train_throughput(name, precision) for name in presets for precision in ("fp32", "bf16")]
-    peaks_end = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
-    for row in rows:  # the faster of the start's and the end's peak
-        p = row["precision"]
-        row["fraction_of_peak"] *= peaks[p] / max(peaks[p], peaks_end[p])
-    peaks = {p: max(peaks[p], peaks_end[p]) for p in peaks}
+    probe.sample()
+    peaks = probe.peaks
+    for row in rows:  # fastest call against the fastest matmul of the run
+        row["fraction_of_peak"] = row["gflops"] * 1e9 / row.pop("fastest_s") / peaks[row["precision"]]
     return {
         "peaks_gflops_s": {k: v / 1e9 for k, v in peaks.items()},
         "rows": rows,
@@ -208,12 +244,12 @@ def write_track_transformer_report(result: dict, out: Path, command: str) -> str
         f"Load average (1 min) when the report was written: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
         "(other jobs on the machine slow the throughput numbers).  ",
         f"Machine: {platform.machine()}, {cpu_description()}, {result['threads']} torch threads, torch {torch.__version__}  ",
-        f"Matmul peak measured in the same run (the fastest 2048x2048 matmul, at its start and end): fp32 {peaks['fp32']:.0f} "
+        f"Matmul peak measured in the same run (the fastest 2048x2048 matmul, sampled between the timings): fp32 {peaks['fp32']:.0f} "
         f"GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s.",
         "",
         "One generation = one `predict` call: images (one per view) + instruction + 32 query points -> 16 future steps. "
         "Batch 1 per view; two views are one batch of 2. FLOPs from `torch.utils.flop_counter` (attention's matmuls "
-        "included); latency and achieved GFLOP/s are from the median call, 'of matmul peak' from the fastest call "
+        "included); latency and achieved GFLOP/s are from the median call (fp32 and bf16 timed in interleaved rounds), 'of matmul peak' from the fastest call "
         "against the fastest matmul (the hosts slow down for seconds at a time: such a phase counts against neither). "
         "bf16 runs as the policies run it: weights cast once, attention as bf16 matmuls (training/bf16_inference.py).",
         "",

@@ -10,15 +10,20 @@ bf16 autocast inference spent about a third of its time outside its matmuls, in 
   head width 48: 2.7 ms vs 2.0 ms a layer), while the same attention as two bf16 batched matmuls and a
   bf16 softmax takes 1.0 ms. `attention` takes that route for bf16 on CPU and SDPA everywhere else.
 
-Both change only bf16 numerics (fp32 takes exactly the path it took before); the held-out track error
-of the bf16 path is checked against fp32 in tests/test_bf16_inference.py.
+Both change only bf16 numerics (fp32 takes exactly the path it took before); the bf16 path's deviation
+from fp32 is checked against plain autocast's in tests/test_bf16_inference.py.
+
+`compiled` adds torch.compile (inductor) on request (ANYTRAJ_COMPILE_INFERENCE=1): the paper track
+transformer's bf16 step 11 % faster again (docs/benchmarks/bf16_paths.md), for 3-16 s of compilation per
+process and input shape; off by default, since most runs are short or fp32.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
@@ -51,8 +56,24 @@ def attention(
 FAST_PATH_ENV = "ANYTRAJ_BF16_FAST_PATH"
 
 
+# Set to "1" to run the track transformer's inference through torch.compile (`compiled`).
+COMPILE_ENV = "ANYTRAJ_COMPILE_INFERENCE"
+_COMPILED_ATTRIBUTE = "_compiled_methods"
+
+
 def fast_path_enabled() -> bool:
     return os.environ.get(FAST_PATH_ENV, "1") != "0"
+
+
+def compiled(module: nn.Module, method: str) -> Callable[..., Any]:
+    """`module.<method>`, through torch.compile when ANYTRAJ_COMPILE_INFERENCE=1 (compiled once per module, and
+    by torch again per input shape and dtype), else as it is."""
+    if os.environ.get(COMPILE_ENV, "0") != "1":
+        return getattr(module, method)
+    cache = module.__dict__.setdefault(_COMPILED_ATTRIBUTE, {})
+    if method not in cache:
+        cache[method] = torch.compile(getattr(module, method), dynamic=False)
+    return cache[method]
 
 
 @contextlib.contextmanager

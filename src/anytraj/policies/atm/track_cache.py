@@ -15,7 +15,7 @@ from tqdm.auto import tqdm
 
 from anytraj.data.format import Dataset
 from anytraj.tracking.sampling import fixed_policy_grid
-from anytraj.training.bf16_inference import inference_autocast
+from anytraj.training.bf16_inference import compiled, inference_autocast
 from anytraj.training.precision import measured_precision, model_key
 
 
@@ -38,7 +38,7 @@ def predict_grid_tracks(
     def predict(p: str, chunk: torch.Tensor) -> torch.Tensor:
         B = len(chunk)
         with inference_autocast(p, model):
-            return model.predict(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
+            return compiled(model, "predict")(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
 
     out = []
     for start in range(0, len(frames), batch_size):

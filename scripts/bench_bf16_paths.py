@@ -1,0 +1,145 @@
+"""Compare the track transformer's inference paths on this CPU: fp32, plain bf16 autocast, and the bf16 fast path
+(training/bf16_inference.py), optionally each compiled with torch.compile.
+
+The candidates run round-robin, interleaved with a bf16 matmul probe, so that the host's slow phases (these
+machines slow down by up to 2x for seconds at a time) fall on every candidate alike; each candidate's fastest
+round counts, against the fastest probe. Writes a markdown table (stdout, or --out).
+
+    python scripts/bench_bf16_paths.py [--compile] [--rounds 20] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from datetime import date
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from anytraj.models.bench import call_flops, cpu_description
+from anytraj.models.configuration_track_transformer import config_from_preset
+from anytraj.models.modeling_track_transformer import TrackTransformer
+from anytraj.training.bf16_inference import FAST_PATH_ENV, inference_autocast
+
+PROBE_SIZE = 2048
+VIEWS = 2  # one control step: both views in one batch
+
+
+def probe_flops_per_s() -> float:
+    """bf16 matmul FLOP/s of one PROBE_SIZE matmul."""
+    a, b = (
+        torch.randn(PROBE_SIZE, PROBE_SIZE, dtype=torch.bfloat16),
+        torch.randn(PROBE_SIZE, PROBE_SIZE, dtype=torch.bfloat16),
+    )
+    a @ b
+    start = time.perf_counter()
+    a @ b
+    return 2 * PROBE_SIZE**3 / (time.perf_counter() - start)
+
+
+def candidates(model: TrackTransformer, inputs: tuple, compile_too: bool) -> dict:
+    """name -> (precision, fast path on, callable)."""
+    predict = model.predict
+    paths = {"fp32": ("fp32", True), "bf16 autocast": ("bf16", False), "bf16 fast path": ("bf16", True)}
+    out = {name: (precision, fast, predict) for name, (precision, fast) in paths.items()}
+    if compile_too:
+        compiled = torch.compile(model.predict, dynamic=False)
+        out.update({f"{name}, compiled": (precision, fast, compiled) for name, (precision, fast) in paths.items()})
+    return out
+
+
+def run_once(model: nn.Module, inputs: tuple, precision: str, fast: bool, fn) -> torch.Tensor:
+    os.environ[FAST_PATH_ENV] = "1" if fast else "0"
+    with inference_autocast(precision, model):
+        return fn(*inputs)
+
+
+def bench(preset: str, rounds: int, compile_too: bool) -> list[dict]:
+    torch.manual_seed(0)
+    model = TrackTransformer(config_from_preset(preset)).eval()
+    nn.init.normal_(model.track_head.weight, std=0.05)  # zero at init: every prediction would be the query point
+    c = model.config
+    inputs = (
+        torch.rand(VIEWS, 3, c.image_size, c.image_size),
+        torch.randn(VIEWS, c.text_dim),
+        torch.rand(VIEWS, c.num_points, 2),
+    )
+    flops = call_flops(lambda: model.predict(*inputs))
+    cands = candidates(model, inputs, compile_too)
+    with torch.no_grad():
+        exact = run_once(model, inputs, "fp32", True, model.predict)
+        compile_s, deviation = {}, {}
+        for name, (precision, fast, fn) in cands.items():
+            start = time.perf_counter()
+            out = run_once(model, inputs, precision, fast, fn)  # the first call compiles
+            compile_s[name] = time.perf_counter() - start
+            deviation[name] = (out.float() - exact).abs().mean().item()
+            for _ in range(2):
+                run_once(model, inputs, precision, fast, fn)
+        fastest = dict.fromkeys(cands, float("inf"))
+        probe = 0.0
+        for _ in range(rounds):
+            probe = max(probe, probe_flops_per_s())
+            for name, (precision, fast, fn) in cands.items():
+                start = time.perf_counter()
+                run_once(model, inputs, precision, fast, fn)
+                fastest[name] = min(fastest[name], time.perf_counter() - start)
+    os.environ.pop(FAST_PATH_ENV, None)
+    return [{"preset": preset, "path": name, "ms": 1e3 * fastest[name], "gflop": flops / 1e9,
+             "share": flops / fastest[name] / probe, "probe": probe / 1e9, "deviation": deviation[name],
+             "first_call_s": compile_s[name]} for name in cands]  # fmt: skip
+
+
+def report(rows: list[dict], command: str) -> str:
+    lines = [
+        "# bf16 inference paths of the track transformer",
+        "",
+        "Written by the command below (one section per run; rerun it on another CPU kind into another file). The "
+        "paths: fp32; plain bf16 autocast (every weight cast on every call, SDPA's fused attention); the bf16 fast "
+        "path that the policies and `anytraj bench policy` take (`training/bf16_inference.py`: weights cast once and "
+        "cached, attention as two bf16 batched matmuls and a bf16 softmax; `ANYTRAJ_BF16_FAST_PATH=0` switches it "
+        "off); each also through `torch.compile` (inductor), whose first call compiles ('first call': seconds with "
+        "inductor's on-disk cache as this machine had it; 13-16 s for the paper preset from a cold cache). The "
+        "policies use the fast path by default; compilation is opt-in (`ANYTRAJ_COMPILE_INFERENCE=1`: the track "
+        "transformer's predictions), since its cost is paid per process and input shape. Not measured yet: int8 "
+        "dynamic quantization, ONNX Runtime, OpenVINO.",
+        "",
+        f"Command: `{command}`  ",
+        f"Date: {date.today().isoformat()}  ",
+        f"Machine: {platform.machine()}, {cpu_description()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}",
+        "",
+        f"The track transformer on {VIEWS} views (one control step), random weights with a non-zero track head. Fastest "
+        f"of the rounds, against the fastest {PROBE_SIZE}x{PROBE_SIZE} bf16 matmul of the same rounds ('share'). "
+        "'deviation' = mean |prediction - fp32 prediction| in normalized coordinates (x 128 for pixels).",
+        "",
+        "| preset | path | ms | GFLOP | share of bf16 peak | bf16 peak (GFLOP/s) | deviation from fp32 | first call (s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    lines += [f"| {r['preset']} | {r['path']} | {r['ms']:.2f} | {r['gflop']:.3f} | {100 * r['share']:.0f} % | "
+              f"{r['probe']:.0f} | {r['deviation']:.2e} | {r['first_call_s']:.1f} |" for r in rows]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", default="small,paper")
+    parser.add_argument("--rounds", type=int, default=20)
+    parser.add_argument("--compile", action="store_true", help="also each path through torch.compile")
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    rows = [row for preset in args.presets.split(",") for row in bench(preset, args.rounds, args.compile)]
+    command = "python scripts/bench_bf16_paths.py" + (" --compile" if args.compile else "")
+    text = report(rows, command)
+    if args.out:
+        from anytraj.atomic import write_text_atomic
+
+        write_text_atomic(args.out, text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
