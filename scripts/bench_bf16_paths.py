@@ -89,9 +89,19 @@ def bench(preset: str, rounds: int, compile_too: bool) -> list[dict]:
                 run_once(model, inputs, precision, fast, fn)
                 fastest[name] = min(fastest[name], time.perf_counter() - start)
     os.environ.pop(FAST_PATH_ENV, None)
-    return [{"preset": preset, "path": name, "ms": 1e3 * fastest[name], "gflop": flops / 1e9,
-             "share": flops / fastest[name] / probe, "probe": probe / 1e9, "deviation": deviation[name],
-             "first_call_s": compile_s[name]} for name in cands]  # fmt: skip
+    return [
+        {
+            "preset": preset,
+            "path": name,
+            "ms": 1e3 * fastest[name],
+            "gflop": flops / 1e9,
+            "share": flops / fastest[name] / probe,
+            "probe": probe / 1e9,
+            "deviation": deviation[name],
+            "first_call_s": compile_s[name],
+        }
+        for name in cands
+    ]
 
 
 def report(rows: list[dict], command: str) -> str:
@@ -119,8 +129,11 @@ def report(rows: list[dict], command: str) -> str:
         "| preset | path | ms | GFLOP | share of bf16 peak | bf16 peak (GFLOP/s) | deviation from fp32 | first call (s) |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
-    lines += [f"| {r['preset']} | {r['path']} | {r['ms']:.2f} | {r['gflop']:.3f} | {100 * r['share']:.0f} % | "
-              f"{r['probe']:.0f} | {r['deviation']:.2e} | {r['first_call_s']:.1f} |" for r in rows]  # fmt: skip
+    lines += [
+        f"| {r['preset']} | {r['path']} | {r['ms']:.2f} | {r['gflop']:.3f} | {100 * r['share']:.0f} % | "
+        f"{r['probe']:.0f} | {r['deviation']:.2e} | {r['first_call_s']:.1f} |"
+        for r in rows
+    ]
     return "\n".join(lines) + "\n"
 
 

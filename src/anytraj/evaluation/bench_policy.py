@@ -101,14 +101,18 @@ def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str,
         return run
 
     parts = {"tt": track_transformer, "full": policy_full, "step": policy_step}
-    stats = interleaved_stats({(part, p): as_run(fn, p) for p in precisions for part, fn in parts.items()}, repeats, probe)  # fmt: skip
+    stats = interleaved_stats(
+        {(part, p): as_run(fn, p) for p in precisions for part, fn in parts.items()}, repeats, probe
+    )
     rows = []
     for precision in precisions:
         (tt_ms, tt_best), (full_ms, _), (step_ms, step_best) = [
             (1e3 * stats[part, precision][0], 1e3 * stats[part, precision][1]) for part in parts
         ]
         both = (tt, policy)
-        profile = _profile(lambda: (track_transformer(), policy_step()), precision, both, repeats) if name == "small" else []  # fmt: skip
+        profile = (
+            _profile(lambda: (track_transformer(), policy_step()), precision, both, repeats) if name == "small" else []
+        )
         rows.append({"preset": name, "precision": precision, "track_transformer_ms": tt_ms, "profile": profile,
                      "policy_full_ms": full_ms, "policy_ms": step_ms, "env_ms": env_ms,
                      "step_ms": tt_ms + step_ms, "total_ms": tt_ms + step_ms + env_ms,
@@ -122,8 +126,11 @@ def _with_peak_shares(row: dict, peaks: dict[str, float]) -> dict:
     """The row with the TT's and the policy step's FLOP/s as fractions of this run's matmul peak (fastest call
     against fastest matmul: a slow phase of the host counts against neither)."""
     peak, flops = peaks[row["precision"]], row["flops"]
-    return {**row, "tt_peak_share": flops["track_transformer"] / (row["tt_fastest_ms"] / 1e3) / peak,
-            "policy_peak_share": flops["policy_incremental"] / (row["policy_fastest_ms"] / 1e3) / peak}  # fmt: skip
+    return {
+        **row,
+        "tt_peak_share": flops["track_transformer"] / (row["tt_fastest_ms"] / 1e3) / peak,
+        "policy_peak_share": flops["policy_incremental"] / (row["policy_fastest_ms"] / 1e3) / peak,
+    }
 
 
 def _profile(step, precision: str, modules: tuple, repeats: int, top: int = 10) -> list[dict]:

@@ -91,8 +91,13 @@ def bf16_weights(*modules: nn.Module | None, enabled: bool = True) -> Iterator[N
     autocast finds it already cast; the fp32 tensors are put back after. For inference only (the copies take
     no gradient). `enabled=False` (fp32), or ANYTRAJ_BF16_FAST_PATH=0, is a no-op."""
     enabled = enabled and fast_path_enabled()
-    layers = {id(m): m for module in modules if enabled and module is not None for m in module.modules()
-              if isinstance(m, CAST_LAYERS)}  # fmt: skip
+    layers = {
+        id(m): m
+        for module in modules
+        if enabled and module is not None
+        for m in module.modules()
+        if isinstance(m, CAST_LAYERS)
+    }
     saved = [(layer, dict(layer._parameters)) for layer in layers.values()]
     try:
         for layer, params in saved:
