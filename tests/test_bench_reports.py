@@ -23,17 +23,30 @@ def test_a_run_replaces_its_own_cpu_section_and_keeps_the_others(tmp_path):
 
 
 @pytest.mark.e2e
-def test_the_policy_report_shows_the_default_precision_per_model(tmp_path):
+def test_the_policy_report_shows_the_default_precision_per_model(tmp_path, monkeypatch):
     from anytraj.evaluation.bench_policy import bench_policy, write_policy_report
+    from anytraj.policies import bench_hooks
     from anytraj.training.precision import cpu_has_native_bf16
 
+    seen = []
+
+    def toy_bench(ctx: bench_hooks.BenchContext) -> bench_hooks.BenchSection:
+        """A plug-in's section: it is handed the shared measurements and its lines and steps reach the report."""
+        seen.append(ctx)
+        steps = {("small", "Toy: its step"): {p: 1.0 + ctx.track_transformer_ms["small", p] for p in ctx.precisions}}
+        return bench_hooks.BenchSection(lines=["### The toy policy", "", "toy line", ""], step_ms=steps)
+
+    monkeypatch.setitem(bench_hooks._LATENCY, "toy", toy_bench)
     result = bench_policy(presets=("small",), repeats=1)
     text = write_policy_report(result, tmp_path / "policy.md", command="anytraj bench policy")
     assert cpu_description() in text and "### Default inference precision" in text
     assert "### Where the small step's time goes (fp32)" in text and "| `aten::" in text
+    assert "### Diffusion Policy and ATM-DP" in text and "### The toy policy\n\ntoy line" in text
+    assert seen[0].presets == ("small",) and seen[0].env_ms > 0
     if cpu_has_native_bf16():
         table = text[text.index("| preset | model | fp32 (ms)") :]
-        assert table.count("| small |") == 3  # ATM's step, Diffusion Policy's and ATM-DP's inference step
+        assert table.count("| small |") == 4  # ATM's step, Diffusion Policy's and ATM-DP's inference step, the toy's
+        assert "| small | Toy: its step |" in table
     else:
         assert "every model runs fp32" in text
 

@@ -16,9 +16,7 @@ PLUGINS = ("atm", "dp", "r3m", "unipi", "vpt")  # the built-in plug-in folders u
 
 # file (relative to src/anytraj) -> the method names it still holds, and why they are not moved yet
 STILL_NAMED = {
-    "cli/bench.py": {"unipi", "anytraj.policies.unipi"},  # `bench unipi`, not yet a policy hook
     "cli/train.py": {"bc"},  # `train-policy --bc`, the documented alias of `--policy bc`
-    "evaluation/bench_policy.py": {"dp", "atm_dp", "bc_mode"},  # not yet a policy hook
     # the shared network's tracks-off switch (BC = ATM's network, tracks zeroed) is still named after BC
     "policies/common/configuration_track_policy.py": {"bc_mode"},
     "policies/common/modeling_track_policy.py": {"bc_mode"},

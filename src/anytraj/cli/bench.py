@@ -1,11 +1,12 @@
-"""Measurement commands: bench collect | tracking | tracks | policy | unipi | training (reports under docs/benchmarks/)."""
+"""Measurement commands: bench collect | tracking | tracks | policy | training, and those the policy plug-ins register
+(policies/bench_hooks.py); reports under docs/benchmarks/."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from anytraj.cli.common import command_line, name_list, positive_int, positive_int_list
+from anytraj.cli.common import command_line, name_list, positive_int
 
 
 def cmd_bench_collect(args: argparse.Namespace) -> int:
@@ -40,14 +41,9 @@ def cmd_bench_tracks(args: argparse.Namespace) -> int:
 
 def cmd_bench_policy(args: argparse.Namespace) -> int:
     from anytraj.evaluation.bench_policy import bench_policy, write_policy_report
-    from anytraj.training.precision import cpu_has_native_bf16
+    from anytraj.policies.bench_hooks import bench_precisions
 
-    # bf16 without hardware support is emulated (~10x slower than fp32): measured only when asked for
-    precisions = tuple(args.precisions.split(",")) if args.precisions else (
-        ("fp32", "bf16") if cpu_has_native_bf16() else ("fp32",))  # fmt: skip
-    bad = sorted(set(precisions) - {"fp32", "bf16"})
-    if bad:
-        raise SystemExit(f"anytraj bench policy: --precisions takes fp32 and/or bf16, got {bad}")
+    precisions = bench_precisions(args.precisions, "bench policy")
     result = bench_policy(repeats=args.repeats, precisions=precisions)
     print(write_policy_report(result, args.out, command=command_line(args.argv)))
     return 0
@@ -74,20 +70,6 @@ def cmd_bench_training(args: argparse.Namespace) -> int:
     dataset = args.dataset or bench_dataset(args.data_dir)
     result = bench_training(dataset, models, steps=args.steps, num_workers=args.num_workers, precision=args.precision)
     print(write_training_report(result, args.out, command=command_line(args.argv)))
-    return 0
-
-
-def cmd_bench_unipi(args: argparse.Namespace) -> int:
-    from anytraj.policies.unipi.bench import bench_unipi, write_unipi_report
-    from anytraj.training.precision import cpu_has_native_bf16
-
-    precisions = tuple(args.precisions.split(",")) if args.precisions else (
-        ("fp32", "bf16") if cpu_has_native_bf16() else ("fp32",))  # fmt: skip
-    bad = sorted(set(precisions) - {"fp32", "bf16"})
-    if bad:
-        raise SystemExit(f"anytraj bench unipi: --precisions takes fp32 and/or bf16, got {bad}")
-    result = bench_unipi(repeats=args.repeats, precisions=precisions, sample_steps=args.sample_steps)
-    print(write_unipi_report(result, args.out, command=command_line(args.argv)))
     return 0
 
 
@@ -128,21 +110,6 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_bench_policy)
 
     p = bench.add_parser(
-        "unipi", help="FLOPs and latency per generation: ATM's track transformer vs UniPi vs UniPi-Replan"
-    )
-    p.add_argument("--repeats", type=positive_int, default=5)
-    p.add_argument(
-        "--precisions", default=None, help="fp32,bf16 (default: bf16 too only where the CPU computes it natively)"
-    )
-    p.add_argument(
-        "--sample-steps", type=positive_int_list, default=(), metavar="N,M,...",
-        help="DDIM step counts to time the video models at, a row each (default: the preset's, 10); a trained "
-        "UniPi policy's count is its config.json's sample_steps",
-    )  # fmt: skip
-    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/unipi.md"))
-    p.set_defaults(func=cmd_bench_unipi)
-
-    p = bench.add_parser(
         "training", help="training samples/s of the small ATM, BC and track transformer: data, compute, loop, MFU"
     )
     p.add_argument("--dataset", type=Path, default=None,
@@ -156,3 +123,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/training.md"))
     p.set_defaults(func=cmd_bench_training)
+
+    from anytraj.policies.bench_hooks import bench_commands
+
+    for command in bench_commands().values():  # a plug-in's own report (e.g. UniPi's computation table)
+        p = bench.add_parser(command.name, help=command.help)
+        command.add_arguments(p)
+        p.set_defaults(func=command.run)

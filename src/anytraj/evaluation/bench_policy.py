@@ -18,6 +18,7 @@ from anytraj.models.bench import (
     median_ms,
     write_cpu_section,
 )
+from anytraj.policies.bench_hooks import BenchContext, latency_benches
 from anytraj.training.bf16_inference import inference_autocast
 from anytraj.training.rng import preserved_global_state
 
@@ -48,10 +49,11 @@ def bench_policy(
     probe = PeakProbe(precisions)
     timings = [row for name in presets for row in _bench_preset(name, repeats, env_ms, precisions, probe)]
     tt_ms = {(r["preset"], r["precision"]): r["track_transformer_ms"] for r in timings}
-    diffusion = [row for name in presets for row in _bench_diffusion(name, repeats, precisions, tt_ms, env_ms)]
+    context = BenchContext(presets, repeats, precisions, env_ms, tt_ms)
+    sections = {name: bench(context) for name, bench in latency_benches().items()}  # each plug-in's own part
     peaks = dict(probe.peaks)  # the fastest matmul sampled between the timings
     rows = [_with_peak_shares(row, peaks) for row in timings]
-    return {"rows": rows, "diffusion": diffusion, "threads": torch.get_num_threads(), "task": task, "peaks": peaks}
+    return {"rows": rows, "sections": sections, "threads": torch.get_num_threads(), "task": task, "peaks": peaks}
 
 
 def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str, ...], probe: PeakProbe) -> list[dict]:
@@ -152,61 +154,6 @@ def _profile(step, precision: str, modules: tuple, repeats: int, top: int = 10) 
              "calls": e.count / repeats} for e in events[:top]]  # fmt: skip
 
 
-def _bench_diffusion(
-    name: str, repeats: int, precisions: tuple[str, ...], tt_ms: dict[tuple[str, str], float], env_ms: float
-) -> list[dict]:
-    """Diffusion Policy and ATM-DP at preset `name` (random weights): the per-frame encoding, one
-    inference (DDIM over a chunk), and the cost per control step with `action_steps` actions per inference."""
-    return [row for method in ("dp", "atm_dp") for row in _bench_diffusion_method(method, name, repeats, precisions,
-                                                                                   tt_ms, env_ms)]  # fmt: skip
-
-
-def _bench_diffusion_method(
-    method: str, name: str, repeats: int, precisions: tuple[str, ...], tt_ms: dict[tuple[str, str], float],
-    env_ms: float,
-) -> list[dict]:  # fmt: skip
-    from anytraj.policies import make_policy
-
-    with torch.inference_mode(False):  # ordinary weights, as a loaded policy has
-        policy = make_policy(method, name).eval()
-    net, cfg = policy.acting_net, policy.config
-    V, S = cfg.num_views, cfg.image_size
-    images = torch.rand(1, V, 3, S, S)
-    tracks = torch.rand(1, V, cfg.num_points, cfg.track_length, 2)
-    text = torch.randn(1, cfg.text_dim)
-    frames = torch.randn(1, cfg.frame_history, cfg.frame_dim)  # the window's cached frame encodings
-    proprio = torch.randn(1, cfg.frame_history, cfg.proprio_dim)
-
-    def encode() -> None:
-        net.encode_frames(images, tracks, text)
-
-    def infer() -> None:
-        policy.sample_chunk(net.condition(frames, proprio, tracks, text))
-
-    flops = {"encode": call_flops(encode), "inference": call_flops(infer)}
-
-    def as_run(fn, precision: str):
-        def run() -> None:
-            with inference_autocast(precision, policy, net):  # as DiffusionPolicy.select_action runs it
-                fn()
-
-        return run
-
-    parts = {"encode": encode, "infer": infer}
-    stats = interleaved_stats({(part, p): as_run(fn, p) for p in precisions for part, fn in parts.items()}, repeats)
-    rows = []
-    for precision in precisions:
-        encode_ms, infer_ms = (1e3 * stats[part, precision][0] for part in parts)
-        track_ms = 0.0 if cfg.bc_mode else tt_ms[(name, precision)]  # ATM-DP: the TT on every frame
-        per_step = track_ms + encode_ms + infer_ms / cfg.action_steps
-        rows.append({"preset": name, "precision": precision, "method": method, "track_transformer_ms": track_ms,
-                     "encode_ms": encode_ms, "inference_ms": infer_ms, "action_steps": cfg.action_steps,
-                     "inference_steps": cfg.inference_steps, "step_ms": per_step, "env_ms": env_ms,
-                     "total_ms": per_step + env_ms, "flops": flops,
-                     "params": sum(p.numel() for p in policy.net.parameters())})  # fmt: skip
-    return rows
-
-
 def write_policy_report(result: dict, out: Path, command: str) -> str:
     lines = [
         f"Command: `{command}`  ",
@@ -260,29 +207,8 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
                 f"| `{e['op']}` | {e['ms']:.2f} | {100 * e['share']:.0f} % | {e['calls']:.0f} |" for e in r["profile"]
             ]
             lines.append("")
-    if result.get("diffusion"):
-        first = result["diffusion"][0]
-        lines += [
-            "### Diffusion Policy and ATM-DP",
-            "",
-            f"One inference = {first['inference_steps']} DDIM steps of the 1-D U-Net over a chunk of actions, of which "
-            f"{first['action_steps']} are executed: the inference runs every {first['action_steps']} control steps. "
-            "Every frame is still encoded as it arrives (ATM-DP: after the track transformer), so a control step "
-            "costs TT + encoding + inference / actions per inference (amortized); the step that runs the inference "
-            "costs TT + encoding + inference.",
-            "",
-            "| preset | precision | method | params | TT (ms) | frame encoding (ms) | one inference (ms) "
-            "| per step, amortized (ms) | inference step (ms) | + env (ms) | steps/s |",
-            "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for r in result["diffusion"]:
-            worst = r["track_transformer_ms"] + r["encode_ms"] + r["inference_ms"]
-            lines.append(
-                f"| {r['preset']} | {r['precision']} | {r['method']} | {r['params'] / 1e6:.2f} M | "
-                f"{r['track_transformer_ms']:.1f} | {r['encode_ms']:.1f} | {r['inference_ms']:.1f} | "
-                f"{r['step_ms']:.1f} | {worst:.1f} | {r['total_ms']:.1f} | {1e3 / r['total_ms']:.1f} |"
-            )
-        lines.append("")
+    for section in result.get("sections", {}).values():
+        lines += section.lines
     lines += _default_precision_lines(result)
     return write_cpu_section(out, "Closed-loop control step latency", "\n".join(lines))
 
@@ -294,11 +220,9 @@ def _default_precision_lines(result: dict) -> list[str]:
     timed: dict[tuple[str, str], dict[str, float]] = {}
     for r in result["rows"]:
         timed.setdefault((r["preset"], "ATM: TT + policy step"), {})[r["precision"]] = r["step_ms"]
-    for r in result.get("diffusion", []):
-        name = {"dp": "Diffusion Policy", "atm_dp": "ATM-DP"}[r["method"]]
-        timed.setdefault((r["preset"], f"{name}: inference step"), {})[r["precision"]] = (
-            r["track_transformer_ms"] + r["encode_ms"] + r["inference_ms"]
-        )
+    for section in result.get("sections", {}).values():
+        for model, times in section.step_ms.items():
+            timed.setdefault(model, {}).update(times)
     lines = ["### Default inference precision", ""]
     if not cpu_has_native_bf16():
         return lines + ["This CPU has no native bf16 (it would be emulated, ~10x slower): every model runs fp32.", ""]

@@ -4,8 +4,10 @@ on the labeled episodes follows them (one 7-frame plan per episode, or the frame
 
 from functools import partial
 
+from anytraj.policies.bench_hooks import register_bench_command
 from anytraj.policies.factory import register_policy
 from anytraj.policies.unipi import video_model
+from anytraj.policies.unipi.bench import BENCH_COMMAND
 from anytraj.policies.unipi.configuration_unipi import PRESETS, UniPiPolicyConfig, VideoModelConfig
 from anytraj.policies.unipi.health import unipi_health
 from anytraj.policies.unipi.modeling_unipi import GoalConditionedNet, VideoDiffusionModel
@@ -20,6 +22,7 @@ register_policy("unipi_replan", UniPiPolicy, model_type="unipi_policy", presets=
                 description="UniPi-Replan: the video model predicts the frame 8 steps ahead every 8 steps; "
                             "the same goal-conditioned policy follows it",
                 health=partial(unipi_health, kind=video_model.REPLAN_KIND))  # fmt: skip
+register_bench_command(BENCH_COMMAND)
 for _kind, _what in ((video_model.PLAN_KIND, "7 frames spaced evenly to the episode end"),
                      (video_model.REPLAN_KIND, "the frame 8 steps ahead")):  # fmt: skip
     register_upstream(UpstreamStage(

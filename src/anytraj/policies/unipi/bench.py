@@ -11,6 +11,7 @@ them (matmuls, convolutions, attention).
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import platform
@@ -21,6 +22,7 @@ import torch
 
 from anytraj.atomic import write_text_atomic
 from anytraj.models.bench import call_flops, cpu_description, matmul_peak, median_ms
+from anytraj.policies.bench_hooks import BenchCommand, bench_precisions
 from anytraj.training.rng import preserved_global_state
 
 # The paper's Table (appendix, V100): TFLOPs and seconds per generation.
@@ -142,3 +144,35 @@ def write_unipi_report(result: dict, out: Path, command: str) -> str:
     text = "\n".join(lines)
     write_text_atomic(out, text)
     return text
+
+
+def add_bench_arguments(p: argparse.ArgumentParser) -> None:
+    from anytraj.cli.common import positive_int, positive_int_list
+
+    p.add_argument("--repeats", type=positive_int, default=5)
+    p.add_argument(
+        "--precisions", default=None, help="fp32,bf16 (default: bf16 too only where the CPU computes it natively)"
+    )
+    p.add_argument(
+        "--sample-steps", type=positive_int_list, default=(), metavar="N,M,...",
+        help="DDIM step counts to time the video models at, a row each (default: the preset's, 10); a trained "
+        "UniPi policy's count is its config.json's sample_steps",
+    )  # fmt: skip
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/unipi.md"))
+
+
+def run_bench_command(args: argparse.Namespace) -> int:
+    from anytraj.cli.common import command_line
+
+    precisions = bench_precisions(args.precisions, "bench unipi")
+    result = bench_unipi(repeats=args.repeats, precisions=precisions, sample_steps=args.sample_steps)
+    print(write_unipi_report(result, args.out, command=command_line(args.argv)))
+    return 0
+
+
+BENCH_COMMAND = BenchCommand(
+    name="unipi",
+    help="FLOPs and latency per generation: ATM's track transformer vs UniPi vs UniPi-Replan",
+    add_arguments=add_bench_arguments,
+    run=run_bench_command,
+)
