@@ -16,11 +16,9 @@ PLUGINS = ("atm", "dp", "r3m", "unipi", "vpt")  # the built-in plug-in folders u
 
 # file (relative to src/anytraj) -> the method names it still holds, and why they are not moved yet
 STILL_NAMED = {
-    "cli/train.py": {"bc"},  # `train-policy --bc`, the documented alias of `--policy bc`
     # the shared network's tracks-off switch (BC = ATM's network, tracks zeroed) is still named after BC
     "policies/common/configuration_track_policy.py": {"bc_mode"},
     "policies/common/modeling_track_policy.py": {"bc_mode"},
-    "policies/factory.py": {"atm"},  # DEFAULT_POLICY: what `train-policy` trains without --policy
 }
 
 

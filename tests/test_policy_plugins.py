@@ -235,6 +235,26 @@ def constant_policy():
     unregister_policy("constant")
 
 
+def test_the_default_policy_and_shorthands_are_declared_by_the_plugins(capsys):
+    """`train-policy` without --policy trains the registered default; --bc is BC's declared shorthand; a second
+    default or a taken shorthand is refused at registration."""
+    from anytraj.cli import main
+    from anytraj.policies import default_policy, policy_shorthands
+
+    assert default_policy() == "atm" and policy_shorthands() == {"bc": "bc"}
+    try:
+        with pytest.raises(ValueError, match="already the default policy"):
+            register_policy("constant", ConstantPolicy, default=True)
+        with pytest.raises(ValueError, match="shorthand 'bc' is already taken"):
+            register_policy("constant", ConstantPolicy, shorthand="bc")
+        register_policy("constant", ConstantPolicy, shorthand="const", description="one learned action")
+        with pytest.raises(SystemExit):
+            main(["train-policy", "--help"])
+        assert "--const" in capsys.readouterr().out
+    finally:
+        unregister_policy("constant")
+
+
 # -- a toy upstream stage of the toy policy's, registered by this test only --------------------------
 
 TOY_KIND = "toy_mean_action"

@@ -13,9 +13,9 @@ from typing import Any
 
 
 def _default_policy() -> str:
-    from anytraj.policies import DEFAULT_POLICY
+    from anytraj.policies import default_policy
 
-    return DEFAULT_POLICY
+    return default_policy()
 
 
 def _policies() -> str:

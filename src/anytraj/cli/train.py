@@ -67,12 +67,16 @@ def cmd_train_tracks(args: argparse.Namespace) -> int:
 
 
 def policy_name(args: argparse.Namespace) -> str:
-    """--policy NAME, or --bc as its shorthand for `--policy bc`."""
-    if args.bc and args.policy not in (None, "bc"):
-        raise ValueError(f"--bc means --policy bc, but --policy {args.policy} was given; pass one of them")
-    from anytraj.policies import DEFAULT_POLICY
+    """--policy NAME, or a registered shorthand flag for it (BC's --bc), else the default policy."""
+    from anytraj.policies import default_policy, policy_shorthands
 
-    return "bc" if args.bc else (args.policy or DEFAULT_POLICY)
+    flag = getattr(args, "policy_shorthand", None)
+    if flag is not None:
+        name = policy_shorthands()[flag]
+        if args.policy not in (None, name):
+            raise ValueError(f"--{flag} means --policy {name}, but --policy {args.policy} was given; pass one of them")
+        return name
+    return args.policy or default_policy()
 
 
 def upstream_checkpoints(args: argparse.Namespace) -> dict[str, Path]:
@@ -152,9 +156,17 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         metavar="NAME",
         help="registered policy: one of {policies} (default: {default_policy})",
     )
-    p.add_argument(
-        "--bc", action="store_true", help="shorthand for --policy bc: tracks zeroed, the instruction as input"
-    )
+    from anytraj.policies import policy_shorthands, policy_spec
+
+    for flag, name in policy_shorthands().items():  # e.g. --bc, declared by the plug-in
+        description = policy_spec(name).description
+        p.add_argument(
+            f"--{flag}",
+            action="store_const",
+            const=flag,
+            dest="policy_shorthand",
+            help=f"shorthand for --policy {name} ({description})",
+        )
     p.add_argument(
         "--tracks-ckpt",
         type=Path,

@@ -10,15 +10,16 @@ training) plus one `register_policy` call in its `__init__.py`, imported below.
 from anytraj.policies import atm, dp, r3m, unipi, vpt  # noqa: F401
 from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.policies.factory import (
-    DEFAULT_POLICY,
     POLICY_TRAIN_DEFAULTS,
     PolicySpec,
     available_policies,
+    default_policy,
     labeled_demos,
     load_policy,
     make_policy,
     policy_config,
     policy_needs,
+    policy_shorthands,
     policy_spec,
     policy_train_config,
     register_policy,
@@ -27,18 +28,19 @@ from anytraj.policies.factory import (
 )
 
 __all__ = [
-    "DEFAULT_POLICY",
     "POLICY_TRAIN_DEFAULTS",
     "Policy",
     "PolicyNeeds",
     "PolicySpec",
     "TrainingData",
     "available_policies",
+    "default_policy",
     "labeled_demos",
     "load_policy",
     "make_policy",
     "policy_config",
     "policy_needs",
+    "policy_shorthands",
     "policy_spec",
     "policy_train_config",
     "register_policy",

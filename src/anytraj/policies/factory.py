@@ -56,9 +56,6 @@ POLICY_TRAIN_DEFAULTS: dict[str, Any] = {
 # What a method's own training recipe may set: the optimizer and its schedule, not the budget.
 RECIPE_FIELDS = ("lr", "weight_decay", "betas", "warmup_epochs", "warmup_steps", "min_lr_ratio", "grad_clip")
 
-# What `anytraj train-policy` trains without --policy: the method of the paper.
-DEFAULT_POLICY = "atm"
-
 
 @dataclass(frozen=True)
 class PolicySpec:
@@ -73,6 +70,10 @@ class PolicySpec:
     # The method's own optimizer recipe from its paper (RECIPE_FIELDS of TrainConfig) over POLICY_TRAIN_DEFAULTS;
     # the budget (epochs, batch) stays the caller's, one rule for every method.
     training: dict[str, Any] = field(default_factory=dict)
+    # What `train-policy` trains without --policy (one registered policy says so: the paper's method).
+    default: bool = False
+    # A `train-policy` flag that means `--policy <name>` (e.g. "bc" for --bc), or None.
+    shorthand: str | None = None
 
 
 _POLICIES: dict[str, PolicySpec] = {}
@@ -88,13 +89,17 @@ def register_policy(
     description: str = "",
     health: HealthRule | None = None,
     training: dict[str, Any] | None = None,
+    default: bool = False,
+    shorthand: str | None = None,
 ) -> PolicySpec:
     """Make `name` known to `make_policy`, `train_policy`, the benchmark and `load_policy`.
 
     `policy_cls.config_class` must be a dataclass with `from_dict`/`to_dict`. Registering the
     same spec again is a no-op; another spec under a taken name is an error. `health`: the checks that the
     method does what it is for on held-out data (see policies/health.py); None for a method without any.
-    `training`: the method's optimizer recipe (fields of RECIPE_FIELDS), e.g. Diffusion Policy's lr and warm-up."""
+    `training`: the method's optimizer recipe (fields of RECIPE_FIELDS), e.g. Diffusion Policy's lr and warm-up.
+    `default`: what `train-policy` trains without --policy (at most one policy); `shorthand`: a `train-policy` flag
+    meaning `--policy <name>` (BC's "bc": --bc)."""
     if not (isinstance(policy_cls, type) and issubclass(policy_cls, Policy)):
         raise TypeError(f"{policy_cls!r} is not a subclass of anytraj.policies.Policy")
     if not hasattr(policy_cls, "config_class"):
@@ -103,10 +108,15 @@ def register_policy(
     if unknown:
         raise ValueError(f"policy {name!r}: training recipe fields {unknown} are not among {list(RECIPE_FIELDS)}")
     spec = PolicySpec(name, policy_cls, model_type or name, dict(presets or {}), dict(fixed or {}), description, health,
-                      dict(training or {}))  # fmt: skip
+                      dict(training or {}), default, shorthand)  # fmt: skip
     known = _POLICIES.get(name)
     if known is not None and known != spec:
         raise ValueError(f"policy {name!r} is already registered to {known.policy_cls.__name__}")
+    others = [other for other in _POLICIES.values() if other.name != name]
+    if default and any(other.default for other in others):
+        raise ValueError(f"policy {name!r}: {default_policy()!r} is already the default policy")
+    if shorthand is not None and any(other.shorthand == shorthand for other in others):
+        raise ValueError(f"policy {name!r}: the shorthand {shorthand!r} is already taken")
     register_model(spec.model_type, policy_cls.config_class, policy_cls)
     _POLICIES[name] = spec
     return spec
@@ -115,6 +125,19 @@ def register_policy(
 def unregister_policy(name: str) -> None:
     """Forget a policy name (for tests that register a toy policy); its model type stays loadable."""
     _POLICIES.pop(name, None)
+
+
+def default_policy() -> str:
+    """The policy `train-policy` trains without --policy: the one registered with default=True."""
+    defaults = [spec.name for spec in _POLICIES.values() if spec.default]
+    if not defaults:
+        raise ValueError(f"no registered policy is the default; registered: {available_policies()}")
+    return defaults[0]
+
+
+def policy_shorthands() -> dict[str, str]:
+    """{flag name: policy name} of the registered `train-policy` shorthands (e.g. {"bc": "bc"} for --bc)."""
+    return {spec.shorthand: spec.name for spec in _POLICIES.values() if spec.shorthand is not None}
 
 
 def available_policies() -> list[str]:

@@ -11,9 +11,9 @@ from anytraj.policies.factory import register_policy
 from anytraj.policies.upstream import UpstreamStage, chosen_checkpoint, register_upstream
 
 # "track_policy" is the checkpoint type ATM and BC runs have always been saved under.
-register_policy("atm", ATMPolicy, model_type="track_policy", presets=PRESETS,
+register_policy("atm", ATMPolicy, model_type="track_policy", presets=PRESETS, default=True,
                 description="ATM: track-guided policy (early + late fusion, track length 16)")  # fmt: skip
-register_policy("bc", ATMPolicy, model_type="track_policy", presets=PRESETS, fixed={"bc_mode": True},
+register_policy("bc", ATMPolicy, model_type="track_policy", presets=PRESETS, fixed={"bc_mode": True}, shorthand="bc",
                 description="BC: the same network, tracks zeroed, the instruction as input")  # fmt: skip
 
 _DESCRIPTIONS = {
