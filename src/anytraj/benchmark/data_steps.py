@@ -152,12 +152,12 @@ def _recorded_annotate_config(sidecar: Path, dataset: Path, bench: BenchmarkConf
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
-def video_tasks(cfg: BenchmarkConfig, subset: str) -> list[str]:
-    """The tasks whose videos a stage of `UpstreamStage.videos` `subset` trains on: the evaluated ones, or the
-    given dataset's others."""
+def video_tasks(cfg: BenchmarkConfig, subset: str, evaluated: list[str] | None = None) -> list[str]:
+    """The tasks whose videos a stage of `UpstreamStage.videos` `subset` trains on: the evaluated ones (`evaluated`,
+    when already resolved), or the given dataset's others."""
     from anytraj.data.format import Dataset
 
-    evaluated = cfg.task_list()
+    evaluated = cfg.task_list() if evaluated is None else evaluated
     if subset == "evaluated":
         return evaluated
     if cfg.dataset is None:

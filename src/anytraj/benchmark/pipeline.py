@@ -38,7 +38,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import date
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from anytraj.atomic import copy_folder, write_json_atomic
 from anytraj.benchmark.claims import claim
@@ -65,6 +65,32 @@ from anytraj.workers import check_backend, map_unordered
 # The plan
 
 
+@dataclass(frozen=True)
+class PlanContext:
+    """What every step of one plan shares, resolved once: the configuration, the run and results folders, the
+    evaluated tasks, the dataset with its data step and held-out split."""
+
+    cfg: BenchmarkConfig
+    out: Path
+    store: ResultsStore
+    tasks: list[str]
+    dataset: Path
+    data: Step
+    split: str
+    progress: bool = True
+    log: Callable[[str], None] = print
+
+
+class Branch(NamedTuple):
+    """One (method, seed): its training, closed-loop evaluation and held-out action error."""
+
+    method: Method
+    seed: int
+    train: Step
+    evaluation: Step
+    offline: Step
+
+
 @dataclass
 class Plan:
     """Every step of a benchmark, with its fingerprint, before anything runs."""
@@ -75,8 +101,12 @@ class Plan:
     split: str
     upstream: dict[str, Step]  # stage name -> step
     evaluations: dict[str, Step]  # name -> the held-out evaluation a trained upstream stage declares
-    runs: list[tuple[Method, int, Step, Step, Step]]  # (method, seed, train, eval, offline) in run order
+    runs: list[Branch]  # in run order
     protocol: str
+    context: PlanContext
+
+    def branch(self, method: str, seed: int) -> Branch:
+        return next(b for b in self.runs if b.method.name == method and b.seed == seed)
 
 
 def upstream_stages(cfg: BenchmarkConfig) -> list[str]:
@@ -100,17 +130,18 @@ def plan_benchmark(
     trained_on_tracks = [s for s in stages if upstream_stage(s).reads_tracks and not given_checkpoint(cfg, s)]
     with_tracks = not given_fields(cfg) or bool(trained_on_tracks)
     dataset, data, split = data_steps(cfg, out, tasks, progress, with_tracks=with_tracks)
+    ctx = PlanContext(cfg, out, store, tasks, dataset, data, split, progress, log)
     if cfg.converges and split == "all":
         raise ValueError(f"budget 'converge' chooses checkpoints on held-out episodes, and {dataset} has no "
                          "'valid' split: collect at least 2 action-free episodes per task (episodes_per_task - "
                          "labeled_per_task >= 2), or give a dataset with mask/valid")  # fmt: skip
     upstream: dict[str, Step] = {}
     for stage in stages:
-        upstream[stage] = _upstream_step(cfg, out, store, dataset, data, stage, progress)
+        upstream[stage] = _upstream_step(ctx, stage)
     evaluations = {}  # the held-out evaluations the trained stages declare (the track transformer's track error)
     for stage, step in upstream.items():
         if upstream_stage(stage).evaluation is not None and not given_checkpoint(cfg, stage):
-            evaluation = _evaluation_step(cfg, out, store, dataset, step, split)
+            evaluation = _evaluation_step(ctx, step)
             evaluations[evaluation.name] = evaluation
     # The main methods over every seed first (a cut-short run still answers the main question), then the ablations
     main = len(cfg.methods)
@@ -118,11 +149,11 @@ def plan_benchmark(
     order.sort(key=lambda ms: (methods.index(ms[0]) >= main, ms[1], methods.index(ms[0])))
     runs = []
     for method, seed in order:
-        train = _policy_step(cfg, out, dataset, data, upstream, method, seed, split, progress)
-        evaluation = _eval_step(cfg, out, store, method, seed, tasks, train, progress, log)
-        offline = _offline_step(cfg, out, store, dataset, method, seed, train, split)
-        runs.append((method, seed, train, evaluation, offline))
-    return Plan(methods, dataset, data, split, upstream, evaluations, runs, protocol_fingerprint(cfg, data))
+        train = _policy_step(ctx, upstream, method, seed)
+        runs.append(
+            Branch(method, seed, train, _eval_step(ctx, method, seed, train), _offline_step(ctx, method, seed, train))
+        )
+    return Plan(methods, dataset, data, split, upstream, evaluations, runs, protocol_fingerprint(ctx), ctx)
 
 
 def run_benchmark(
@@ -165,7 +196,7 @@ def _run_plan(
     graph = Graph(runner, claims=store.root)
     for step in plan.evaluations.values():
         graph.ensure(step)
-    planned = {(m.name, seed): evaluation.fp for m, seed, _, evaluation, _ in plan.runs}
+    planned = {(b.method.name, b.seed): b.evaluation.fp for b in plan.runs}
     notes = []
     for field_name, path in given_fields(cfg).items():
         notes.append(f"{given_stage(field_name)} was not trained in this run: it is `{path}` ({field_name}). "
@@ -178,19 +209,20 @@ def _run_plan(
 
     results: dict = {}
     # with Ray, the entries the results folder holds are restored here; the others become tasks
-    missing = [] if backend == "local" else [r for r in plan.runs if store.matching(r[0].name, r[1], r[3].fp) is None]
-    as_tasks = {(method.name, seed) for method, seed, *_ in missing}
-    for method, seed, *_ in plan.runs:
-        if (method.name, seed) not in as_tasks:
-            _make_entry(cfg, out, store, runner, graph, plan, method.name, seed, command)
+    stored = [b for b in plan.runs if store.matching(b.method.name, b.seed, b.evaluation.fp) is not None]
+    missing = [] if backend == "local" else [b for b in plan.runs if b not in stored]
+    as_tasks = {(b.method.name, b.seed) for b in missing}
+    for b in plan.runs:
+        if (b.method.name, b.seed) not in as_tasks:
+            _make_entry(plan, runner, graph, b.method.name, b.seed, command)
             results = report()
     if not missing:
         return results
     # every branch needs the data and its upstream stages: made here first, then the branches are independent
-    for _, _, train, *_ in missing:
-        for step in train.upstream:
+    for b in missing:
+        for step in b.train.upstream:
             graph.ensure(step)
-    jobs = [(cfg.to_dict(), str(out), command, method.name, seed) for method, seed, *_ in missing]
+    jobs = [(cfg.to_dict(), str(out), command, b.method.name, b.seed) for b in missing]
     branches = map_unordered(make_entry_task, jobs, workers=cfg.workers, backend=backend, ray_address=ray_address)
     for method, seed in tqdm(branches, total=len(jobs), desc="entries", unit="entry", disable=not progress):
         runner.log(f"[seed{seed}/{method}] entry made by a {backend} task")
@@ -198,15 +230,14 @@ def _run_plan(
     return results
 
 
-def _make_entry(cfg: BenchmarkConfig, out: Path, store: ResultsStore, runner: StageRunner, graph: Graph, plan: Plan,
-                method_name: str, seed: int, command: str) -> None:  # fmt: skip
+def _make_entry(plan: Plan, runner: StageRunner, graph: Graph, method: str, seed: int, command: str) -> None:
     """Train, evaluate and measure (method, seed) unless done or stored, and store its entry: under one claim on
     the results folder, so that another run sharing it waits, then restores it."""
-    method, _, train, evaluation, offline = next(r for r in plan.runs if r[0].name == method_name and r[1] == seed)
-    with claim(store.root, f"entry-seed{seed}-{method.name}-{evaluation.fp}", runner.log):
-        graph.ensure(evaluation)
-        graph.ensure(offline)
-        _store_entry(cfg, out, store, method, seed, train, evaluation, offline, plan.data, command)
+    branch = plan.branch(method, seed)
+    with claim(plan.context.store.root, f"entry-seed{seed}-{method}-{branch.evaluation.fp}", runner.log):
+        graph.ensure(branch.evaluation)
+        graph.ensure(branch.offline)
+        _store_entry(plan.context, branch, plan.protocol, command)
 
 
 def make_entry_task(cfg_dict: dict[str, Any], out: str, command: str, method: str, seed: int) -> tuple[str, int]:
@@ -216,14 +247,15 @@ def make_entry_task(cfg_dict: dict[str, Any], out: str, command: str, method: st
     store, runner = ResultsStore(cfg.results or out), StageRunner(out, log=lambda message: None)
     plan = plan_benchmark(cfg, Path(out), store, progress=False, log=runner.log)
     with pinned_precision(cfg.precision):
-        _make_entry(cfg, Path(out), store, runner, Graph(runner, claims=store.root), plan, method, seed, command)
+        _make_entry(plan, runner, Graph(runner, claims=store.root), method, seed, command)
     return method, seed
 
 
-def protocol_fingerprint(cfg: BenchmarkConfig, data: Step) -> str:
+def protocol_fingerprint(ctx: PlanContext) -> str:
     """What every method of one comparison shares: the data, the evaluation and the training budget.
     Entries of other methods join a report only when theirs is the same."""
-    shared = {"data": data.fp, "tasks": cfg.task_list(), "eval_episodes": cfg.eval_episodes, "horizon": cfg.horizon,
+    cfg = ctx.cfg
+    shared = {"data": ctx.data.fp, "tasks": ctx.tasks, "eval_episodes": cfg.eval_episodes, "horizon": cfg.horizon,
               "labeled_per_task": cfg.labeled_per_task, "policy_preset": cfg.policy_preset,
               "policy_max_steps": cfg.policy_max_steps, "policy_batch_size": cfg.policy_batch_size,
               "policy_lr": cfg.policy_lr}  # fmt: skip
@@ -235,40 +267,37 @@ def protocol_fingerprint(cfg: BenchmarkConfig, data: Step) -> str:
     return fingerprint("protocol", with_precision(cfg, shared), [])
 
 
-def _upstream_step(
-    cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, data: Step, name: str, progress: bool
-) -> Step:
+def _upstream_step(ctx: PlanContext, name: str) -> Step:
     """The stage that makes upstream `name`, as its policy folder registered it (`anytraj.policies.upstream`):
     trained, or the trained checkpoint the stage's `given_by` field names."""
     if name not in registered_upstream():
         raise ValueError(f"no benchmark stage makes {name!r}; known upstream stages: {registered_upstream()}")
     spec = upstream_stage(name)
-    if given_checkpoint(cfg, name):
-        return _given_step(spec, Path(given_checkpoint(cfg, name)), out / name)
-    return _registered_step(cfg, out, store, dataset, data, name, progress)
+    if given_checkpoint(ctx.cfg, name):
+        return _given_step(spec, Path(given_checkpoint(ctx.cfg, name)), ctx.out / name)
+    return _registered_step(ctx, name)
 
 
-def stage_config(cfg: BenchmarkConfig, spec: Any) -> dict[str, Any]:
+def stage_config(cfg: BenchmarkConfig, spec: Any, tasks: list[str] | None = None) -> dict[str, Any]:
     """The config (and so the fingerprint) `cfg` gives registered upstream stage `spec`, as stored: tuples become
-    lists; the video tasks only for a stage that learns from a subset (the other stages' stay as they were)."""
+    lists; the video tasks only for a stage that learns from a subset (the other stages' stay as they were).
+    `tasks`: the evaluated tasks, when already resolved."""
     config = json.loads(json.dumps(spec.config(stage_budget(cfg))))
     if spec.videos is not None:
-        config["video_tasks"] = video_tasks(cfg, spec.videos)
+        config["video_tasks"] = video_tasks(cfg, spec.videos, tasks)
     return config
 
 
-def _registered_step(
-    cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, data: Step, name: str, progress: bool
-) -> Step:
+def _registered_step(ctx: PlanContext, name: str) -> Step:
     """A registered upstream stage: trained once (seed 0) into out/<name>, its checkpoint (when small) and
     summary stored in the results folder's upstream/<name>/ and restored from there when the fingerprint matches."""
-    spec = upstream_stage(name)
-    run_dir = out / name
-    config = stage_config(cfg, spec)
+    spec, store = upstream_stage(name), ctx.store
+    run_dir = ctx.out / name
+    config = stage_config(ctx.cfg, spec, ctx.tasks)
     metrics = {"metrics.jsonl": run_dir / "metrics.jsonl", "summary.json": run_dir / "summary.json"}
 
     def run(resume: bool) -> None:
-        summary = spec.run(UpstreamRun(dataset, run_dir, config, resume=resume, progress=progress))
+        summary = spec.run(UpstreamRun(ctx.dataset, run_dir, config, resume=resume, progress=ctx.progress))
         write_json_atomic(run_dir / "summary.json", {"description": spec.description, "summary": summary})
         checkpoint = spec.checkpoint(run_dir)  # chosen now that it has trained (best/ or last/)
         stored = {"checkpoint": checkpoint, **metrics}
@@ -289,7 +318,7 @@ def _registered_step(
         )
         return True
 
-    step = Step(name, with_precision(cfg, config), [data], [run_dir], run, restore, claim=True)
+    step = Step(name, with_precision(ctx.cfg, config), [ctx.data], [run_dir], run, restore, claim=True)
     return step
 
 
@@ -358,19 +387,17 @@ def _given_step(spec: Any, source: Path, run_dir: Path) -> Step:
     return Step(spec.kind, {"given": digest}, [], [run_dir], run)
 
 
-def _evaluation_step(
-    cfg: BenchmarkConfig, out: Path, store: ResultsStore, dataset: Path, stage: Step, split: str
-) -> Step:
+def _evaluation_step(ctx: PlanContext, stage: Step) -> Step:
     """The held-out evaluation a stage declares (`UpstreamStage.evaluation`) of its checkpoint, stored in the
     results folder's upstream/<evaluation name>/."""
-    spec = upstream_stage(stage.name)
+    spec, store = upstream_stage(stage.name), ctx.store
     evaluation = spec.evaluation
     name = evaluation.name
-    path = out / f"{name}.json"
-    config = evaluation.config(stage_budget(cfg), split)
+    path = ctx.out / f"{name}.json"
+    config = evaluation.config(stage_budget(ctx.cfg), ctx.split)
 
     def run(resume: bool) -> None:
-        write_json_atomic(path, evaluation.run(spec.checkpoint(out / stage.name), dataset, config))
+        write_json_atomic(path, evaluation.run(spec.checkpoint(ctx.out / stage.name), ctx.dataset, config))
         store.save_upstream(name, step.fp, {path.name: path}, {"date": date.today().isoformat()})
 
     def restore() -> bool:
@@ -383,24 +410,15 @@ def _evaluation_step(
     return step
 
 
-def _policy_step(
-    cfg: BenchmarkConfig,
-    out: Path,
-    dataset: Path,
-    data: Step,
-    upstream: dict[str, Step],
-    method: Method,
-    seed: int,
-    split: str,
-    progress: bool,
-) -> Step:
+def _policy_step(ctx: PlanContext, upstream: dict[str, Step], method: Method, seed: int) -> Step:
     from anytraj.policies import policy_config, policy_spec, policy_train_config, train_policy
 
+    cfg, out, split = ctx.cfg, ctx.out, ctx.split
     run_dir = out / "policies" / f"seed{seed}" / method.name
     length = {"epochs": cfg.policy_epochs} if cfg.converges else {"max_steps": cfg.policy_max_steps}
     recipe = policy_spec(method.policy).training  # the method's own optimizer (e.g. DP's), over the shared lr
     train_cfg = policy_train_config(run_dir, method.policy, **length, batch_size=cfg.policy_batch_size,
-                                    lr=None if "lr" in recipe else cfg.policy_lr, seed=seed, progress=progress,
+                                    lr=None if "lr" in recipe else cfg.policy_lr, seed=seed, progress=ctx.progress,
                                     **early_stop_fields(cfg))  # fmt: skip
     valid_split = split if cfg.converges else None  # the held-out episodes the checkpoint is chosen on
     overrides = {**cfg.policy_overrides, **dict(method.overrides)}
@@ -410,7 +428,7 @@ def _policy_step(
     def run(resume: bool) -> None:
         resume = resume and (run_dir / "resume" / "training_state.pt").exists()
         checkpoints = {kind: upstream_checkpoint(out, stage) for kind, stage in sources.items()}
-        train_policy(method.policy, dataset, train_cfg, upstream=checkpoints, preset=cfg.policy_preset,
+        train_policy(method.policy, ctx.dataset, train_cfg, upstream=checkpoints, preset=cfg.policy_preset,
                      labeled_per_task=labeled, overrides=overrides, resume=resume,
                      valid_split=valid_split)  # fmt: skip
 
@@ -424,7 +442,7 @@ def _policy_step(
         config["recipe"] = recipe
     if cfg.converges:
         config |= {"max_steps": None, "budget": cfg.budget_rule(), "valid_split": split}
-    steps = [data] + [upstream[stage] for stage in sources.values()]
+    steps = [ctx.data] + [upstream[stage] for stage in sources.values()]
     return Step(f"seed{seed}/{method.name}/train", with_precision(cfg, config), steps, [run_dir], run)
 
 
@@ -434,30 +452,21 @@ def policy_checkpoint(cfg: BenchmarkConfig, out: Path, method: str, seed: int) -
     return out / "policies" / f"seed{seed}" / method / ("best" if cfg.converges else "last")
 
 
-def _eval_step(
-    cfg: BenchmarkConfig,
-    out: Path,
-    store: ResultsStore,
-    method: Method,
-    seed: int,
-    tasks: list[str],
-    train: Step,
-    progress: bool,
-    log: Callable[[str], None] = print,
-) -> Step:
+def _eval_step(ctx: PlanContext, method: Method, seed: int, train: Step) -> Step:
     from anytraj.evaluation.rollout import EvalConfig
 
+    cfg, out, store = ctx.cfg, ctx.out, ctx.store
     path = out / "evals" / f"seed{seed}" / f"{method.name}.json"
     videos = path.with_name(f"{method.name}_videos")
-    eval_cfg = EvalConfig(tasks=tasks, episodes=cfg.eval_episodes, seed=seed, horizon=cfg.horizon,
+    eval_cfg = EvalConfig(tasks=ctx.tasks, episodes=cfg.eval_episodes, seed=seed, horizon=cfg.horizon,
                           videos=cfg.videos if seed == 0 else 0)  # fmt: skip
 
     def run(resume: bool) -> None:
         from anytraj.evaluation.rollout import evaluate, format_results, write_results
 
         checkpoint = policy_checkpoint(cfg, out, method.name, seed)
-        result = evaluate(checkpoint, eval_cfg, workers=cfg.workers, video_dir=videos, progress=progress)
-        log(f"{method.name}, seed {seed}:\n{format_results(result)}")
+        result = evaluate(checkpoint, eval_cfg, workers=cfg.workers, video_dir=videos, progress=ctx.progress)
+        ctx.log(f"{method.name}, seed {seed}:\n{format_results(result)}")
         write_results(result, path)
 
     def restore() -> bool:
@@ -470,24 +479,16 @@ def _eval_step(
     return step
 
 
-def _offline_step(
-    cfg: BenchmarkConfig,
-    out: Path,
-    store: ResultsStore,
-    dataset: Path,
-    method: Method,
-    seed: int,
-    train: Step,
-    split: str,
-) -> Step:
+def _offline_step(ctx: PlanContext, method: Method, seed: int, train: Step) -> Step:
     """Held-out action error against the expert (and, for ATM, with the tracks held still)."""
+    cfg, out, store, split = ctx.cfg, ctx.out, ctx.store, ctx.split
     path = out / "evals" / f"seed{seed}" / f"{method.name}.offline.json"
 
     def run(resume: bool) -> None:
         from anytraj.evaluation.policy_offline import offline_action_errors
 
         checkpoint = policy_checkpoint(cfg, out, method.name, seed)
-        write_json_atomic(path, {"split": split, "errors": offline_action_errors(checkpoint, dataset, split)})
+        write_json_atomic(path, {"split": split, "errors": offline_action_errors(checkpoint, ctx.dataset, split)})
 
     def restore() -> bool:
         entry = store.entry(method.name, seed)
@@ -500,39 +501,28 @@ def _offline_step(
     return step
 
 
-def _store_entry(
-    cfg: BenchmarkConfig,
-    out: Path,
-    store: ResultsStore,
-    method: Method,
-    seed: int,
-    train: Step,
-    evaluation: Step,
-    offline: Step,
-    data: Step,
-    command: str,
-) -> None:
+def _store_entry(ctx: PlanContext, branch: Branch, protocol: str, command: str) -> None:
     """Write (method, seed) to the results folder unless it already holds exactly this entry."""
-    entry = store.matching(method.name, seed, evaluation.fp)
-    if entry is not None and entry.get("offline_fingerprint") == offline.fp:
+    method, seed = branch.method, branch.seed
+    entry = ctx.store.matching(method.name, seed, branch.evaluation.fp)
+    if entry is not None and entry.get("offline_fingerprint") == branch.offline.fp:
         return
-    info = _store_info(cfg, method, train, evaluation, offline, data, command)
-    evals = out / "evals" / f"seed{seed}"
-    policy_dir = policy_checkpoint(cfg, out, method.name, seed)
+    info = _store_info(branch, protocol, command)
+    evals = ctx.out / "evals" / f"seed{seed}"
+    policy_dir = policy_checkpoint(ctx.cfg, ctx.out, method.name, seed)
     metrics = policy_dir.parent / "metrics.jsonl"
     if metrics.exists():
         info["training"] = training_summary(metrics)
-    store.save_entry(method.name, seed, info, evals / f"{method.name}.json", evals / f"{method.name}.offline.json",
-                     evals / f"{method.name}_videos", policy_dir if policy_dir.exists() else None,
-                     metrics if metrics.exists() else None)  # fmt: skip
+    ctx.store.save_entry(method.name, seed, info, evals / f"{method.name}.json", evals / f"{method.name}.offline.json",
+                         evals / f"{method.name}_videos", policy_dir if policy_dir.exists() else None,
+                         metrics if metrics.exists() else None)  # fmt: skip
 
 
-def _store_info(
-    cfg: BenchmarkConfig, method: Method, train: Step, evaluation: Step, offline: Step, data: Step, command: str
-) -> dict[str, Any]:
+def _store_info(branch: Branch, protocol: str, command: str) -> dict[str, Any]:
     """entry.json of a (method, seed): its fingerprints, stage configs and provenance."""
+    method, train, evaluation, offline = branch.method, branch.train, branch.evaluation, branch.offline
     return {"policy": method.policy, "description": method.description, "overrides": dict(method.overrides),
             "eval_fingerprint": evaluation.fp, "offline_fingerprint": offline.fp, "train_fingerprint": train.fp,
-            "protocol_fingerprint": protocol_fingerprint(cfg, data), "train_config": train.config,
+            "protocol_fingerprint": protocol, "train_config": train.config,
             "eval_config": evaluation.config, "date": date.today().isoformat(), "command": command,
             "versions": software_versions()}  # fmt: skip
