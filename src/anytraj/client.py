@@ -109,8 +109,12 @@ def _encode(obj: Any) -> Any:
         raise CodecError(f"numpy dtype {obj.dtype} does not travel (only bool, integer and float arrays)")
     # byte-string field names, as openpi's msgpack_numpy writes them (and, unlike str ones, reads them back)
     if isinstance(obj, np.ndarray):
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
-                b"shape": list(obj.shape)}  # fmt: skip
+        return {
+            b"__ndarray__": True,
+            b"data": np.ascontiguousarray(obj).tobytes(),
+            b"dtype": obj.dtype.str,
+            b"shape": list(obj.shape),
+        }
     if isinstance(obj, np.generic):
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
     raise TypeError(f"cannot encode {type(obj).__name__} in an anytraj message")
@@ -220,21 +224,32 @@ class PolicyClient:
         headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         # no compression (images do not shrink, deflate costs time); no proxy from the environment
         try:
-            self._ws = connect(self.url, compression=None, max_size=MAX_MESSAGE_BYTES, proxy=None,
-                               open_timeout=timeout, additional_headers=headers, logger=websockets_logger("client"),
-                               legacy=True)  # fmt: skip
+            self._ws = connect(
+                self.url,
+                compression=None,
+                max_size=MAX_MESSAGE_BYTES,
+                proxy=None,
+                open_timeout=timeout,
+                additional_headers=headers,
+                logger=websockets_logger("client"),
+                legacy=True,
+            )
         except InvalidStatus as e:
             if e.response.status_code == 401:
-                raise PermissionError(f"{self.url} refused the connection: "
-                                      f"{'wrong API key' if api_key else 'it needs an API key (api_key=...)'}") from None  # fmt: skip
+                raise PermissionError(
+                    f"{self.url} refused the connection: "
+                    f"{'wrong API key' if api_key else 'it needs an API key (api_key=...)'}"
+                ) from None
             raise
         try:
             self.metadata: dict[str, Any] = unpack(self._ws.recv(timeout))
             if not isinstance(self.metadata, dict) or self.metadata.get("type") != "metadata":
                 raise CodecError(f"{self.url} did not open with a metadata message: is it `anytraj serve`?")
             if self.metadata.get("protocol") != PROTOCOL_VERSION:
-                raise CodecError(f"{self.url} speaks protocol {self.metadata.get('protocol')!r}, "
-                                 f"this client {PROTOCOL_VERSION}: use the same anytraj version on both sides")  # fmt: skip
+                raise CodecError(
+                    f"{self.url} speaks protocol {self.metadata.get('protocol')!r}, "
+                    f"this client {PROTOCOL_VERSION}: use the same anytraj version on both sides"
+                )
         except BaseException:
             self._ws.close()
             raise

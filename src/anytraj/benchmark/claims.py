@@ -44,8 +44,10 @@ def claim(root: str | Path, key: str, log: Callable[[str], None] = print, poll: 
             continue
         if not said:
             where = "" if holder["host"] == socket.gethostname() else f" on host {holder['host']}"
-            log(f"[{key}] waiting for pid {holder['pid']}{where}, which has been making it since "
-                f"{holder['started']} (if that run is dead, remove {path})")  # fmt: skip
+            log(
+                f"[{key}] waiting for pid {holder['pid']}{where}, which has been making it since "
+                f"{holder['started']} (if that run is dead, remove {path})"
+            )
             said = True
         time.sleep(poll)
     try:
@@ -60,8 +62,11 @@ def _take(path: Path) -> bool:
         fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
     except FileExistsError:
         return False
-    holder = {"host": socket.gethostname(), "pid": os.getpid(),
-              "started": datetime.now(UTC).isoformat(timespec="seconds")}  # fmt: skip
+    holder = {
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "started": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
     with os.fdopen(fd, "w") as f:
         json.dump(holder, f)
     return True

@@ -136,8 +136,10 @@ class BenchmarkConfig:
         if not isinstance(self.method_overrides, dict) or not all(
             isinstance(v, dict) for v in self.method_overrides.values()
         ):
-            raise ValueError(f"BenchmarkConfig.method_overrides must map method names to dicts of policy config "
-                             f"fields, got {self.method_overrides!r}")  # fmt: skip
+            raise ValueError(
+                f"BenchmarkConfig.method_overrides must map method names to dicts of policy config "
+                f"fields, got {self.method_overrides!r}"
+            )
         if not isinstance(self.tracker_params, dict):
             raise ValueError(f"BenchmarkConfig.tracker_params must be a dict, got {self.tracker_params!r}")
         from anytraj.tracking.annotate import check_tracker
@@ -151,9 +153,13 @@ class BenchmarkConfig:
 
     def budget_rule(self) -> dict[str, Any]:
         """The rule as fingerprints record it (only under "converge": "steps" fingerprints stay what they were)."""
-        return {"budget": self.budget, "policy_epochs": self.policy_epochs, "tracks_epochs": self.tracks_epochs,
-                "early_stop_patience": self.early_stop_patience,
-                "early_stop_min_delta": self.early_stop_min_delta}  # fmt: skip
+        return {
+            "budget": self.budget,
+            "policy_epochs": self.policy_epochs,
+            "tracks_epochs": self.tracks_epochs,
+            "early_stop_patience": self.early_stop_patience,
+            "early_stop_min_delta": self.early_stop_min_delta,
+        }
 
     def task_list(self) -> list[str]:
         from anytraj.envs import resolve_tasks
@@ -261,14 +267,23 @@ def stage_budget(cfg: BenchmarkConfig) -> StageBudget:
     """What this benchmark's scale gives a registered upstream stage (its config derives its length from it)."""
     rule = None
     if cfg.converges:
-        rule = ConvergeRule(policy_epochs=cfg.policy_epochs, patience=cfg.early_stop_patience,
-                            min_delta=cfg.early_stop_min_delta)  # fmt: skip
-    return StageBudget(labeled_per_task=cfg.labeled_per_task, policy_steps=cfg.policy_max_steps,
-                       policy_batch_size=cfg.policy_batch_size, policy_lr=cfg.policy_lr,
-                       pretrain_steps=cfg.tracks_max_steps, pretrain_epochs=cfg.tracks_epochs,
-                       pretrain_batch_size=cfg.tracks_batch_size, pretrain_lr=cfg.tracks_lr,
-                       pretrain_warmup_epochs=cfg.tracks_warmup_epochs, converge=rule,
-                       pretrain_preset=cfg.tracks_preset, held_out_stride=cfg.track_eval_stride)  # fmt: skip
+        rule = ConvergeRule(
+            policy_epochs=cfg.policy_epochs, patience=cfg.early_stop_patience, min_delta=cfg.early_stop_min_delta
+        )
+    return StageBudget(
+        labeled_per_task=cfg.labeled_per_task,
+        policy_steps=cfg.policy_max_steps,
+        policy_batch_size=cfg.policy_batch_size,
+        policy_lr=cfg.policy_lr,
+        pretrain_steps=cfg.tracks_max_steps,
+        pretrain_epochs=cfg.tracks_epochs,
+        pretrain_batch_size=cfg.tracks_batch_size,
+        pretrain_lr=cfg.tracks_lr,
+        pretrain_warmup_epochs=cfg.tracks_warmup_epochs,
+        converge=rule,
+        pretrain_preset=cfg.tracks_preset,
+        held_out_stride=cfg.track_eval_stride,
+    )
 
 
 def early_stop_fields(cfg: BenchmarkConfig) -> dict[str, Any]:

@@ -80,8 +80,9 @@ def _episodes_for(action_free_train: int, valid_fraction: float = 0.1) -> int:
     """The episodes to collect (none labeled) so that `action_free_train` remain after the held-out share."""
     n = action_free_train
     while True:
-        cfg = CollectConfig(tasks=["Lift-Panda"], episodes_per_task=n, labeled_per_task=0,
-                            valid_fraction=valid_fraction, env_name=ENV)  # fmt: skip
+        cfg = CollectConfig(
+            tasks=["Lift-Panda"], episodes_per_task=n, labeled_per_task=0, valid_fraction=valid_fraction, env_name=ENV
+        )
         if len(splits_for(cfg)["train"]) >= action_free_train:
             return n
         n += 1
@@ -93,13 +94,19 @@ def collect_configs(cfg: CrossEmbodimentConfig) -> tuple[CollectConfig, CollectC
     errors)."""
     bench = benchmark_config(cfg.preset, **cfg.benchmark)
     common = {"image_size": bench.image_size, "seed": bench.collect_seed, "env_name": ENV}
-    source = CollectConfig(tasks=[cfg.source_task], episodes_per_task=_episodes_for(cfg.source_videos),
-                           labeled_per_task=0, **common)  # fmt: skip
+    source = CollectConfig(
+        tasks=[cfg.source_task], episodes_per_task=_episodes_for(cfg.source_videos), labeled_per_task=0, **common
+    )
     held_out = cfg.held_out_target
     # one held out: the collection's default share (the committed experiment's dataset); more: exactly that many
     share = {} if held_out == 1 else {"valid_fraction": held_out / (held_out + 1)}
-    target = CollectConfig(tasks=[cfg.target_task], episodes_per_task=cfg.labeled + 1 + held_out,
-                           labeled_per_task=cfg.labeled, **share, **common)  # fmt: skip
+    target = CollectConfig(
+        tasks=[cfg.target_task],
+        episodes_per_task=cfg.labeled + 1 + held_out,
+        labeled_per_task=cfg.labeled,
+        **share,
+        **common,
+    )
     return source, target
 
 
@@ -131,9 +138,13 @@ _NOT_SHARED = ("dataset", "results", "workers", "methods", "ablations")
 
 
 def run_cross_embodiment(
-    cfg: CrossEmbodimentConfig, out: str | Path, results: str | Path | None = None, workers: int = 1,
-    command: str = "", progress: bool = True,
-) -> dict:  # fmt: skip
+    cfg: CrossEmbodimentConfig,
+    out: str | Path,
+    results: str | Path | None = None,
+    workers: int = 1,
+    command: str = "",
+    progress: bool = True,
+) -> dict:
     """Collect, merge, and run the four methods on the target arm (with `cfg.baselines`: `atm`, and the
     baselines' source-free methods shown beside it); returns the results dict written to results.json."""
     out = Path(out)
@@ -168,10 +179,22 @@ def experiment_benchmark_config(
     methods, ablations = declared.trained_beside_reused, ()
     if not cfg.baselines:
         methods, ablations = declared.methods, declared.ablations
-    return benchmark_config(cfg.preset, **{
-        "tracker_params": {"geometry": "ray"}, **cfg.benchmark, "env": ENV, "dataset": str(merged), "tasks": cfg.target_task,
-        "methods": list(methods), "ablations": list(ablations), "labeled_per_task": cfg.labeled, "seeds": cfg.seeds,
-        "workers": workers, "results": str(results) if results else None})  # fmt: skip
+    return benchmark_config(
+        cfg.preset,
+        **{
+            "tracker_params": {"geometry": "ray"},
+            **cfg.benchmark,
+            "env": ENV,
+            "dataset": str(merged),
+            "tasks": cfg.target_task,
+            "methods": list(methods),
+            "ablations": list(ablations),
+            "labeled_per_task": cfg.labeled,
+            "seeds": cfg.seeds,
+            "workers": workers,
+            "results": str(results) if results else None,
+        },
+    )
 
 
 def load_baselines(cfg: CrossEmbodimentConfig, bench: BenchmarkConfig) -> dict:
@@ -184,26 +207,37 @@ def load_baselines(cfg: CrossEmbodimentConfig, bench: BenchmarkConfig) -> dict:
     folder = Path(cfg.baselines)
     path = folder / "results.json"
     if not path.is_file():
-        raise FileNotFoundError(f"baselines {folder}: no results.json (expected the results folder of a "
-                                "cross-embodiment run with another source, e.g. docs/results/cross_embodiment)")  # fmt: skip
+        raise FileNotFoundError(
+            f"baselines {folder}: no results.json (expected the results folder of a "
+            "cross-embodiment run with another source, e.g. docs/results/cross_embodiment)"
+        )
     theirs = json.loads(path.read_text())
     experiment = theirs.get("experiment")
     if experiment is None or not str(theirs.get("name", "")).startswith("cross-embodiment"):
         raise ValueError(f"{path}: not the results of a finished `anytraj cross-embodiment` run")
-    same = {"task": cfg.task, "target": cfg.target, "labeled": cfg.labeled, "preset": cfg.preset, "seeds": cfg.seeds,
-            "held_out_target": cfg.held_out_target}  # fmt: skip
+    same = {
+        "task": cfg.task,
+        "target": cfg.target,
+        "labeled": cfg.labeled,
+        "preset": cfg.preset,
+        "seeds": cfg.seeds,
+        "held_out_target": cfg.held_out_target,
+    }
     defaults = {"held_out_target": 1}  # a field the recorded experiment lacks came later: it had the default
-    differ = {k: (experiment.get(k, defaults.get(k)), v) for k, v in same.items()
-              if experiment.get(k, defaults.get(k)) != v}  # fmt: skip
+    differ = {
+        k: (experiment.get(k, defaults.get(k)), v) for k, v in same.items() if experiment.get(k, defaults.get(k)) != v
+    }
     ours, recorded = json_ready(bench.to_dict()), theirs.get("config") or {}
     # a field that results.json lacks came later: that run had its default
     recorded = {**json_ready(dataclasses.asdict(BenchmarkConfig())), **recorded}
-    differ |= {k: (recorded.get(k), ours.get(k)) for k in sorted(set(ours) | set(recorded))
-               if k not in _NOT_SHARED and recorded.get(k) != ours.get(k)}  # fmt: skip
+    differ |= {
+        k: (recorded.get(k), ours.get(k))
+        for k in sorted(set(ours) | set(recorded))
+        if k not in _NOT_SHARED and recorded.get(k) != ours.get(k)
+    }
     if differ:
         found = ", ".join(f"{k}: {a!r} there, {b!r} here" for k, (a, b) in differ.items())
-        raise ValueError(f"{path}: another experiment ({found}); its {', '.join(source_free)} would not "
-                         "be this one's")  # fmt: skip
+        raise ValueError(f"{path}: another experiment ({found}); its {', '.join(source_free)} would not be this one's")
     if experiment.get("source") == cfg.source:
         raise ValueError(f"{path}: the same source ({cfg.source}); the baselines come from another source's run")
     methods = theirs.get("methods") or {}
@@ -257,10 +291,12 @@ def with_baselines(results: dict, baselines: dict, baselines_folder: Path, folde
         results["methods"][method] = entry
         if method in (baselines.get("offline_action_mse") or {}):
             results.setdefault("offline_action_mse", {})[method] = baselines["offline_action_mse"][method]
-    results["notes"] = [*(results.get("notes") or []),
-                        f"{' and '.join(source_free)} are the {source} experiment's ({baselines_folder}), not "
-                        "trained again: they read none of the source videos, and that experiment has this one's task, "
-                        "target demonstrations, training budget and evaluation (checked on its results.json)."]  # fmt: skip
+    results["notes"] = [
+        *(results.get("notes") or []),
+        f"{' and '.join(source_free)} are the {source} experiment's ({baselines_folder}), not "
+        "trained again: they read none of the source videos, and that experiment has this one's task, "
+        "target demonstrations, training budget and evaluation (checked on its results.json).",
+    ]
     return results
 
 
@@ -288,18 +324,28 @@ def write_attention_maps(
         held_out = [d for d in ds.mask("valid") if ds.attrs(d)["task"] == cfg.target_task]
         episode = held_out[0] if held_out else next(d for d in ds.demo_names if ds.attrs(d)["task"] == cfg.target_task)
         frame = ds.length(episode) // 2
-    lines = [f"# Attention of the track transformers ({cfg.task}: {cfg.source} videos -> {cfg.target})", "",
-             f"Held-out {cfg.target} episode {episode}, frame {frame}: the last layer's attention from the track "
-             "tokens to the image patches, heads and points averaged (`anytraj viz attention`). The paper's appendix "
-             "finds it focused on the arm and the objects with the extra videos, dispersed without.", ""]  # fmt: skip
+    lines = [
+        f"# Attention of the track transformers ({cfg.task}: {cfg.source} videos -> {cfg.target})",
+        "",
+        f"Held-out {cfg.target} episode {episode}, frame {frame}: the last layer's attention from the track "
+        "tokens to the image patches, heads and points averaged (`anytraj viz attention`). The paper's appendix "
+        "finds it focused on the arm and the objects with the extra videos, dispersed without.",
+        "",
+    ]
     figures = []
     for stage in stages if stages is not None else ATTENTION_STAGES:
         saw = ATTENTION_STAGES[stage]
-        png, description = attention_figure(upstream_checkpoint(run, stage), dataset, episode, run / f"attention_{stage}.png",
-                                            frame=frame)  # fmt: skip
+        png, description = attention_figure(
+            upstream_checkpoint(run, stage), dataset, episode, run / f"attention_{stage}.png", frame=frame
+        )
         lines += [f"## {stage}: trained on {saw}", "", description, "", f"![{stage}]({png.name})", ""]
-        figures.append({"title": f"Attention: {stage} (trained on {saw})", "path": png.name,
-                        "caption": f"Held-out {cfg.target} episode {episode}, frame {frame}. {description}"})  # fmt: skip
+        figures.append(
+            {
+                "title": f"Attention: {stage} (trained on {saw})",
+                "path": png.name,
+                "caption": f"Held-out {cfg.target} episode {episode}, frame {frame}. {description}",
+            }
+        )
         if results is not None:
             write_bytes_atomic(results / png.name, png.read_bytes())
     text = "\n".join(lines)
@@ -318,6 +364,10 @@ def _baseline_attention(baselines: dict, folder: Path, run: Path, results: Path 
             continue
         for where in [run] + ([results] if results is not None else []):
             write_bytes_atomic(where / figure["path"], (folder / figure["path"]).read_bytes())
-        figures.append({**figure, "caption": f"{figure['caption']} From {folder}: no source videos, so the same "
-                                             "track transformer."})  # fmt: skip
+        figures.append(
+            {
+                **figure,
+                "caption": f"{figure['caption']} From {folder}: no source videos, so the same track transformer.",
+            }
+        )
     return figures

@@ -37,16 +37,22 @@ def data_steps(
             data = Step("compose", composed, [], [], noop)
         else:
             stat = dataset.stat()
-            data = Step("dataset", {"dataset": str(dataset), "bytes": stat.st_size, "mtime": stat.st_mtime}, [], [],
-                        noop)  # fmt: skip
+            data = Step(
+                "dataset", {"dataset": str(dataset), "bytes": stat.st_size, "mtime": stat.st_mtime}, [], [], noop
+            )
         from anytraj.data.splits import held_out_split
 
         split = held_out_split(dataset)
     else:
         dataset = out / "data" / f"{'tasks' if cfg.tasks else cfg.suite}.h5"
-        collect_cfg = CollectConfig(tasks=tasks, episodes_per_task=cfg.episodes_per_task,
-                                    labeled_per_task=cfg.labeled_per_task, image_size=cfg.image_size,
-                                    seed=cfg.collect_seed, env_name=cfg.env)  # fmt: skip
+        collect_cfg = CollectConfig(
+            tasks=tasks,
+            episodes_per_task=cfg.episodes_per_task,
+            labeled_per_task=cfg.labeled_per_task,
+            image_size=cfg.image_size,
+            seed=cfg.collect_seed,
+            env_name=cfg.env,
+        )
 
         def run_collect(resume: bool) -> None:
             # a dataset already there was merged just before an interruption, unless another config made it
@@ -145,8 +151,13 @@ def _recorded_annotate_config(sidecar: Path, dataset: Path, bench: BenchmarkConf
         views = json.loads(attrs["views"])
         with Dataset(dataset) as ds:
             views = None if views == ds.views() else views
-        cfg = AnnotateConfig(tracker=tracker, tracker_params=recorded_params, views=views, seed=int(attrs["seed"]),
-                             sampling=dataclass_from_dict(SamplingConfig, json.loads(attrs["sampling"])))  # fmt: skip
+        cfg = AnnotateConfig(
+            tracker=tracker,
+            tracker_params=recorded_params,
+            views=views,
+            seed=int(attrs["seed"]),
+            sampling=dataclass_from_dict(SamplingConfig, json.loads(attrs["sampling"])),
+        )
     except (OSError, KeyError, ValueError, TypeError):
         return None
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
@@ -161,11 +172,15 @@ def video_tasks(cfg: BenchmarkConfig, subset: str, evaluated: list[str] | None =
     if subset == "evaluated":
         return evaluated
     if cfg.dataset is None:
-        raise ValueError("a stage on other tasks' videos (the videos ablation) needs --dataset: a dataset holding "
-                         "videos of tasks besides the evaluated ones (e.g. `anytraj cross-embodiment` makes one)")  # fmt: skip
+        raise ValueError(
+            "a stage on other tasks' videos (the videos ablation) needs --dataset: a dataset holding "
+            "videos of tasks besides the evaluated ones (e.g. `anytraj cross-embodiment` makes one)"
+        )
     with Dataset(cfg.dataset) as ds:
         others = sorted({str(ds.attrs(d)["task"]) for d in ds.demo_names} - set(evaluated))
     if not others:
-        raise ValueError(f"{cfg.dataset}: holds no tasks besides the evaluated {evaluated}: the videos ablation has "
-                         "no other videos to train on")  # fmt: skip
+        raise ValueError(
+            f"{cfg.dataset}: holds no tasks besides the evaluated {evaluated}: the videos ablation has "
+            "no other videos to train on"
+        )
     return others

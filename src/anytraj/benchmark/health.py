@@ -39,8 +39,10 @@ def assemble_health(results: dict[str, Any], store: ResultsStore | None) -> dict
             checks = [c.to_dict() for c in rule(inputs)]
             seeds[str(seed)] = checks
             if folder is not None and folder.is_dir():
-                write_json_atomic(folder / HEALTH_FILE, {"method": method, "seed": seed, "checks": checks,
-                                                         "passed": summarize_health(checks)})  # fmt: skip
+                write_json_atomic(
+                    folder / HEALTH_FILE,
+                    {"method": method, "seed": seed, "checks": checks, "passed": summarize_health(checks)},
+                )
         every = [c for checks in seeds.values() for c in checks]
         health[method] = {"policy": info.get("policy", method), "seeds": seeds, "passed": summarize_health(every)}
     return health

@@ -132,9 +132,11 @@ def plan_benchmark(
     dataset, data, split = data_steps(cfg, out, tasks, progress, with_tracks=with_tracks)
     ctx = PlanContext(cfg, out, store, tasks, dataset, data, split, progress, log)
     if cfg.converges and split == "all":
-        raise ValueError(f"budget 'converge' chooses checkpoints on held-out episodes, and {dataset} has no "
-                         "'valid' split: collect at least 2 action-free episodes per task (episodes_per_task - "
-                         "labeled_per_task >= 2), or give a dataset with mask/valid")  # fmt: skip
+        raise ValueError(
+            f"budget 'converge' chooses checkpoints on held-out episodes, and {dataset} has no "
+            "'valid' split: collect at least 2 action-free episodes per task (episodes_per_task - "
+            "labeled_per_task >= 2), or give a dataset with mask/valid"
+        )
     upstream: dict[str, Step] = {}
     for stage in stages:
         upstream[stage] = _upstream_step(ctx, stage)
@@ -199,13 +201,25 @@ def _run_plan(
     planned = {(b.method.name, b.seed): b.evaluation.fp for b in plan.runs}
     notes = []
     for field_name, path in given_fields(cfg).items():
-        notes.append(f"{given_stage(field_name)} was not trained in this run: it is `{path}` ({field_name}). "
-                     "Its held-out evaluation is not run here: which videos it was trained on is not known to "
-                     "this run.")  # fmt: skip
+        notes.append(
+            f"{given_stage(field_name)} was not trained in this run: it is `{path}` ({field_name}). "
+            "Its held-out evaluation is not run here: which videos it was trained on is not known to "
+            "this run."
+        )
 
     def report() -> dict:  # rewritten after every entry: a run cut short still has a report
-        return write_results(cfg, out, runner, plan.methods, command, store, planned, plan.protocol, notes,
-                             upstream={name: step.fp for name, step in plan.upstream.items()})  # fmt: skip
+        return write_results(
+            cfg,
+            out,
+            runner,
+            plan.methods,
+            command,
+            store,
+            planned,
+            plan.protocol,
+            notes,
+            upstream={name: step.fp for name, step in plan.upstream.items()},
+        )
 
     results: dict = {}
     # with Ray, the entries the results folder holds are restored here; the others become tasks
@@ -255,10 +269,17 @@ def protocol_fingerprint(ctx: PlanContext) -> str:
     """What every method of one comparison shares: the data, the evaluation and the training budget.
     Entries of other methods join a report only when theirs is the same."""
     cfg = ctx.cfg
-    shared = {"data": ctx.data.fp, "tasks": ctx.tasks, "eval_episodes": cfg.eval_episodes, "horizon": cfg.horizon,
-              "labeled_per_task": cfg.labeled_per_task, "policy_preset": cfg.policy_preset,
-              "policy_max_steps": cfg.policy_max_steps, "policy_batch_size": cfg.policy_batch_size,
-              "policy_lr": cfg.policy_lr}  # fmt: skip
+    shared = {
+        "data": ctx.data.fp,
+        "tasks": ctx.tasks,
+        "eval_episodes": cfg.eval_episodes,
+        "horizon": cfg.horizon,
+        "labeled_per_task": cfg.labeled_per_task,
+        "policy_preset": cfg.policy_preset,
+        "policy_max_steps": cfg.policy_max_steps,
+        "policy_batch_size": cfg.policy_batch_size,
+        "policy_lr": cfg.policy_lr,
+    }
     if cfg.policy_overrides:  # only when set: the fingerprints of runs without them stay what they were
         shared["policy_overrides"] = cfg.policy_overrides
     if cfg.converges:  # epochs and the stopping rule replace the step count
@@ -303,9 +324,18 @@ def _registered_step(ctx: PlanContext, name: str) -> Step:
         stored = {"checkpoint": checkpoint, **metrics}
         if (checkpoint / "model.safetensors").stat().st_size > MAX_STORED_CHECKPOINT_BYTES:
             stored.pop("checkpoint")  # too big to commit: only its fingerprint and summary are kept
-        store.save_upstream(name, step.fp, stored, {"config": config, "date": date.today().isoformat(),
-                                                    "description": spec.description, "summary": summary,
-                                                    "checkpoint_dir": checkpoint.relative_to(run_dir).as_posix()})  # fmt: skip
+        store.save_upstream(
+            name,
+            step.fp,
+            stored,
+            {
+                "config": config,
+                "date": date.today().isoformat(),
+                "description": spec.description,
+                "summary": summary,
+                "checkpoint_dir": checkpoint.relative_to(run_dir).as_posix(),
+            },
+        )
 
     def restore() -> bool:
         folder = store.upstream(name, step.fp)
@@ -343,8 +373,10 @@ def train_upstream(
         raise FileNotFoundError(f"dataset {cfg.dataset}: no such file (expected an anytraj HDF5 dataset)")
     spec, out, dataset = upstream_stage(kind), Path(out), Path(cfg.dataset)
     if spec.reads_tracks and not sidecar_path(dataset).is_file():
-        raise FileNotFoundError(f"{sidecar_path(dataset)}: stage {kind!r} trains on point tracks, and {dataset} has "
-                                f"none: run `anytraj annotate {dataset}` first")  # fmt: skip
+        raise FileNotFoundError(
+            f"{sidecar_path(dataset)}: stage {kind!r} trains on point tracks, and {dataset} has "
+            f"none: run `anytraj annotate {dataset}` first"
+        )
     if out.exists() and any(out.iterdir()) and not resume:
         raise FileExistsError(f"--out {out} is not empty: pass --resume to continue that run, or another --out")
     split = held_out_split(dataset)  # as the benchmark: "all" when nothing is held out (tiny datasets)
@@ -356,8 +388,14 @@ def train_upstream(
         if spec.evaluation is not None:
             evaluation = spec.evaluation.run(checkpoint, dataset, spec.evaluation.config(stage_budget(cfg), split))
             write_json_atomic(out / f"{spec.evaluation.name}.json", evaluation)
-    record = {"kind": kind, "description": spec.description, "config": config, "checkpoint": str(checkpoint),
-              "summary": summary, "evaluation": spec.evaluation.name if evaluation is not None else None}  # fmt: skip
+    record = {
+        "kind": kind,
+        "description": spec.description,
+        "config": config,
+        "checkpoint": str(checkpoint),
+        "summary": summary,
+        "evaluation": spec.evaluation.name if evaluation is not None else None,
+    }
     write_json_atomic(out / "stage.json", record)
     return {**record, "evaluation_results": evaluation}
 
@@ -417,9 +455,16 @@ def _policy_step(ctx: PlanContext, upstream: dict[str, Step], method: Method, se
     run_dir = out / "policies" / f"seed{seed}" / method.name
     length = {"epochs": cfg.policy_epochs} if cfg.converges else {"max_steps": cfg.policy_max_steps}
     recipe = policy_spec(method.policy).training  # the method's own optimizer (e.g. DP's), over the shared lr
-    train_cfg = policy_train_config(run_dir, method.policy, **length, batch_size=cfg.policy_batch_size,
-                                    lr=None if "lr" in recipe else cfg.policy_lr, seed=seed, progress=ctx.progress,
-                                    **early_stop_fields(cfg))  # fmt: skip
+    train_cfg = policy_train_config(
+        run_dir,
+        method.policy,
+        **length,
+        batch_size=cfg.policy_batch_size,
+        lr=None if "lr" in recipe else cfg.policy_lr,
+        seed=seed,
+        progress=ctx.progress,
+        **early_stop_fields(cfg),
+    )
     valid_split = split if cfg.converges else None  # the held-out episodes the checkpoint is chosen on
     overrides = {**cfg.policy_overrides, **dict(method.overrides)}
     sources = method.upstream_stages(cfg.policy_preset, cfg.policy_overrides)  # kind -> stage
@@ -428,16 +473,33 @@ def _policy_step(ctx: PlanContext, upstream: dict[str, Step], method: Method, se
     def run(resume: bool) -> None:
         resume = resume and (run_dir / "resume" / "training_state.pt").exists()
         checkpoints = {kind: upstream_checkpoint(out, stage) for kind, stage in sources.items()}
-        train_policy(method.policy, ctx.dataset, train_cfg, upstream=checkpoints, preset=cfg.policy_preset,
-                     labeled_per_task=labeled, overrides=overrides, resume=resume,
-                     valid_split=valid_split)  # fmt: skip
+        train_policy(
+            method.policy,
+            ctx.dataset,
+            train_cfg,
+            upstream=checkpoints,
+            preset=cfg.policy_preset,
+            labeled_per_task=labeled,
+            overrides=overrides,
+            resume=resume,
+            valid_split=valid_split,
+        )
 
     # the resolved model config: a changed preset default re-runs the stage like a changed flag
     model = policy_config(method.policy, cfg.policy_preset, **overrides)
-    config = {"method": method.name, "policy": method.policy, "model": model.to_dict(),
-              "overrides": overrides, "labeled_per_task": labeled, "upstream": sources,
-              "preset": cfg.policy_preset, "max_steps": cfg.policy_max_steps, "batch_size": cfg.policy_batch_size,
-              "lr": cfg.policy_lr, "seed": seed}  # fmt: skip
+    config = {
+        "method": method.name,
+        "policy": method.policy,
+        "model": model.to_dict(),
+        "overrides": overrides,
+        "labeled_per_task": labeled,
+        "upstream": sources,
+        "preset": cfg.policy_preset,
+        "max_steps": cfg.policy_max_steps,
+        "batch_size": cfg.policy_batch_size,
+        "lr": cfg.policy_lr,
+        "seed": seed,
+    }
     if recipe:  # only where a method has one: the other methods' fingerprints stay what they were
         config["recipe"] = recipe
     if cfg.converges:
@@ -458,8 +520,13 @@ def _eval_step(ctx: PlanContext, method: Method, seed: int, train: Step) -> Step
     cfg, out, store = ctx.cfg, ctx.out, ctx.store
     path = out / "evals" / f"seed{seed}" / f"{method.name}.json"
     videos = path.with_name(f"{method.name}_videos")
-    eval_cfg = EvalConfig(tasks=ctx.tasks, episodes=cfg.eval_episodes, seed=seed, horizon=cfg.horizon,
-                          videos=cfg.videos if seed == 0 else 0)  # fmt: skip
+    eval_cfg = EvalConfig(
+        tasks=ctx.tasks,
+        episodes=cfg.eval_episodes,
+        seed=seed,
+        horizon=cfg.horizon,
+        videos=cfg.videos if seed == 0 else 0,
+    )
 
     def run(resume: bool) -> None:
         from anytraj.evaluation.rollout import evaluate, format_results, write_results
@@ -513,16 +580,32 @@ def _store_entry(ctx: PlanContext, branch: Branch, protocol: str, command: str) 
     metrics = policy_dir.parent / "metrics.jsonl"
     if metrics.exists():
         info["training"] = training_summary(metrics)
-    ctx.store.save_entry(method.name, seed, info, evals / f"{method.name}.json", evals / f"{method.name}.offline.json",
-                         evals / f"{method.name}_videos", policy_dir if policy_dir.exists() else None,
-                         metrics if metrics.exists() else None)  # fmt: skip
+    ctx.store.save_entry(
+        method.name,
+        seed,
+        info,
+        evals / f"{method.name}.json",
+        evals / f"{method.name}.offline.json",
+        evals / f"{method.name}_videos",
+        policy_dir if policy_dir.exists() else None,
+        metrics if metrics.exists() else None,
+    )
 
 
 def _store_info(branch: Branch, protocol: str, command: str) -> dict[str, Any]:
     """entry.json of a (method, seed): its fingerprints, stage configs and provenance."""
     method, train, evaluation, offline = branch.method, branch.train, branch.evaluation, branch.offline
-    return {"policy": method.policy, "description": method.description, "overrides": dict(method.overrides),
-            "eval_fingerprint": evaluation.fp, "offline_fingerprint": offline.fp, "train_fingerprint": train.fp,
-            "protocol_fingerprint": protocol, "train_config": train.config,
-            "eval_config": evaluation.config, "date": date.today().isoformat(), "command": command,
-            "versions": software_versions()}  # fmt: skip
+    return {
+        "policy": method.policy,
+        "description": method.description,
+        "overrides": dict(method.overrides),
+        "eval_fingerprint": evaluation.fp,
+        "offline_fingerprint": offline.fp,
+        "train_fingerprint": train.fp,
+        "protocol_fingerprint": protocol,
+        "train_config": train.config,
+        "eval_config": evaluation.config,
+        "date": date.today().isoformat(),
+        "command": command,
+        "versions": software_versions(),
+    }

@@ -189,10 +189,12 @@ def _stage_table(stages: list[dict]) -> Table:
     return ["stage", "wall time", ""], rows
 
 
-TRAINING_TEXT = ("How long each policy trained and where it stopped: after every epoch its action error on the "
-                 "held-out episodes (normalized units), the checkpoint of the lowest evaluated; \"early stop\": that "
-                 "error stopped improving by the budget rule before the epoch cap; \"cap\": it ran to the cap "
-                 "(it may not have converged).")  # fmt: skip
+TRAINING_TEXT = (
+    "How long each policy trained and where it stopped: after every epoch its action error on the "
+    'held-out episodes (normalized units), the checkpoint of the lowest evaluated; "early stop": that '
+    'error stopped improving by the budget rule before the epoch cap; "cap": it ran to the cap '
+    "(it may not have converged)."
+)
 
 
 def _training_table(training: dict[str, dict[str, dict]]) -> Table:
@@ -201,8 +203,17 @@ def _training_table(training: dict[str, dict[str, dict]]) -> Table:
         for seed, t in sorted(seeds.items()):
             best = MISSING if t.get("best_valid_loss") is None else f"{t['best_valid_loss']:.4f}"
             stop = "early stop" if t.get("stopped_early") else "cap" if t.get("validations") else "fixed steps"
-            rows.append([method, seed, str(t.get("epochs", MISSING)), str(t.get("steps", MISSING)),
-                         str(t.get("best_epoch") or MISSING), best, stop])  # fmt: skip
+            rows.append(
+                [
+                    method,
+                    seed,
+                    str(t.get("epochs", MISSING)),
+                    str(t.get("steps", MISSING)),
+                    str(t.get("best_epoch") or MISSING),
+                    best,
+                    stop,
+                ]
+            )
     return ["method", "seed", "epochs", "steps", "best epoch", "held-out error (best)", "stopped by"], rows
 
 
@@ -276,12 +287,14 @@ def _offline_table(offline: dict[str, dict], tasks: set[str]) -> Table:
     return header, rows
 
 
-OFFLINE_TEXT = ("MSE of the policy's action at the newest frame of each window against the expert's, in normalized action "
-                "units, on held-out action-free episodes (their actions are kept for analysis only). 'Held still': the "
-                "same ATM policy given tracks in which every point stays where it is; the gap is how much it relies "
-                "on the predicted motion. 'Constant mean action': always predicting the training data's mean action, the bar "
-                "a policy must clear (entries made before it was measured show '-'). Only the evaluated tasks' held-out episodes count (a dataset may hold videos "
-                "of others, e.g. another arm's).")  # fmt: skip
+OFFLINE_TEXT = (
+    "MSE of the policy's action at the newest frame of each window against the expert's, in normalized action "
+    "units, on held-out action-free episodes (their actions are kept for analysis only). 'Held still': the "
+    "same ATM policy given tracks in which every point stays where it is; the gap is how much it relies "
+    "on the predicted motion. 'Constant mean action': always predicting the training data's mean action, the bar "
+    "a policy must clear (entries made before it was measured show '-'). Only the evaluated tasks' held-out episodes count (a dataset may hold videos "
+    "of others, e.g. another arm's)."
+)
 
 
 PRETRAINING_TEXT = "Upstream stages other than the track transformer, trained once (seed 0) and shared by every seed."
@@ -390,13 +403,17 @@ def headline(results: dict) -> str | None:
         shared = sorted(set(base["tasks"]) & set(other["tasks"]))
         diffs = [base["tasks"][t]["mean"] - other["tasks"][t]["mean"] for t in shared]
         higher, lower = sum(d > 0 for d in diffs), sum(d < 0 for d in diffs)
-        parts.append(f"{first} {100 * (base['mean'] - other['mean']):+.0f} points vs {name} (higher on {higher}, "
-                     f"lower on {lower}, equal on {len(diffs) - higher - lower} of {len(diffs)} tasks)")  # fmt: skip
+        parts.append(
+            f"{first} {100 * (base['mean'] - other['mean']):+.0f} points vs {name} (higher on {higher}, "
+            f"lower on {lower}, equal on {len(diffs) - higher - lower} of {len(diffs)} tasks)"
+        )
     episodes = min(t["episodes"] for s in summary.values() for t in s["tasks"].values())
     seeds = min(s["seeds"] for s in summary.values())
     # a rate from n episodes has a binomial standard error of up to 50 / sqrt(n) points
-    evidence = (f"{seeds} seed{'s' if seeds != 1 else ''}, {episodes} episodes per task and method in all: a task's rate "
-                f"is known to about ±{50 / np.sqrt(episodes):.0f} points")  # fmt: skip
+    evidence = (
+        f"{seeds} seed{'s' if seeds != 1 else ''}, {episodes} episodes per task and method in all: a task's rate "
+        f"is known to about ±{50 / np.sqrt(episodes):.0f} points"
+    )
     if seeds == 1:
         evidence += ", the spread over training seeds is not measured"
     return "What the table shows: " + "; ".join(parts) + f" ({evidence})."

@@ -29,9 +29,14 @@ def training_summary(metrics: Path) -> dict[str, Any]:
     best = min(valid, key=lambda v: v[1]) if valid else None
     steps = max((e["step"] for e in entries), default=0)
     epochs = max((e["epoch"] + 1 for e in entries if "epoch" in e), default=0)
-    return {"steps": steps, "epochs": epochs, "stopped_early": any(e.get("early_stop") for e in entries),
-            "validations": [list(v) for v in valid], "best_epoch": best[0] if best else None,
-            "best_valid_loss": best[1] if best else None}  # fmt: skip
+    return {
+        "steps": steps,
+        "epochs": epochs,
+        "stopped_early": any(e.get("early_stop") for e in entries),
+        "validations": [list(v) for v in valid],
+        "best_epoch": best[0] if best else None,
+        "best_valid_loss": best[1] if best else None,
+    }
 
 
 def write_results(
@@ -99,8 +104,11 @@ def write_results(
             videos = [str((folder / e["video"]).relative_to(store.root)) for e in result["episodes"] if e.get("video")]
             seeds[str(seed)] = {"tasks": tasks, "videos": videos}
             offline[str(seed)] = json.loads((folder / "offline.json").read_text())
-        results["methods"][name] = {"description": chosen[name][min(chosen[name])].get("description", ""),
-                                    "policy": chosen[name][min(chosen[name])].get("policy", name), "seeds": seeds}  # fmt: skip
+        results["methods"][name] = {
+            "description": chosen[name][min(chosen[name])].get("description", ""),
+            "policy": chosen[name][min(chosen[name])].get("policy", name),
+            "seeds": seeds,
+        }
         results["offline_action_mse"][name] = offline
         training = {str(seed): e["training"] for seed, e in sorted(chosen[name].items()) if e.get("training")}
         if training:  # where each policy stopped (entries made before this record have none)
@@ -157,8 +165,12 @@ def _stage_summaries(store: ResultsStore, planned: dict[str, str], used: set[str
 def software_versions() -> dict[str, str]:
     from anytraj.training.precision import inference_precision
 
-    versions = {"python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu_model(),
-                "inference_precision": inference_precision()}  # fmt: skip
+    versions = {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpu": _cpu_model(),
+        "inference_precision": inference_precision(),
+    }
     for package in ("anytraj", "torch", "mujoco", "metaworld", "numpy", "h5py", "transformers"):
         try:
             versions[package] = metadata.version(package)

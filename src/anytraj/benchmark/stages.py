@@ -111,8 +111,17 @@ class StageRunner:
     def record_restored(self, name: str, config: dict[str, Any], fp: str, seconds: float = 0.0) -> str:
         """Mark a stage finished whose outputs were copied from a results folder instead of computed."""
         finished = datetime.now(UTC).isoformat(timespec="seconds")
-        write_json_atomic(self.record_path(name), {"name": name, "fingerprint": fp, "config": config,
-                                                   "seconds": seconds, "finished": finished, "source": "results"})  # fmt: skip
+        write_json_atomic(
+            self.record_path(name),
+            {
+                "name": name,
+                "fingerprint": fp,
+                "config": config,
+                "seconds": seconds,
+                "finished": finished,
+                "source": "results",
+            },
+        )
         self.record_path(name, pending=True).unlink(missing_ok=True)
         self.records.append(StageRecord(name, fp, seconds, skipped=True, source="results"))
         self.log(f"[{name}] restored from the results folder")

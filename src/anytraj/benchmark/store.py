@@ -55,8 +55,11 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
 def _siblings_referenced(checkpoint: Path) -> list[str]:
     """Folders beside a checkpoint that its config.json points to as "../<name>"."""
     meta = read_json(checkpoint / "config.json") or {}
-    return [v.removeprefix("../") for v in meta.values() if isinstance(v, str) and v.startswith("../")
-            and (checkpoint.parent / v.removeprefix("../")).is_dir()]  # fmt: skip
+    return [
+        v.removeprefix("../")
+        for v in meta.values()
+        if isinstance(v, str) and v.startswith("../") and (checkpoint.parent / v.removeprefix("../")).is_dir()
+    ]
 
 
 class ResultsStore:
@@ -161,8 +164,11 @@ class ResultsStore:
     def schema_mismatches(self) -> list[str]:
         """ "<method> seed <S> (schema N)" for every entry fingerprinted under another schema than this code's
         (an entry without the field is schema 1): its fingerprints can never match, whatever its configuration."""
-        return [f"{e['method']} seed {e['seed']} (schema {e.get('fingerprint_schema', 1)})" for e in self.entries()
-                if e.get("fingerprint_schema", 1) != FINGERPRINT_SCHEMA]  # fmt: skip
+        return [
+            f"{e['method']} seed {e['seed']} (schema {e.get('fingerprint_schema', 1)})"
+            for e in self.entries()
+            if e.get("fingerprint_schema", 1) != FINGERPRINT_SCHEMA
+        ]
 
     # -- superseded entries ----------------------------------------------------------------------------
     def supersede(self, method: str, reason: str, when: str) -> Path:
@@ -181,8 +187,15 @@ class ResultsStore:
         seeds = sorted(int(f.parent.name.removeprefix("seed")) for f in source.glob("seed*/entry.json"))
         target.parent.mkdir(parents=True, exist_ok=True)
         source.rename(target)  # one rename: the entries are either here or there
-        records.append({"method": method, "seeds": seeds, "date": when, "reason": reason,
-                        "folder": str(target.relative_to(self.root))})  # fmt: skip
+        records.append(
+            {
+                "method": method,
+                "seeds": seeds,
+                "date": when,
+                "reason": reason,
+                "folder": str(target.relative_to(self.root)),
+            }
+        )
         write_json_atomic(self.root / "superseded.json", {"superseded": records})
         return target
 
@@ -242,8 +255,9 @@ def without_superseded(results: dict[str, Any], store: ResultsStore) -> dict[str
             (results.get(key) or {}).pop(method, None)
     notes = [n for n in results.get("notes", []) if not n.startswith(SUPERSEDED_NOTE)]
     if records:
-        said = "; ".join(f"{r['method']} seeds {', '.join(map(str, r['seeds']))} ({r['date']}): {r['reason']}"
-                         for r in records)  # fmt: skip
+        said = "; ".join(
+            f"{r['method']} seeds {', '.join(map(str, r['seeds']))} ({r['date']}): {r['reason']}" for r in records
+        )
         notes.append(f"{SUPERSEDED_NOTE} {said}.")
     results["notes"] = notes
     return results

@@ -112,12 +112,19 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = bench.add_parser(
         "training", help="training samples/s of the small ATM, BC and track transformer: data, compute, loop, MFU"
     )
-    p.add_argument("--dataset", type=Path, default=None,
-                   help="a dataset with a tracks sidecar (default: a small one made once under --data-dir)")  # fmt: skip
+    p.add_argument(
+        "--dataset",
+        type=Path,
+        default=None,
+        help="a dataset with a tracks sidecar (default: a small one made once under --data-dir)",
+    )
     p.add_argument("--data-dir", type=Path, default=Path("runs/bench_training"))
-    p.add_argument("--models", default=None,
-                   help="policies (those needing no upstream stage but the track transformer) and/or "
-                        "track_transformer (default: the benchmark's default methods and the track transformer)")  # fmt: skip
+    p.add_argument(
+        "--models",
+        default=None,
+        help="policies (those needing no upstream stage but the track transformer) and/or "
+        "track_transformer (default: the benchmark's default methods and the track transformer)",
+    )
     p.add_argument("--steps", type=positive_int, default=8, help="timed steps per measurement")
     p.add_argument("--num-workers", type=int, default=0, help="DataLoader workers (0: load in the main process)")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")

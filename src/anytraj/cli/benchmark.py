@@ -30,8 +30,14 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         overrides["tasks"] = None  # a suite on the command line replaces the preset's task list
     cfg = benchmark_config(args.preset, **overrides)  # env from the dataset, the suite's horizon: as from Python
     cfg.task_list()  # an unknown task or suite fails here, before the run folder is made
-    results = run_benchmark(cfg, args.out, command=command_line(args.argv), progress=not args.quiet,
-                            backend=args.backend, ray_address=args.ray_address)  # fmt: skip
+    results = run_benchmark(
+        cfg,
+        args.out,
+        command=command_line(args.argv),
+        progress=not args.quiet,
+        backend=args.backend,
+        ray_address=args.ray_address,
+    )
     _print_results(results, Path(args.out) / "report.html")
     return 0
 
@@ -79,13 +85,26 @@ def _print_results(results: dict, report: Path) -> None:
 def cmd_cross_embodiment(args: argparse.Namespace) -> int:
     from anytraj.benchmark.cross_embodiment import CrossEmbodimentConfig, run_cross_embodiment
 
-    cfg = CrossEmbodimentConfig(task=args.task, source=args.source, target=args.target,
-                                source_videos=args.source_videos, labeled=args.labeled,
-                                held_out_target=args.held_out_target, preset=args.preset,
-                                seeds=args.seeds, benchmark=parse_params(args.set, "--set"),
-                                baselines=str(args.baselines) if args.baselines else None)  # fmt: skip
-    results = run_cross_embodiment(cfg, args.out, results=args.results, workers=args.workers,
-                                   command=command_line(args.argv), progress=not args.quiet)  # fmt: skip
+    cfg = CrossEmbodimentConfig(
+        task=args.task,
+        source=args.source,
+        target=args.target,
+        source_videos=args.source_videos,
+        labeled=args.labeled,
+        held_out_target=args.held_out_target,
+        preset=args.preset,
+        seeds=args.seeds,
+        benchmark=parse_params(args.set, "--set"),
+        baselines=str(args.baselines) if args.baselines else None,
+    )
+    results = run_cross_embodiment(
+        cfg,
+        args.out,
+        results=args.results,
+        workers=args.workers,
+        command=command_line(args.argv),
+        progress=not args.quiet,
+    )
     _print_results(results, Path(args.out) / "benchmark" / "report.html")
     return 0
 
@@ -159,10 +178,17 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--preset", default="cpu", help="the benchmark scale whose budget it gets: cpu (default), tiny, paper"
     )
-    p.add_argument("--tasks", default=None, help="the evaluated tasks, for a stage on some tasks' videos only "
-                   "(default: every task of the dataset)")  # fmt: skip
-    p.add_argument("--set", action="append", metavar="FIELD=VALUE",
-                   help="override a BenchmarkConfig field, e.g. budget=converge or tracks_epochs=20")  # fmt: skip
+    p.add_argument(
+        "--tasks",
+        default=None,
+        help="the evaluated tasks, for a stage on some tasks' videos only (default: every task of the dataset)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="FIELD=VALUE",
+        help="override a BenchmarkConfig field, e.g. budget=converge or tracks_epochs=20",
+    )
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train_upstream)
@@ -236,21 +262,35 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "demos, evaluated on the latter (BC; ATM on its own, the other's, both arms' videos)",
     )
     p.add_argument("--out", type=Path, required=True, help="run folder (collection and stages cached, resumed)")
-    p.add_argument("--results", type=Path, default=None, help="a results folder to commit, e.g. "
-                   "docs/results/cross_embodiment (default: the run folder)")  # fmt: skip
+    p.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        help="a results folder to commit, e.g. docs/results/cross_embodiment (default: the run folder)",
+    )
     p.add_argument("--task", default="Lift", help="robosuite task with experts on both arms (default: Lift)")
     p.add_argument("--source", default="Panda", help="the arm of the action-free videos (default: Panda)")
     p.add_argument("--target", default="UR5e", help="the arm of the labeled demos and the evaluation (default: UR5e)")
     p.add_argument("--source-videos", type=positive_int, default=160, help="source-arm training videos (paper: 160)")
     p.add_argument("--labeled", type=positive_int, default=10, help="labeled target demonstrations (paper: 10)")
-    p.add_argument("--held-out-target", type=positive_int, default=1, metavar="N",
-                   help="held-out target episodes, never trained on: the track and action errors on the target arm "
-                   "are measured on them (default: 1; e.g. 20 to diagnose)")  # fmt: skip
+    p.add_argument(
+        "--held-out-target",
+        type=positive_int,
+        default=1,
+        metavar="N",
+        help="held-out target episodes, never trained on: the track and action errors on the target arm "
+        "are measured on them (default: 1; e.g. 20 to diagnose)",
+    )
     p.add_argument("--preset", default="cpu", help="the benchmark scale: cpu (default), tiny, paper")
     p.add_argument("--seeds", type=positive_int, default=2)
-    p.add_argument("--baselines", type=Path, default=None, metavar="DIR",
-                   help="the results folder of this experiment with another source (e.g. docs/results/cross_embodiment): "
-                   "train only atm here and show its bc and atm_own_videos, which read no source videos")  # fmt: skip
+    p.add_argument(
+        "--baselines",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="the results folder of this experiment with another source (e.g. docs/results/cross_embodiment): "
+        "train only atm here and show its bc and atm_own_videos, which read no source videos",
+    )
     p.add_argument("--workers", type=positive_int, default=1, help="processes for collection, annotation, evaluation")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a BenchmarkConfig field")
     p.add_argument("--quiet", action="store_true")

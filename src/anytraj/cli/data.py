@@ -61,8 +61,15 @@ def cmd_collect(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         env_name=args.env,
     )
-    report = collect(args.out, cfg, workers=args.workers, progress=not args.quiet, overwrite=args.overwrite,
-                     backend=args.backend, ray_address=args.ray_address)  # fmt: skip
+    report = collect(
+        args.out,
+        cfg,
+        workers=args.workers,
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+        backend=args.backend,
+        ray_address=args.ray_address,
+    )
     print(
         f"collected {report.episodes} episodes into {report.out} "
         f"({report.resumed_units} resumed from an earlier run); "
@@ -101,8 +108,16 @@ def cmd_annotate(args: argparse.Namespace) -> int:
         sampling=sampling,
         seed=args.seed,
     )
-    out = annotate(args.dataset, cfg, out=args.out, workers=args.workers, progress=not args.quiet,
-                   overwrite=args.overwrite, backend=args.backend, ray_address=args.ray_address)  # fmt: skip
+    out = annotate(
+        args.dataset,
+        cfg,
+        out=args.out,
+        workers=args.workers,
+        progress=not args.quiet,
+        overwrite=args.overwrite,
+        backend=args.backend,
+        ray_address=args.ray_address,
+    )
     print(f"tracks written to {out}")
     return 0
 
@@ -123,9 +138,16 @@ def cmd_import_videos(args: argparse.Namespace) -> int:
 def cmd_viz_tracks(args: argparse.Namespace) -> int:
     from anytraj.viz.tracks import episode_track_video
 
-    video, figure, query_frame = episode_track_video(args.dataset, args.episode, args.view, args.out,
-                                                     tracks=args.tracks, max_points=args.max_points, tail=args.tail,
-                                                     fps=args.fps)  # fmt: skip
+    video, figure, query_frame = episode_track_video(
+        args.dataset,
+        args.episode,
+        args.view,
+        args.out,
+        tracks=args.tracks,
+        max_points=args.max_points,
+        tail=args.tail,
+        fps=args.fps,
+    )
     print(f"overlay video: {video}")
     print(f"point filtering figure (frame {query_frame}): {figure}")
     return 0

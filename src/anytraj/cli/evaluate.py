@@ -36,8 +36,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         tasks = task_list(args, env_name)
     cfg = EvalConfig(tasks=tasks, episodes=args.episodes, seed=args.seed, horizon=args.horizon, videos=args.videos)
     out = args.out or Path(args.checkpoint) / f"eval_seed{args.seed}.json"
-    result = evaluate(args.checkpoint, cfg, workers=args.workers, video_dir=out.with_suffix("") if args.videos else None,
-                      backend=args.backend, ray_address=args.ray_address)  # fmt: skip
+    result = evaluate(
+        args.checkpoint,
+        cfg,
+        workers=args.workers,
+        video_dir=out.with_suffix("") if args.videos else None,
+        backend=args.backend,
+        ray_address=args.ray_address,
+    )
     print(
         f"{result['method']} policy {args.checkpoint}: {cfg.episodes} episodes per task, horizon {cfg.horizon}, seed {cfg.seed}"
     )
@@ -109,9 +115,18 @@ def cmd_viz_attention(args: argparse.Namespace) -> int:
     from anytraj.viz.attention import attention_figure
 
     out = args.out or Path("attention.mp4" if args.frame is None else "attention.png")
-    path, what = attention_figure(args.checkpoint, args.dataset, args.episode, out, view=args.view, frame=args.frame,
-                                  layer=args.layer, point=args.point, num_points=args.num_points,
-                                  grid=args.grid)  # fmt: skip
+    path, what = attention_figure(
+        args.checkpoint,
+        args.dataset,
+        args.episode,
+        out,
+        view=args.view,
+        frame=args.frame,
+        layer=args.layer,
+        point=args.point,
+        num_points=args.num_points,
+        grid=args.grid,
+    )
     print(f"attention of the track tokens on the image patches ({what}): {path}")
     return 0
 
@@ -173,10 +188,17 @@ def add_viz_parsers(viz: argparse._SubParsersAction) -> None:
     p.add_argument("--view", default=None, help="one view (default: every view the model was trained on, side by side)")
     p.add_argument("--frame", type=frame_index, default=0, help="frame index, or 'all' for an MP4 of every frame")
     p.add_argument("--layer", type=positive_int, default=None, help="transformer layer, from 1 (default: the last)")
-    p.add_argument("--point", type=non_negative_int, default=None,
-                   help="show query point K's attention alone (default: the mean over all points)")  # fmt: skip
+    p.add_argument(
+        "--point",
+        type=non_negative_int,
+        default=None,
+        help="show query point K's attention alone (default: the mean over all points)",
+    )
     p.add_argument("--num-points", type=positive_int, default=32, help="query points per view")
-    p.add_argument("--grid", action="store_true",
-                   help="query the policy's fixed grid (default: annotated points, the grid when there is no sidecar)")  # fmt: skip
+    p.add_argument(
+        "--grid",
+        action="store_true",
+        help="query the policy's fixed grid (default: annotated points, the grid when there is no sidecar)",
+    )
     p.add_argument("--out", type=Path, default=None, help="PNG, or MP4 with --frame all (default: attention.png/.mp4)")
     p.set_defaults(func=cmd_viz_attention)

@@ -55,9 +55,13 @@ def cmd_import_libero(args: argparse.Namespace) -> int:
 
     if args.out.exists() and not args.overwrite:
         raise FileExistsError(f"{args.out} exists; --overwrite replaces it")
-    cfg = LiberoImportConfig(suite=args.suite, labeled_per_task=args.labeled_per_task,
-                             valid_fraction=args.valid_fraction, alignment=args.alignment,
-                             image_convention=args.image_convention)  # fmt: skip
+    cfg = LiberoImportConfig(
+        suite=args.suite,
+        labeled_per_task=args.labeled_per_task,
+        valid_fraction=args.valid_fraction,
+        alignment=args.alignment,
+        image_convention=args.image_convention,
+    )
     summary = import_libero(args.source, args.out, cfg, progress=not args.quiet)
     splits = ", ".join(f"{k} {n}" for k, n in summary["splits"].items())
     print(
@@ -114,16 +118,36 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("import-libero", help="LIBERO's <task>_demo.hdf5 files -> one dataset (upright, aligned, split)")
     p.add_argument("source", type=Path, help="a folder of LIBERO task files, or one file")
     p.add_argument("--out", type=Path, required=True, help="output HDF5 file, e.g. data/libero_goal.h5")
-    p.add_argument("--suite", default=None, help="libero_spatial, libero_object, libero_goal, libero_10 or "
-                   "libero_90 (recorded; checks the number of task files)")  # fmt: skip
-    p.add_argument("--labeled-per-task", type=non_negative_int, default=10,
-                   help="action-labeled demonstrations per task, the first in file order (default: %(default)s)")  # fmt: skip
-    p.add_argument("--valid-fraction", type=float, default=0.1,
-                   help="of each task's action-free demonstrations, the last fraction held out (default: %(default)s)")  # fmt: skip
-    p.add_argument("--alignment", choices=["native", "as_stored"], default="native",
-                   help="native: frame t = the observation action t was chosen from (default); as_stored: LIBERO's pairs")  # fmt: skip
-    p.add_argument("--image-convention", choices=["opengl", "opencv"], default=None,
-                   help="only for files without the attr macros_image_convention")  # fmt: skip
+    p.add_argument(
+        "--suite",
+        default=None,
+        help="libero_spatial, libero_object, libero_goal, libero_10 or "
+        "libero_90 (recorded; checks the number of task files)",
+    )
+    p.add_argument(
+        "--labeled-per-task",
+        type=non_negative_int,
+        default=10,
+        help="action-labeled demonstrations per task, the first in file order (default: %(default)s)",
+    )
+    p.add_argument(
+        "--valid-fraction",
+        type=float,
+        default=0.1,
+        help="of each task's action-free demonstrations, the last fraction held out (default: %(default)s)",
+    )
+    p.add_argument(
+        "--alignment",
+        choices=["native", "as_stored"],
+        default="native",
+        help="native: frame t = the observation action t was chosen from (default); as_stored: LIBERO's pairs",
+    )
+    p.add_argument(
+        "--image-convention",
+        choices=["opengl", "opencv"],
+        default=None,
+        help="only for files without the attr macros_image_convention",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_import_libero)

@@ -46,8 +46,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
             server.serve_forever(started)
     except KeyboardInterrupt:
         stats = server.stats
-        print(f"\nserver stopped: {stats['connections']} connections, {stats['requests']} requests, "
-              f"{stats['errors']} errors", file=sys.stderr, flush=True)  # fmt: skip
+        print(
+            f"\nserver stopped: {stats['connections']} connections, {stats['requests']} requests, "
+            f"{stats['errors']} errors",
+            file=sys.stderr,
+            flush=True,
+        )
     return 0
 
 
@@ -64,6 +68,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=non_negative_int, default=8000, help="port (0: a free one, printed at start)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads for inference (default: torch's)")
     p.add_argument("--max-message-mb", type=positive_int, default=64, help="largest request accepted, in MiB")
-    p.add_argument("--api-key", default=None, help=f"require this key from every client (header 'Authorization: "
-                   f"Api-Key <key>', as openpi-client sends it); default: ${API_KEY_ENV}, which keeps it out of `ps`")  # fmt: skip
+    p.add_argument(
+        "--api-key",
+        default=None,
+        help=f"require this key from every client (header 'Authorization: "
+        f"Api-Key <key>', as openpi-client sends it); default: ${API_KEY_ENV}, which keeps it out of `ps`",
+    )
     p.set_defaults(func=cmd_serve)

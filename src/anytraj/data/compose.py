@@ -37,16 +37,20 @@ def merge_datasets(sources: list[str | Path], out: str | Path, progress: bool = 
             total += len(ds)
     for path, signature in zip(sources[1:], signatures[1:], strict=True):
         if signature != signatures[0]:
-            raise ValueError(f"{path}: (simulator, views, frame sizes) {signature} differ from {sources[0]}'s "
-                             f"{signatures[0]}: datasets of one experiment share them")  # fmt: skip
+            raise ValueError(
+                f"{path}: (simulator, views, frame sizes) {signature} differ from {sources[0]}'s "
+                f"{signatures[0]}: datasets of one experiment share them"
+            )
     merged_args = {
         **env_args[0],
         "composed_from": [{"path": str(p), "env_args": a} for p, a in zip(sources, env_args, strict=True)],
     }
     merged_args.pop("collect", None)  # no single collection made this dataset
     splits: dict[str, list[str]] = {}
-    with DatasetWriter(out, env_args=merged_args) as writer, tqdm(total=total, desc="merge", unit="ep",
-                                                                  disable=not progress) as bar:  # fmt: skip
+    with (
+        DatasetWriter(out, env_args=merged_args) as writer,
+        tqdm(total=total, desc="merge", unit="ep", disable=not progress) as bar,
+    ):
         for path in sources:
             with Dataset(path) as ds:
                 for demo in ds.demo_names:

@@ -486,9 +486,11 @@ def libero_task_from_filename(path: str | os.PathLike) -> tuple[str, str]:
 
 def libero_import_hint(path: str | os.PathLike) -> str:
     """Why a LIBERO file as published cannot be trained on directly, and the command that converts it."""
-    return (f"{path} is a LIBERO file as published (no splits or labels, frames upside down, each observation "
-            f"one step after its state): convert it with `anytraj import-libero {Path(path).parent} --out "
-            "DATASET.h5` first")  # fmt: skip
+    return (
+        f"{path} is a LIBERO file as published (no splits or labels, frames upside down, each observation "
+        f"one step after its state): convert it with `anytraj import-libero {Path(path).parent} --out "
+        "DATASET.h5` first"
+    )
 
 
 def _disjoint_pairs(splits: Mapping[str, object]) -> list[tuple[str, str]]:

@@ -61,8 +61,15 @@ class CollectConfig:
         twice = sorted({t for t in self.tasks if self.tasks.count(t) > 1})
         if twice:
             raise ValueError(f"tasks name {twice} more than once")
-        minimum = {"episodes_per_task": 1, "labeled_per_task": 0, "image_size": 1, "seed": 0, "max_steps": 1,
-                   "steps_after_success": 0, "max_attempts": 1}  # fmt: skip
+        minimum = {
+            "episodes_per_task": 1,
+            "labeled_per_task": 0,
+            "image_size": 1,
+            "seed": 0,
+            "max_steps": 1,
+            "steps_after_success": 0,
+            "max_attempts": 1,
+        }
         for name, low in minimum.items():
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:

@@ -92,8 +92,11 @@ def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str,
         policy.encode_frames(batch["images"][0, :1], frame_tracks, None)  # ATM: no text token (BC has one)
         policy.decode_actions(encodings, batch["proprio"], window_tracks)
 
-    flops = {"track_transformer": call_flops(track_transformer), "policy_full": call_flops(policy_full),
-             "policy_incremental": call_flops(policy_step)}  # fmt: skip
+    flops = {
+        "track_transformer": call_flops(track_transformer),
+        "policy_full": call_flops(policy_full),
+        "policy_incremental": call_flops(policy_step),
+    }
 
     def as_run(fn, precision: str):
         def run() -> None:
@@ -115,12 +118,25 @@ def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str,
         profile = (
             _profile(lambda: (track_transformer(), policy_step()), precision, both, repeats) if name == "small" else []
         )
-        rows.append({"preset": name, "precision": precision, "track_transformer_ms": tt_ms, "profile": profile,
-                     "policy_full_ms": full_ms, "policy_ms": step_ms, "env_ms": env_ms,
-                     "step_ms": tt_ms + step_ms, "total_ms": tt_ms + step_ms + env_ms,
-                     "tt_fastest_ms": tt_best, "policy_fastest_ms": step_best,
-                     "flops": flops, "tt_params": tt.num_parameters(), "policy_params": policy.num_parameters(),
-                     "frames": F})  # fmt: skip
+        rows.append(
+            {
+                "preset": name,
+                "precision": precision,
+                "track_transformer_ms": tt_ms,
+                "profile": profile,
+                "policy_full_ms": full_ms,
+                "policy_ms": step_ms,
+                "env_ms": env_ms,
+                "step_ms": tt_ms + step_ms,
+                "total_ms": tt_ms + step_ms + env_ms,
+                "tt_fastest_ms": tt_best,
+                "policy_fastest_ms": step_best,
+                "flops": flops,
+                "tt_params": tt.num_parameters(),
+                "policy_params": policy.num_parameters(),
+                "frames": F,
+            }
+        )
     return rows
 
 
@@ -150,8 +166,15 @@ def _profile(step, precision: str, modules: tuple, repeats: int, top: int = 10) 
             run()
     events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
     total = sum(e.self_cpu_time_total for e in events)
-    return [{"op": e.key, "ms": e.self_cpu_time_total / 1e3 / repeats, "share": e.self_cpu_time_total / total,
-             "calls": e.count / repeats} for e in events[:top]]  # fmt: skip
+    return [
+        {
+            "op": e.key,
+            "ms": e.self_cpu_time_total / 1e3 / repeats,
+            "share": e.self_cpu_time_total / total,
+            "calls": e.count / repeats,
+        }
+        for e in events[:top]
+    ]
 
 
 def write_policy_report(result: dict, out: Path, command: str) -> str:
@@ -186,9 +209,13 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
             f"{r['policy_full_ms']:.1f} | {r['step_ms']:.1f} | {r['env_ms']:.1f} | {r['total_ms']:.1f} | "
             f"{1e3 / r['total_ms']:.1f} |"
         )
-    lines += ["", "Model sizes and FLOPs per call:", "",
-              "| preset | TT params | policy params | TT GFLOP | policy step GFLOP | policy full window GFLOP |",
-              "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    lines += [
+        "",
+        "Model sizes and FLOPs per call:",
+        "",
+        "| preset | TT params | policy params | TT GFLOP | policy step GFLOP | policy full window GFLOP |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
     for r in result["rows"]:
         if r["precision"] == result["rows"][0]["precision"]:  # one row per preset
             f = r["flops"]
@@ -199,10 +226,15 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
     lines += ["", "A BC policy skips the track transformer column.", ""]
     for r in result["rows"]:
         if r.get("profile"):
-            lines += [f"### Where the small step's time goes ({r['precision']})", "",
-                      "torch's profiler over the TT + policy step: the operators with the most self CPU time per step "
-                      "(profiled, so ~10-30 % slower than the medians above).", "",
-                      "| operator | ms per step | share | calls per step |", "|---|---:|---:|---:|"]  # fmt: skip
+            lines += [
+                f"### Where the small step's time goes ({r['precision']})",
+                "",
+                "torch's profiler over the TT + policy step: the operators with the most self CPU time per step "
+                "(profiled, so ~10-30 % slower than the medians above).",
+                "",
+                "| operator | ms per step | share | calls per step |",
+                "|---|---:|---:|---:|",
+            ]
             lines += [
                 f"| `{e['op']}` | {e['ms']:.2f} | {100 * e['share']:.0f} % | {e['calls']:.0f} |" for e in r["profile"]
             ]

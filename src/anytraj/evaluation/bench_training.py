@@ -60,8 +60,9 @@ def bench_dataset(root: Path, progress: bool = True) -> Path:
 
     out = root / "bench_training.h5"
     if not out.exists():
-        cfg = CollectConfig(tasks=["reach", "button-press-topdown"], episodes_per_task=6, labeled_per_task=6,
-                            image_size=128, seed=0)  # fmt: skip
+        cfg = CollectConfig(
+            tasks=["reach", "button-press-topdown"], episodes_per_task=6, labeled_per_task=6, image_size=128, seed=0
+        )
         collect(out, cfg, workers=1, progress=progress)
     if not out.with_suffix(".tracks.h5").exists():
         annotate(out, AnnotateConfig(), progress=progress)
@@ -99,14 +100,26 @@ def bench_training(
         root = Path(tmp)
 
         def config(name: str, **values: Any) -> TrainConfig:
-            return TrainConfig(out_dir=str(root / name), max_steps=steps + 2, batch_size=batch[name], lr=1e-4,
-                               warmup_steps=1, precision=precision, progress=False, tensorboard=False,
-                               log_every=10**6, num_workers=num_workers, seed=0, **values)  # fmt: skip
+            return TrainConfig(
+                out_dir=str(root / name),
+                max_steps=steps + 2,
+                batch_size=batch[name],
+                lr=1e-4,
+                warmup_steps=1,
+                precision=precision,
+                progress=False,
+                tensorboard=False,
+                log_every=10**6,
+                num_workers=num_workers,
+                seed=0,
+                **values,
+            )
 
         upstream: dict[str, Path] = {}
         if with_tracks:  # ATM trains on a track transformer's predictions: a 1-step one (weights do not matter)
-            tt_cfg = track_train_config(root / "tt_upstream", max_steps=1, batch_size=8, progress=False,
-                                        tensorboard=False, precision="fp32")  # fmt: skip
+            tt_cfg = track_train_config(
+                root / "tt_upstream", max_steps=1, batch_size=8, progress=False, tensorboard=False, precision="fp32"
+            )
             upstream[TRACK_MODEL] = train_track_transformer(dataset, tt_cfg).last_path
         for name in models:
             cfg = config(name)
@@ -115,13 +128,26 @@ def bench_training(
             else:
                 needs = upstream if name in with_tracks else {}
                 model, train_set, _, _ = prepare_policy_training(name, dataset, cfg, needs, labeled_per_task=None)
-            rows.append({"model": name, "batch_size": cfg.batch_size, "train_samples": len(train_set),
-                         **_time_model(model, train_set, cfg, steps)})  # fmt: skip
+            rows.append(
+                {
+                    "model": name,
+                    "batch_size": cfg.batch_size,
+                    "train_samples": len(train_set),
+                    **_time_model(model, train_set, cfg, steps),
+                }
+            )
     for row in rows:
         for what in ("compute", "training"):
             row[f"mfu_{what}"] = row["flops_per_sample"] * row[f"{what}_samples_per_s"] / peaks[precision]
-    return {"rows": rows, "peaks": peaks, "precision": precision, "steps": steps, "num_workers": num_workers,
-            "threads": torch.get_num_threads(), "dataset": str(dataset)}  # fmt: skip
+    return {
+        "rows": rows,
+        "peaks": peaks,
+        "precision": precision,
+        "steps": steps,
+        "num_workers": num_workers,
+        "threads": torch.get_num_threads(),
+        "dataset": str(dataset),
+    }
 
 
 def _time_model(model: torch.nn.Module, train_set, cfg, steps: int) -> dict[str, float]:
@@ -131,8 +157,14 @@ def _time_model(model: torch.nn.Module, train_set, cfg, steps: int) -> dict[str,
     from anytraj.training.prefetch import prefetch_depth
 
     B, cpu = cfg.batch_size, torch.device("cpu")
-    loader = DataLoader(train_set, batch_size=B, shuffle=True, num_workers=cfg.num_workers, drop_last=True,
-                        generator=torch.Generator().manual_seed(0))  # fmt: skip
+    loader = DataLoader(
+        train_set,
+        batch_size=B,
+        shuffle=True,
+        num_workers=cfg.num_workers,
+        drop_last=True,
+        generator=torch.Generator().manual_seed(0),
+    )
     batches = iter(loader)
     batch = next(batches)  # warm-up (file handles, worker start)
     start = time.perf_counter()
@@ -170,8 +202,13 @@ def _time_model(model: torch.nn.Module, train_set, cfg, steps: int) -> dict[str,
         with _env("ANYTRAJ_PREFETCH", depth):
             train(model, train_set, None, cfg, on_step=lambda *_, s=stamps: s.append(time.perf_counter()))
         loops[name] = B / ((stamps[-1] - stamps[1]) / (len(stamps) - 2))  # after two warm-up steps
-    return {"flops_per_sample": flops / B, "data_samples_per_s": B / data_s, "compute_samples_per_s": B / compute_s,
-            "inline_samples_per_s": loops["inline"], "training_samples_per_s": loops["prefetch"]}  # fmt: skip
+    return {
+        "flops_per_sample": flops / B,
+        "data_samples_per_s": B / data_s,
+        "compute_samples_per_s": B / compute_s,
+        "inline_samples_per_s": loops["inline"],
+        "training_samples_per_s": loops["prefetch"],
+    }
 
 
 @contextmanager
@@ -217,8 +254,12 @@ def write_training_report(result: dict, out: Path, command: str) -> str:
             f"{r['training_samples_per_s']:.0f} | {r['training_samples_per_s'] / r['inline_samples_per_s']:.2f}x | "
             f"{100 * r['mfu_compute']:.0f} % | {100 * r['mfu_training']:.0f} % | {100 * share:.0f} % |"
         )
-    lines += ["", "Loading's share = 1 - inline training / compute: the part of a step the model waits for its batch "
-              "when loading runs on the main thread. The prefetch thread (the default; ANYTRAJ_PREFETCH=0 turns it off) "
-              "overlaps it with the step's kernels; on 2 cores it still takes CPU time from them, so the loop stays "
-              "below compute alone. MFU training is the prefetch loop's.", ""]  # fmt: skip
+    lines += [
+        "",
+        "Loading's share = 1 - inline training / compute: the part of a step the model waits for its batch "
+        "when loading runs on the main thread. The prefetch thread (the default; ANYTRAJ_PREFETCH=0 turns it off) "
+        "overlaps it with the step's kernels; on 2 cores it still takes CPU time from them, so the loop stays "
+        "below compute alone. MFU training is the prefetch loop's.",
+        "",
+    ]
     return write_cpu_section(out, "Training throughput", "\n".join(lines))

@@ -117,8 +117,15 @@ def _eval_unit(policy_path: str, task: str, episode: int, cfg_dict: dict, video_
                 np.stack(frames), Path(video_dir) / f"{task}_ep{episode:02d}_{'success' if success else 'fail'}.mp4"
             )
         )
-    return {"task": task, "episode": episode, "seed": seed, "success": success, "steps": steps,
-            "seconds": time.perf_counter() - start, "video": video}  # fmt: skip
+    return {
+        "task": task,
+        "episode": episode,
+        "seed": seed,
+        "success": success,
+        "steps": steps,
+        "seconds": time.perf_counter() - start,
+        "video": video,
+    }
 
 
 def evaluate(
@@ -156,8 +163,9 @@ def evaluate(
     # in each (the same numbers everywhere); this process's own thread count is restored after.
     jobs = [(policy_path, t, e, cfg_dict, vdir) for t, e in units]
     with torch_threads(1):
-        for result in map_unordered(_eval_unit, jobs, workers=workers, backend=backend, initializer=_init_worker,
-                                    ray_address=ray_address):  # fmt: skip
+        for result in map_unordered(
+            _eval_unit, jobs, workers=workers, backend=backend, initializer=_init_worker, ray_address=ray_address
+        ):
             results.append(result)
             bar.update(1)
             bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")

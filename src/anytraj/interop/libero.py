@@ -137,11 +137,14 @@ def check_task_file(path: Path, cfg: LiberoImportConfig) -> TaskFile:
         convention = _str_attr(attrs["macros_image_convention"]) if "macros_image_convention" in attrs else None
         convention = convention or cfg.image_convention
         if convention is None:
-            raise DatasetFormatError(f"{where}: data has no attr 'macros_image_convention' (robosuite's image "
-                                     "convention); say which with --image-convention opengl|opencv")  # fmt: skip
+            raise DatasetFormatError(
+                f"{where}: data has no attr 'macros_image_convention' (robosuite's image "
+                "convention); say which with --image-convention opengl|opencv"
+            )
         if convention not in ("opengl", "opencv"):
-            raise DatasetFormatError(f"{where}: data attr 'macros_image_convention' is {convention!r}, "
-                                     "expected 'opengl' or 'opencv'")  # fmt: skip
+            raise DatasetFormatError(
+                f"{where}: data attr 'macros_image_convention' is {convention!r}, expected 'opengl' or 'opencv'"
+            )
         demos = sorted((k for k in f["data"] if isinstance(f["data"][k], h5py.Group)), key=_demo_order)
         if not demos:
             raise DatasetFormatError(f"{where}: data holds no demonstrations")
@@ -159,8 +162,10 @@ def _check_demo(where: str, demo: str, grp: h5py.Group, alignment: str) -> None:
             raise DatasetFormatError(f"{where} {demo}: missing dataset {key!r}")
         ds = grp[key]
         if ds.ndim != ndim or ds.dtype.kind != kind:
-            raise DatasetFormatError(f"{where} {demo}/{key}: expected {ndim}-D {'uint8' if kind == 'u' else 'float'}, "
-                                     f"got shape {ds.shape} {ds.dtype}")  # fmt: skip
+            raise DatasetFormatError(
+                f"{where} {demo}/{key}: expected {ndim}-D {'uint8' if kind == 'u' else 'float'}, "
+                f"got shape {ds.shape} {ds.dtype}"
+            )
         return ds
 
     actions = need("actions", 2, "f")
@@ -197,8 +202,12 @@ def _episode(tf: TaskFile, demo: str, grp: h5py.Group, index: int, has_actions: 
         sim["init_state"] = np.asarray(grp.attrs["init_state"], dtype=np.float64)
     sim_attrs: dict[str, Any] = {}
     if "model_file" in grp.attrs:  # the scene XML: with the states, `annotate --tracker sim` replays the demo
-        sim_attrs = {"model_file": _str_attr(grp.attrs["model_file"]), "simulator": LIBERO_ENV,
-                     "state_spec_name": LIBERO_STATE_SPEC, "cameras": LIBERO_CAMERAS}  # fmt: skip
+        sim_attrs = {
+            "model_file": _str_attr(grp.attrs["model_file"]),
+            "simulator": LIBERO_ENV,
+            "state_spec_name": LIBERO_STATE_SPEC,
+            "cameras": LIBERO_CAMERAS,
+        }
     return Episode(
         obs=obs,
         actions=np.asarray(grp["actions"][step_rows], dtype=np.float32),
@@ -250,15 +259,21 @@ def import_libero(
         "tasks": tasks,
         "image_convention": "upright",
         "import": {**asdict(cfg), "source": str(source)},
-        "libero": {tf.task: {k: tf.data_attrs.get(k) for k in ("env_name", "env_args", "problem_info",
-                                                              "bddl_file_name", "macros_image_convention")}
-                   for tf in files},
-    }  # fmt: skip
+        "libero": {
+            tf.task: {
+                k: tf.data_attrs.get(k)
+                for k in ("env_name", "env_args", "problem_info", "bddl_file_name", "macros_image_convention")
+            }
+            for tf in files
+        },
+    }
     splits: dict[str, list[str]] = {"labeled": [], "action_free": [], "train": [], "valid": []}
     total = sum(len(tf.demos) for tf in files)
     frames = 0
-    with DatasetWriter(out, env_args=env_args) as writer, tqdm(total=total, desc="import-libero", unit="ep",
-                                                               disable=not progress) as bar:  # fmt: skip
+    with (
+        DatasetWriter(out, env_args=env_args) as writer,
+        tqdm(total=total, desc="import-libero", unit="ep", disable=not progress) as bar,
+    ):
         for tf in files:
             parts = _splits(len(tf.demos), cfg)
             labeled = set(parts["labeled"])
@@ -275,6 +290,12 @@ def import_libero(
             writer.set_mask(split, names)
     with Dataset(out):  # the written file opens and validates as a native dataset
         pass
-    return {"dataset": str(out), "tasks": len(files), "episodes": total, "frames": frames,
-            "splits": {k: len(v) for k, v in splits.items()}, "alignment": cfg.alignment,
-            "flipped": sorted({tf.task for tf in files if tf.image_convention == "opengl"})}  # fmt: skip
+    return {
+        "dataset": str(out),
+        "tasks": len(files),
+        "episodes": total,
+        "frames": frames,
+        "splits": {k: len(v) for k, v in splits.items()},
+        "alignment": cfg.alignment,
+        "flipped": sorted({tf.task for tf in files if tf.image_convention == "opengl"}),
+    }

@@ -163,11 +163,17 @@ def evaluate_checkpoint(
             raise ValueError(f"--views: {sidecar.path} holds no tracks for {unknown}; it has {sidecar.views}")
         sidecar.check_values(demos, views)  # every track scored, before the text encoder loads
     embeddings = embed_instructions(instructions, TextEncoderConfig(**meta["text_encoder"]))
-    results = evaluate_track_model(model, dataset, demos, embeddings, views, stride=stride, seed=seed,
-                                   progress=progress)  # fmt: skip
-    return {"checkpoint": str(checkpoint), "split": split, "episodes": len(demos), "views": views,
-            "results": results, "meta": {"preset": meta.get("preset"), "training": meta.get("training", {}),
-                                         "dataset": meta["dataset"]}}  # fmt: skip
+    results = evaluate_track_model(
+        model, dataset, demos, embeddings, views, stride=stride, seed=seed, progress=progress
+    )
+    return {
+        "checkpoint": str(checkpoint),
+        "split": split,
+        "episodes": len(demos),
+        "views": views,
+        "results": results,
+        "meta": {"preset": meta.get("preset"), "training": meta.get("training", {}), "dataset": meta["dataset"]},
+    }
 
 
 def track_report_markdown(evaluation: dict[str, Any], command: str, stride: int) -> str:

@@ -113,8 +113,13 @@ class Policy(nn.Module):
     def shape_overrides(cls, data: TrainingData) -> dict[str, Any]:
         """Config fields taken from the dataset (image size, widths): filled in before user overrides
         that are valid for this config class. The default fills the common ones when the config has them."""
-        values = {"image_size": data.image_size, "num_views": len(data.views), "proprio_dim": data.proprio_dim,
-                  "action_dim": data.action_dim, "text_dim": data.text_dim}  # fmt: skip
+        values = {
+            "image_size": data.image_size,
+            "num_views": len(data.views),
+            "proprio_dim": data.proprio_dim,
+            "action_dim": data.action_dim,
+            "text_dim": data.text_dim,
+        }
         fields = getattr(cls.config_class, "__dataclass_fields__", {})
         return {k: v for k, v in values.items() if k in fields}
 

@@ -107,8 +107,18 @@ def register_policy(
     unknown = sorted(set(training or {}) - set(RECIPE_FIELDS))
     if unknown:
         raise ValueError(f"policy {name!r}: training recipe fields {unknown} are not among {list(RECIPE_FIELDS)}")
-    spec = PolicySpec(name, policy_cls, model_type or name, dict(presets or {}), dict(fixed or {}), description, health,
-                      dict(training or {}), default, shorthand)  # fmt: skip
+    spec = PolicySpec(
+        name,
+        policy_cls,
+        model_type or name,
+        dict(presets or {}),
+        dict(fixed or {}),
+        description,
+        health,
+        dict(training or {}),
+        default,
+        shorthand,
+    )
     known = _POLICIES.get(name)
     if known is not None and known != spec:
         raise ValueError(f"policy {name!r} is already registered to {known.policy_cls.__name__}")
@@ -229,12 +239,25 @@ def training_data(
         env_args = json.loads(json.dumps(ds.env_args))
     out_dir.mkdir(parents=True, exist_ok=True)
     embeddings = embed_instructions(instructions, text_cfg, cache_path=out_dir / "text_cache.json")
-    return TrainingData(dataset=dataset, demos=demos, views=views, tasks=tasks, image_size=image_size,
-                        action_dim=actions.shape[1], proprio_keys=tuple(needs.proprio_keys),
-                        proprio_dim=proprio.shape[1], action_norm=Normalizer.fit(actions),
-                        proprio_norm=Normalizer.fit(proprio), text_cfg=text_cfg, embeddings=embeddings,
-                        env_args=env_args, labeled_per_task=labeled_per_task, out_dir=out_dir,
-                        progress=progress, seed=seed)  # fmt: skip
+    return TrainingData(
+        dataset=dataset,
+        demos=demos,
+        views=views,
+        tasks=tasks,
+        image_size=image_size,
+        action_dim=actions.shape[1],
+        proprio_keys=tuple(needs.proprio_keys),
+        proprio_dim=proprio.shape[1],
+        action_norm=Normalizer.fit(actions),
+        proprio_norm=Normalizer.fit(proprio),
+        text_cfg=text_cfg,
+        embeddings=embeddings,
+        env_args=env_args,
+        labeled_per_task=labeled_per_task,
+        out_dir=out_dir,
+        progress=progress,
+        seed=seed,
+    )
 
 
 def train_policy(
@@ -263,8 +286,9 @@ def train_policy(
         policy, train_set, meta, validate = prepare_policy_training(
             name, dataset, train_cfg, upstream, preset, labeled_per_task, overrides, text_cfg, valid_split
         )
-        return train(policy, train_set, None, train_cfg, checkpoint_extra=meta, resume=resume, on_step=on_step,
-                     validate=validate)  # fmt: skip
+        return train(
+            policy, train_set, None, train_cfg, checkpoint_extra=meta, resume=resume, on_step=on_step, validate=validate
+        )
 
 
 def prepare_policy_training(
@@ -332,12 +356,14 @@ def held_out_validation(data: TrainingData, split: str) -> Callable[[Path], dict
         demos = split_demos(ds, split)
         no_actions = [d for d in demos if (actions := ds.episode(d, keys=[]).actions) is None or len(actions) == 0]
     if no_actions:
-        raise ValueError(f"{data.dataset}: mask/{split} episode data/{no_actions[0]} has no stored actions to "
-                         "validate a policy on")  # fmt: skip
+        raise ValueError(
+            f"{data.dataset}: mask/{split} episode data/{no_actions[0]} has no stored actions to validate a policy on"
+        )
     shared = sorted(set(demos) & set(data.demos))
     if shared:
-        raise ValueError(f"{data.dataset}: mask/{split} holds training episode data/{shared[0]}: a held-out split "
-                         "must not")  # fmt: skip
+        raise ValueError(
+            f"{data.dataset}: mask/{split} holds training episode data/{shared[0]}: a held-out split must not"
+        )
 
     def validate(checkpoint: Path) -> dict[str, float]:
         errors, _ = load_policy(checkpoint).offline_errors(data.dataset, demos)

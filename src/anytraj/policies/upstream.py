@@ -44,8 +44,12 @@ class ConvergeRule:
 
     def train_fields(self, epochs: int, eval_every_epochs: int = 1) -> dict[str, Any]:
         """TrainConfig fields of a stage trained by the rule up to `epochs`, validated every `eval_every_epochs`."""
-        fields = {"epochs": epochs, "max_steps": None, "early_stop_patience": self.patience,
-                  "early_stop_min_delta": self.min_delta}  # fmt: skip
+        fields = {
+            "epochs": epochs,
+            "max_steps": None,
+            "early_stop_patience": self.patience,
+            "early_stop_min_delta": self.min_delta,
+        }
         return fields if eval_every_epochs == 1 else {**fields, "eval_every_epochs": eval_every_epochs}
 
 

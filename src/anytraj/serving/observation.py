@@ -74,8 +74,13 @@ class ObservationSpec:
         if not isinstance(size, int):
             size = meta.get("env", {}).get("env_kwargs", {}).get("image_size")
         dataset = meta.get("dataset", {}).get("path") if isinstance(meta.get("dataset"), dict) else None
-        return cls.build(list(policy.views), size if isinstance(size, int) else None,
-                         tuple(policy.runtime["proprio_keys"]), int(policy.proprio_norm.mean.size), dataset)  # fmt: skip
+        return cls.build(
+            list(policy.views),
+            size if isinstance(size, int) else None,
+            tuple(policy.runtime["proprio_keys"]),
+            int(policy.proprio_norm.mean.size),
+            dataset,
+        )
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         return {key: spec.to_dict() for key, spec in self.arrays.items()}
@@ -93,15 +98,23 @@ class ObservationSpec:
             if not isinstance(value, np.ndarray):
                 raise ObservationError(
                     f"{key!r}: expected a {spec.describe()} (an ndarray map of the codec), got {type(value).__name__}",
-                    key, expected, _got(value))  # fmt: skip
+                    key,
+                    expected,
+                    _got(value),
+                )
             kind_ok = value.dtype == np.uint8 if spec.dtype == "uint8" else value.dtype.kind == "f"
             shape_ok = value.ndim == len(spec.shape) and all(
                 d is None or d == n for d, n in zip(spec.shape, value.shape, strict=True)
             )
             if not (kind_ok and shape_ok):
                 what = "dtype" if not kind_ok else "shape"
-                raise ObservationError(f"{key!r}: wrong {what}: expected a {spec.describe()}, got {value.dtype} "
-                                       f"of shape {tuple(value.shape)}", key, expected, _got(value))  # fmt: skip
+                raise ObservationError(
+                    f"{key!r}: wrong {what}: expected a {spec.describe()}, got {value.dtype} "
+                    f"of shape {tuple(value.shape)}",
+                    key,
+                    expected,
+                    _got(value),
+                )
             if spec.dtype == "float32":
                 value = value.astype(np.float32, copy=False)
                 if not np.isfinite(value).all():
@@ -109,9 +122,13 @@ class ObservationSpec:
             checked[key] = value
         width = sum(checked[k].shape[0] for k in self.proprio_keys)
         if width != self.proprio_dim:
-            raise ObservationError(f"proprio keys {list(self.proprio_keys)} hold {width} values together, the policy "
-                                   f"reads {self.proprio_dim}", self.proprio_keys[0],
-                                   {"proprio_dim": self.proprio_dim}, {"proprio_dim": width})  # fmt: skip
+            raise ObservationError(
+                f"proprio keys {list(self.proprio_keys)} hold {width} values together, the policy "
+                f"reads {self.proprio_dim}",
+                self.proprio_keys[0],
+                {"proprio_dim": self.proprio_dim},
+                {"proprio_dim": width},
+            )
         return checked
 
 

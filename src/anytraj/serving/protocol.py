@@ -39,8 +39,14 @@ class RequestError(ValueError):
         self.kind, self.key, self.expected, self.got = kind, key, expected, got
 
     def reply(self) -> dict[str, Any]:
-        return {"type": "error", "error": self.kind, "message": str(self), "key": self.key,
-                "expected": self.expected, "got": self.got}  # fmt: skip
+        return {
+            "type": "error",
+            "error": self.kind,
+            "message": str(self),
+            "key": self.key,
+            "expected": self.expected,
+            "got": self.got,
+        }
 
 
 @dataclass(frozen=True)
@@ -63,19 +69,31 @@ def is_openpi(message: Any) -> bool:
 def parse(message: Any) -> Request:
     """A decoded frame -> its Request; raises RequestError for a frame that is neither dialect."""
     if not isinstance(message, dict):
-        raise RequestError("request", "a request is a msgpack map with a 'type': 'infer', 'reset' or 'metadata', "
-                                      f"or a bare observation map as openpi sends it; got a {type(message).__name__}")  # fmt: skip
+        raise RequestError(
+            "request",
+            "a request is a msgpack map with a 'type': 'infer', 'reset' or 'metadata', "
+            f"or a bare observation map as openpi sends it; got a {type(message).__name__}",
+        )
     if is_openpi(message):
         prompt = message.get(OPENPI_PROMPT)
         if prompt is not None and (not isinstance(prompt, str) or not prompt.strip()):
             raise RequestError("request", f"{OPENPI_PROMPT!r} must be the instruction as a non-empty string")
         flag = message.get(OPENPI_RESET, False)
-        return Request("infer", openpi=True, obs=message, instruction=prompt, new_episode=_flag(flag, OPENPI_RESET),
-                       extras=_flag(message.get(OPENPI_EXTRAS, False), OPENPI_EXTRAS))  # fmt: skip
+        return Request(
+            "infer",
+            openpi=True,
+            obs=message,
+            instruction=prompt,
+            new_episode=_flag(flag, OPENPI_RESET),
+            extras=_flag(message.get(OPENPI_EXTRAS, False), OPENPI_EXTRAS),
+        )
     kind = message["type"]
     if kind not in REQUEST_TYPES:
-        raise RequestError("request", f"unknown request type {kind!r}; expected 'infer', 'reset' or 'metadata' "
-                                      "(or, as openpi sends it, a bare observation map without a 'type')")  # fmt: skip
+        raise RequestError(
+            "request",
+            f"unknown request type {kind!r}; expected 'infer', 'reset' or 'metadata' "
+            "(or, as openpi sends it, a bare observation map without a 'type')",
+        )
     if kind == "reset":
         instruction = message.get("instruction")
         if not isinstance(instruction, str) or not instruction.strip():
@@ -90,8 +108,14 @@ def _flag(value: Any, key: str) -> bool:
     raise RequestError("request", f"{key!r} must be true or false, got {value!r}")
 
 
-def action_reply(request: Request, actions: np.ndarray, episode: int, step: int, timing: dict[str, float],
-                 extras: dict[str, np.ndarray] | None = None) -> dict[str, Any]:  # fmt: skip
+def action_reply(
+    request: Request,
+    actions: np.ndarray,
+    episode: int,
+    step: int,
+    timing: dict[str, float],
+    extras: dict[str, np.ndarray] | None = None,
+) -> dict[str, Any]:
     """The reply to an infer: `actions` (H, A) float32, chosen from step `step` of the episode on.
     anytraj's dialect acts one step at a time (H = 1): its reply holds the (A,) "action"."""
     reply: dict[str, Any] = {"type": "action", "episode": episode, "step": step, "timing": timing}

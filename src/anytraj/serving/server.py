@@ -123,8 +123,15 @@ class PolicyServer:
         (`self.port` is then the real one, also when 0 asked for a free port)."""
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="anytraj-infer")
         try:
-            async with serve(self._handle, self.host, self.port, compression=None, max_size=self.max_message_bytes,
-                             process_request=self._process_request, logger=websockets_logger("server")) as server:  # fmt: skip
+            async with serve(
+                self._handle,
+                self.host,
+                self.port,
+                compression=None,
+                max_size=self.max_message_bytes,
+                process_request=self._process_request,
+                logger=websockets_logger("server"),
+            ) as server:
                 self.port = server.sockets[0].getsockname()[1]
                 if started is not None:
                     started(self)
@@ -134,8 +141,11 @@ class PolicyServer:
                     await stop.wait()
         finally:
             self._executor.shutdown(wait=True)
-            logger.info("stopped after %(connections)d connections (%(refused)d refused), %(requests)d requests, "
-                        "%(errors)d errors", self.stats)  # fmt: skip
+            logger.info(
+                "stopped after %(connections)d connections (%(refused)d refused), %(requests)d requests, "
+                "%(errors)d errors",
+                self.stats,
+            )
 
     def serve_forever(self, started: Callable[[PolicyServer], None] | None = None) -> None:
         """Block serving; Ctrl-C closes every connection, waits for the inference in flight and
@@ -186,8 +196,9 @@ class PolicyServer:
             await loop.run_in_executor(self._executor, session.reset, request.instruction)
             return {"type": "reset", "episode": session.episode, "instruction": request.instruction}
         if request.openpi and request.instruction is None and session.instruction is None:
-            raise RequestError("state", "no episode yet: the first observation of a connection needs a 'prompt' "
-                                        "(the instruction)")  # fmt: skip
+            raise RequestError(
+                "state", "no episode yet: the first observation of a connection needs a 'prompt' (the instruction)"
+            )
         if not request.openpi and session.instruction is None:
             raise RequestError("state", "no episode yet: send {'type': 'reset', 'instruction': ...} first")
         try:
@@ -218,8 +229,9 @@ class PolicyServer:
         if self._authorization is not None and not hmac.compare_digest(_digest(sent), self._authorization):
             self.stats["refused"] += 1
             logger.warning("refused a connection from %s: no valid API key", connection.remote_address)
-            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "a valid 'Authorization: Api-Key <key>' "
-                                                                     "header is required\n")  # fmt: skip
+            return connection.respond(
+                http.HTTPStatus.UNAUTHORIZED, "a valid 'Authorization: Api-Key <key>' header is required\n"
+            )
         return None
 
 

@@ -232,8 +232,13 @@ def measured_precision(name: str, key: str, run: Callable[[str], Any]) -> str:
     if not (isinstance(entry, dict) and entry.get("choice") in FIXED_PRECISIONS):
         times = _time_inference(run)
         choice = "bf16" if times["bf16"] <= BF16_MAX_TIME_RATIO * times["fp32"] else "fp32"
-        entry = {"choice": choice, "fp32_ms": round(1e3 * times["fp32"], 3), "bf16_ms": round(1e3 * times["bf16"], 3),
-                 "rule": f"bf16 only at <= {BF16_MAX_TIME_RATIO} x the fp32 time", "measured": time.strftime("%Y-%m-%d")}  # fmt: skip
+        entry = {
+            "choice": choice,
+            "fp32_ms": round(1e3 * times["fp32"], 3),
+            "bf16_ms": round(1e3 * times["bf16"], 3),
+            "rule": f"bf16 only at <= {BF16_MAX_TIME_RATIO} x the fp32 time",
+            "measured": time.strftime("%Y-%m-%d"),
+        }
         from anytraj.atomic import write_json_atomic
 
         cached = _read_cache(path)  # again: another process may have added its models meanwhile
@@ -242,8 +247,14 @@ def measured_precision(name: str, key: str, run: Callable[[str], Any]) -> str:
             write_json_atomic(path, cached)
         except OSError as error:  # a read-only home only costs a re-measurement next time
             logger.warning("could not keep the inference precision in %s: %s", path, error)
-    logger.info("inference precision of %s -> %s (one inference: fp32 %.1f ms, bf16 %.1f ms; %s)", name,
-                entry["choice"], entry["fp32_ms"], entry["bf16_ms"], entry.get("rule", ""))  # fmt: skip
+    logger.info(
+        "inference precision of %s -> %s (one inference: fp32 %.1f ms, bf16 %.1f ms; %s)",
+        name,
+        entry["choice"],
+        entry["fp32_ms"],
+        entry["bf16_ms"],
+        entry.get("rule", ""),
+    )
     _CHOSEN[full_key] = entry["choice"]
     return entry["choice"]
 

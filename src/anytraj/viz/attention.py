@@ -192,8 +192,10 @@ def attention_figure(
     out = Path(out)
     want = ".png" if frame is not None else ".mp4"
     if out.suffix.lower() != want:
-        raise ValueError(f"--out {out}: {'one frame is a PNG' if frame is not None else '--frame all is a video'}, "
-                         f"give a {want} name")  # fmt: skip
+        raise ValueError(
+            f"--out {out}: {'one frame is a PNG' if frame is not None else '--frame all is a video'}, "
+            f"give a {want} name"
+        )
     model, meta = load_track_transformer(checkpoint)
     depth = model.config.depth
     layer = depth if layer is None else layer

@@ -272,6 +272,7 @@ def rollout_frame(image: np.ndarray, tracks: np.ndarray | None = None) -> np.nda
     canvas = overlay_tracks(image[None], future[:1], np.ones((1, future.shape[1]), bool), tail=0)[0]
     size = np.array(canvas.shape[1::-1])
     for k, color in enumerate(point_colors(len(tracks[0]))):
-        cv2.polylines(canvas, [(tracks[0][k] * size).astype(np.int32)], False, tuple(int(c) for c in color), 1,
-                      cv2.LINE_AA)  # fmt: skip
+        cv2.polylines(
+            canvas, [(tracks[0][k] * size).astype(np.int32)], False, tuple(int(c) for c in color), 1, cv2.LINE_AA
+        )
     return canvas

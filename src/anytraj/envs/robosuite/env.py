@@ -158,8 +158,13 @@ class RobosuiteEnv(MujocoViewsEnv):
         self._gripper_range = GRIPPER_OPENING[type(arm.gripper).__name__]
         self._eef_site = int(arm.eef_site_id)
         self._object_bodies = tuple(self.model.body(name).id for name in OBJECT_BODIES[self.suite_task])
-        low_dim = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 1, "joint_states": ARM_JOINTS,
-                   "object_state": 7 * len(self._object_bodies)}  # fmt: skip
+        low_dim = {
+            "ee_pos": 3,
+            "ee_ori": 3,
+            "gripper_states": 1,
+            "joint_states": ARM_JOINTS,
+            "object_state": 7 * len(self._object_bodies),
+        }
         self.observation_space = observation_space_for(self.views, self.height, self.width, low_dim)
         self._views = MujocoViews(
             self.model, self.data, self.camera_names, self.height, self.width, hidden_geom_groups=HIDDEN_GEOM_GROUPS

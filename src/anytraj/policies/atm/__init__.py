@@ -11,10 +11,23 @@ from anytraj.policies.factory import register_policy
 from anytraj.policies.upstream import UpstreamStage, chosen_checkpoint, register_upstream
 
 # "track_policy" is the checkpoint type ATM and BC runs have always been saved under.
-register_policy("atm", ATMPolicy, model_type="track_policy", presets=PRESETS, default=True,
-                description="ATM: track-guided policy (early + late fusion, track length 16)")  # fmt: skip
-register_policy("bc", ATMPolicy, model_type="track_policy", presets=PRESETS, fixed={"bc_mode": True}, shorthand="bc",
-                description="BC: the same network, tracks zeroed, the instruction as input")  # fmt: skip
+register_policy(
+    "atm",
+    ATMPolicy,
+    model_type="track_policy",
+    presets=PRESETS,
+    default=True,
+    description="ATM: track-guided policy (early + late fusion, track length 16)",
+)
+register_policy(
+    "bc",
+    ATMPolicy,
+    model_type="track_policy",
+    presets=PRESETS,
+    fixed={"bc_mode": True},
+    shorthand="bc",
+    description="BC: the same network, tracks zeroed, the instruction as input",
+)
 
 _DESCRIPTIONS = {
     "track_transformer": "the track transformer, on every episode's video (seed 0)",
@@ -24,12 +37,20 @@ _DESCRIPTIONS = {
 }
 for _kind, (_, _videos) in stage.TRACK_STAGES.items():
     _main = _kind == "track_transformer"  # only the main stage can be given a trained one, and is evaluated
-    register_upstream(UpstreamStage(
-        kind=_kind, description=_DESCRIPTIONS[_kind], config=stage.config_of(_kind),
-        run=stage.run_stage, checkpoint=chosen_checkpoint, videos=_videos, reads_tracks=True,
-        given_by=stage.GIVEN_BY if _main else None, model_type=TRACK_TRANSFORMER_TYPE,
-        evaluation=stage.TRACK_EVALUATION if _main else None,
-    ))  # fmt: skip
+    register_upstream(
+        UpstreamStage(
+            kind=_kind,
+            description=_DESCRIPTIONS[_kind],
+            config=stage.config_of(_kind),
+            run=stage.run_stage,
+            checkpoint=chosen_checkpoint,
+            videos=_videos,
+            reads_tracks=True,
+            given_by=stage.GIVEN_BY if _main else None,
+            model_type=TRACK_TRANSFORMER_TYPE,
+            evaluation=stage.TRACK_EVALUATION if _main else None,
+        )
+    )
 
 for _group, _variants in ABLATION_GROUPS.items():
     register_ablation(_group, _variants)
@@ -37,9 +58,14 @@ for _group, _variants in ABLATION_GROUPS.items():
 # The benchmark's default comparison, and the cross-embodiment experiment (the paper's section 4.4): ATM and BC
 # with the videos ablation. BC and ATM on the target's own videos read none of the source's videos.
 register_experiment("comparison", ExperimentMethods(methods=("atm", "bc")))
-register_experiment("cross_embodiment", ExperimentMethods(
-    methods=("atm", "bc"), ablations=("videos",), source_free=("bc", "atm_own_videos"),
-    trained_beside_reused=("atm",),
-))  # fmt: skip
+register_experiment(
+    "cross_embodiment",
+    ExperimentMethods(
+        methods=("atm", "bc"),
+        ablations=("videos",),
+        source_free=("bc", "atm_own_videos"),
+        trained_beside_reused=("atm",),
+    ),
+)
 
 __all__ = ["ATMPolicy", "TrackPolicyConfig"]

@@ -18,30 +18,50 @@ def labeled(cfg: Any) -> list[Variant]:
 
 def track_length(cfg: Any) -> list[Variant]:
     """ATM given only the first steps of its 16-step tracks: `cfg.ablation_track_lengths`."""
-    return [Variant(f"atm_track{n}", "atm", f"ATM given the first {n} of 16 track steps",
-                    overrides=(("track_length", n),)) for n in cfg.ablation_track_lengths]  # fmt: skip
+    return [
+        Variant(f"atm_track{n}", "atm", f"ATM given the first {n} of 16 track steps", overrides=(("track_length", n),))
+        for n in cfg.ablation_track_lengths
+    ]
 
 
 def masking(cfg: Any) -> list[Variant]:
-    return [Variant("atm_nomask", "atm", "ATM whose track transformer was trained without image masking",
-                    upstream=(("track_transformer", "track_transformer_nomask"),))]  # fmt: skip
+    return [
+        Variant(
+            "atm_nomask",
+            "atm",
+            "ATM whose track transformer was trained without image masking",
+            upstream=(("track_transformer", "track_transformer_nomask"),),
+        )
+    ]
 
 
 def fusion(cfg: Any) -> list[Variant]:
     return [
-        Variant("atm_early", "atm", "ATM, tracks only as spatial tokens (early fusion)", overrides=(("late_fusion", False),)),
-        Variant("atm_late", "atm", "ATM, tracks only at the action head (late fusion)", overrides=(("early_fusion", False),)),
-    ]  # fmt: skip
+        Variant(
+            "atm_early", "atm", "ATM, tracks only as spatial tokens (early fusion)", overrides=(("late_fusion", False),)
+        ),
+        Variant(
+            "atm_late", "atm", "ATM, tracks only at the action head (late fusion)", overrides=(("early_fusion", False),)
+        ),
+    ]
 
 
 def videos(cfg: Any) -> list[Variant]:
     """Which videos the track transformer learns from (paper section 4.2)."""
     return [
-        Variant("atm_own_videos", "atm", "ATM whose track transformer saw only the evaluated tasks' videos",
-                upstream=(("track_transformer", "track_transformer_own_videos"),)),
-        Variant("atm_other_videos", "atm", "ATM whose track transformer saw only the other tasks' videos (e.g. "
-                "another arm's)", upstream=(("track_transformer", "track_transformer_other_videos"),)),
-    ]  # fmt: skip
+        Variant(
+            "atm_own_videos",
+            "atm",
+            "ATM whose track transformer saw only the evaluated tasks' videos",
+            upstream=(("track_transformer", "track_transformer_own_videos"),),
+        ),
+        Variant(
+            "atm_other_videos",
+            "atm",
+            "ATM whose track transformer saw only the other tasks' videos (e.g. another arm's)",
+            upstream=(("track_transformer", "track_transformer_other_videos"),),
+        ),
+    ]
 
 
 # group -> its variants, in the order results.json lists them

@@ -57,14 +57,24 @@ class ATMPolicy(TrackPolicy, Policy):
     ) -> tuple[ATMPolicy, torch.utils.data.Dataset, dict[str, Any]]:
         probe = make_config()
         cache, horizon, tracks_extra = frozen_track_predictions(
-            upstream, data, needed=not probe.bc_mode,
+            upstream,
+            data,
+            needed=not probe.bc_mode,
             missing="an ATM policy needs --tracks-ckpt (a trained track transformer); use --bc for the baseline",
-        )  # fmt: skip
+        )
         config = make_config(num_points=NUM_POINTS, track_horizon=horizon)
         window_cfg = PolicyWindowConfig(frame_history=config.frame_history, seed=data.seed)
-        train_set = PolicyWindowDataset(data.dataset, data.demos, data.views, cache, data.embeddings,
-                                        data.action_norm, data.proprio_norm, window_cfg,
-                                        proprio_keys=data.proprio_keys)  # fmt: skip
+        train_set = PolicyWindowDataset(
+            data.dataset,
+            data.demos,
+            data.views,
+            cache,
+            data.embeddings,
+            data.action_norm,
+            data.proprio_norm,
+            window_cfg,
+            proprio_keys=data.proprio_keys,
+        )
         torch.manual_seed(data.seed)  # same seed, same initial weights (the caller restores the RNG)
         policy = cls(config)
         return policy, train_set, {**tracks_extra, "window": asdict(window_cfg)}
@@ -147,12 +157,22 @@ class ATMPolicy(TrackPolicy, Policy):
         cfg = self.config
         cache = None
         if self.track_model is not None:
-            cache = build_track_cache(self.track_model, dataset, demos, self.views, embeddings, cfg.num_points,
-                                      progress=progress)  # fmt: skip
+            cache = build_track_cache(
+                self.track_model, dataset, demos, self.views, embeddings, cfg.num_points, progress=progress
+            )
         windows = PolicyWindowConfig(frame_history=cfg.frame_history, augment=False, color_jitter=False)
-        data = PolicyWindowDataset(dataset, demos, self.views, cache, embeddings, self.action_norm,
-                                   self.proprio_norm, windows, allow_action_free=True,
-                                   proprio_keys=self.runtime["proprio_keys"])  # fmt: skip
+        data = PolicyWindowDataset(
+            dataset,
+            demos,
+            self.views,
+            cache,
+            embeddings,
+            self.action_norm,
+            self.proprio_norm,
+            windows,
+            allow_action_free=True,
+            proprio_keys=self.runtime["proprio_keys"],
+        )
         variants = ["mse"] + ([] if cache is None else ["mse_static_tracks"])
         sq_err: dict[str, list[np.ndarray]] = {v: [] for v in variants}
         for batch in DataLoader(data, batch_size=batch_size, shuffle=False):
@@ -222,7 +242,8 @@ def frozen_track_predictions(
     target = data.out_dir / TRACK_MODEL_DIR
     if not target.exists():  # the run folder's own copy, written once, atomically
         copy_folder(Path(tracks_ckpt), target)
-    cache = build_track_cache(track_model, data.dataset, data.demos, data.views, data.embeddings, NUM_POINTS,
-                              progress=data.progress)  # fmt: skip
+    cache = build_track_cache(
+        track_model, data.dataset, data.demos, data.views, data.embeddings, NUM_POINTS, progress=data.progress
+    )
     names = {"track_transformer": f"../{TRACK_MODEL_DIR}", "track_transformer_source": str(tracks_ckpt)}
     return cache, track_model.config.horizon, names

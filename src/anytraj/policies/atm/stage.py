@@ -42,11 +42,20 @@ def stage_config(budget: StageBudget, model_overrides: dict[str, Any]) -> dict[s
 
     early_stop = {}
     if budget.converge is not None:
-        early_stop = {"early_stop_patience": budget.converge.patience,
-                      "early_stop_min_delta": budget.converge.min_delta}  # fmt: skip
-    train_cfg = track_train_config("", epochs=budget.pretrain_epochs, max_steps=budget.pretrain_steps,
-                                   batch_size=budget.pretrain_batch_size, lr=budget.pretrain_lr,
-                                   warmup_epochs=budget.pretrain_warmup_epochs, seed=0, **early_stop)  # fmt: skip
+        early_stop = {
+            "early_stop_patience": budget.converge.patience,
+            "early_stop_min_delta": budget.converge.min_delta,
+        }
+    train_cfg = track_train_config(
+        "",
+        epochs=budget.pretrain_epochs,
+        max_steps=budget.pretrain_steps,
+        batch_size=budget.pretrain_batch_size,
+        lr=budget.pretrain_lr,
+        warmup_epochs=budget.pretrain_warmup_epochs,
+        seed=0,
+        **early_stop,
+    )
     train = {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}  # no paths
     model = config_from_preset(budget.pretrain_preset, **model_overrides).to_dict()  # preset defaults included
     return {"preset": budget.pretrain_preset, "overrides": dict(model_overrides), "model": model, "train": train}
@@ -67,8 +76,14 @@ def run_stage(run: UpstreamRun) -> dict[str, Any]:
     config = run.config
     train_cfg = TrainConfig.from_dict({**config["train"], "out_dir": str(run.run_dir), "progress": run.progress})
     resume = run.resume and (run.run_dir / "resume" / "training_state.pt").exists()
-    train_track_transformer(run.dataset, train_cfg, preset=config["preset"], model_overrides=config["overrides"],
-                            resume=resume, tasks=config.get("video_tasks"))  # fmt: skip
+    train_track_transformer(
+        run.dataset,
+        train_cfg,
+        preset=config["preset"],
+        model_overrides=config["overrides"],
+        resume=resume,
+        tasks=config.get("video_tasks"),
+    )
     return held_out_summary(run.run_dir / "metrics.jsonl")
 
 
@@ -82,8 +97,10 @@ def held_out_summary(metrics: Path) -> dict[str, Any] | None:
     metrics_out = {"held-out loss": best["valid/loss"], "validations": len(valid), "best epoch": best["epoch"] + 1}
     if best.get("valid/track_l2_px") is not None:
         metrics_out["held-out track error (px)"] = best["valid/track_l2_px"]
-    note = ("The track transformer's loss and mean track error (pixels, visible future points) on the held-out "
-            "episodes at its best validation, the checkpoint the policies read.")  # fmt: skip
+    note = (
+        "The track transformer's loss and mean track error (pixels, visible future points) on the held-out "
+        "episodes at its best validation, the checkpoint the policies read."
+    )
     return {"metrics": metrics_out, "note": note}
 
 

@@ -58,12 +58,24 @@ def _bench_method(method: str, preset: str, ctx: BenchContext) -> list[dict]:
             ctx.track_transformer_ms[(preset, precision)] if not cfg.bc_mode else 0.0
         )  # ATM-DP: the TT on every frame
         per_step = track_ms + encode_ms + infer_ms / cfg.action_steps
-        rows.append({"preset": preset, "precision": precision, "method": method, "track_transformer_ms": track_ms,
-                     "encode_ms": encode_ms, "inference_ms": infer_ms, "action_steps": cfg.action_steps,
-                     "inference_steps": cfg.inference_steps, "step_ms": per_step,
-                     "worst_ms": track_ms + encode_ms + infer_ms, "env_ms": ctx.env_ms,
-                     "total_ms": per_step + ctx.env_ms, "flops": flops,
-                     "params": sum(p.numel() for p in policy.net.parameters())})  # fmt: skip
+        rows.append(
+            {
+                "preset": preset,
+                "precision": precision,
+                "method": method,
+                "track_transformer_ms": track_ms,
+                "encode_ms": encode_ms,
+                "inference_ms": infer_ms,
+                "action_steps": cfg.action_steps,
+                "inference_steps": cfg.inference_steps,
+                "step_ms": per_step,
+                "worst_ms": track_ms + encode_ms + infer_ms,
+                "env_ms": ctx.env_ms,
+                "total_ms": per_step + ctx.env_ms,
+                "flops": flops,
+                "params": sum(p.numel() for p in policy.net.parameters()),
+            }
+        )
     return rows
 
 

@@ -83,14 +83,26 @@ class DiffusionPolicyConfig(TrackPolicyConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("pred_horizon", "action_steps", "unet_width", "unet_levels", "kernel_size", "norm_groups",
-                     "step_embed_dim", "train_timesteps", "inference_steps", "resnet_width", "resnet_keypoints",
-                     "resnet_feature_dim"):  # fmt: skip
+        for name in (
+            "pred_horizon",
+            "action_steps",
+            "unet_width",
+            "unet_levels",
+            "kernel_size",
+            "norm_groups",
+            "step_embed_dim",
+            "train_timesteps",
+            "inference_steps",
+            "resnet_width",
+            "resnet_keypoints",
+            "resnet_feature_dim",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"DiffusionPolicyConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.vision_encoder not in VISION_ENCODERS:
-            raise ValueError(f"DiffusionPolicyConfig.vision_encoder must be one of {VISION_ENCODERS}, "
-                             f"got {self.vision_encoder!r}")  # fmt: skip
+            raise ValueError(
+                f"DiffusionPolicyConfig.vision_encoder must be one of {VISION_ENCODERS}, got {self.vision_encoder!r}"
+            )
         if self.action_steps > self.pred_horizon:
             raise ValueError(f"action_steps {self.action_steps} exceeds pred_horizon {self.pred_horizon}")
         if self.pred_horizon % 2 ** (self.unet_levels - 1):

@@ -13,10 +13,17 @@ BC_REACH = 1.5
 def dp_health(inputs: HealthInputs) -> list[HealthCheck]:
     mine, mean, bc = inputs.offline_error(), inputs.mean_action_error(), inputs.offline_error("bc")
     return [
-        below("held-out action error below the constant mean action's", mine, mean,
-              "first action of the chunk denoised at every held-out frame vs the stored action; the bar always "
-              "predicts the training mean action (normalized units, the same frames)"),
-        at_most(f"held-out action error within {BC_REACH}x BC's (same seed)", mine,
-                None if bc is None else BC_REACH * bc,
-                "BC's held-out action error on the same frames" if bc is not None else "no BC entry of this seed"),
-    ]  # fmt: skip
+        below(
+            "held-out action error below the constant mean action's",
+            mine,
+            mean,
+            "first action of the chunk denoised at every held-out frame vs the stored action; the bar always "
+            "predicts the training mean action (normalized units, the same frames)",
+        ),
+        at_most(
+            f"held-out action error within {BC_REACH}x BC's (same seed)",
+            mine,
+            None if bc is None else BC_REACH * bc,
+            "BC's held-out action error on the same frames" if bc is not None else "no BC entry of this seed",
+        ),
+    ]

@@ -55,8 +55,9 @@ class DiffusionPolicyNet(nn.Module):
             self.track_proj = nn.Linear(c.late_fusion_dim, extra)  # (B, V*K*L*2) -> (B, Dr | Dt)
         per_frame = c.frame_dim + (c.proprio_dim if c.use_proprio else 0)
         self.cond_dim = c.frame_history * per_frame + (extra if c.resnet else 0) + (extra if self.late_tracks else 0)
-        self.unet = ConditionalUnet1D(c.action_dim, self.cond_dim, c.unet_dims, c.step_embed_dim, c.kernel_size,
-                                      c.norm_groups)  # fmt: skip
+        self.unet = ConditionalUnet1D(
+            c.action_dim, self.cond_dim, c.unet_dims, c.step_embed_dim, c.kernel_size, c.norm_groups
+        )
         # [-1, 1] <-> mean/std-normalized actions; set from the training actions by `set_action_range`
         self.register_buffer("action_low", -torch.ones(c.action_dim))  # (A,)
         self.register_buffer("action_high", torch.ones(c.action_dim))  # (A,)
@@ -82,8 +83,10 @@ class DiffusionPolicyNet(nn.Module):
         text = batch.get("text_emb")
         if c.resnet and (text is None or tuple(text.shape) != (batch["images"].shape[0], c.text_dim)):
             found = "none" if text is None else tuple(text.shape)
-            raise ValueError(f"batch 'text_emb' must be (B, text_dim) = ({batch['images'].shape[0]}, {c.text_dim}) "
-                             f"(the ResNet encoder conditions on the instruction), got {found}")  # fmt: skip
+            raise ValueError(
+                f"batch 'text_emb' must be (B, text_dim) = ({batch['images'].shape[0]}, {c.text_dim}) "
+                f"(the ResNet encoder conditions on the instruction), got {found}"
+            )
 
     def policy_tracks(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The batch's tracks as the condition reads them (B, T, V, K, L, 2); zeros in bc_mode."""

@@ -56,8 +56,12 @@ def _schedulers(config: DiffusionPolicyConfig) -> tuple[Any, Any]:
     """(DDPM for training, DDIM for inference) over the same noise schedule."""
     from diffusers import DDIMScheduler, DDPMScheduler
 
-    common = {"num_train_timesteps": config.train_timesteps, "beta_schedule": config.beta_schedule,
-              "clip_sample": True, "prediction_type": "epsilon"}  # fmt: skip
+    common = {
+        "num_train_timesteps": config.train_timesteps,
+        "beta_schedule": config.beta_schedule,
+        "clip_sample": True,
+        "prediction_type": "epsilon",
+    }
     ddim = DDIMScheduler(**common, set_alpha_to_one=True, steps_offset=0)
     ddim.set_timesteps(config.inference_steps)
     return DDPMScheduler(**common), ddim
@@ -97,14 +101,25 @@ class DiffusionPolicy(Policy):
     ) -> tuple[DiffusionPolicy, torch.utils.data.Dataset, dict[str, Any]]:
         probe = make_config()
         cache, horizon, tracks_extra = frozen_track_predictions(
-            upstream, data, needed=not probe.bc_mode,
+            upstream,
+            data,
+            needed=not probe.bc_mode,
             missing="ATM-DP needs a trained track transformer (upstream 'track_transformer')",
-        )  # fmt: skip
+        )
         config = make_config(num_points=NUM_POINTS, track_horizon=horizon)
         window_cfg = PolicyWindowConfig(frame_history=config.frame_history, seed=data.seed)
-        train_set = ChunkWindowDataset(data.dataset, data.demos, data.views, cache, data.embeddings,
-                                       data.action_norm, data.proprio_norm, window_cfg,
-                                       proprio_keys=data.proprio_keys, pred_horizon=config.pred_horizon)  # fmt: skip
+        train_set = ChunkWindowDataset(
+            data.dataset,
+            data.demos,
+            data.views,
+            cache,
+            data.embeddings,
+            data.action_norm,
+            data.proprio_norm,
+            window_cfg,
+            proprio_keys=data.proprio_keys,
+            pred_horizon=config.pred_horizon,
+        )
         torch.manual_seed(data.seed)  # same seed, same initial weights (the caller restores the RNG)
         policy = cls(config)
         actions = torch.from_numpy(np.concatenate([train_set.data[d][0] for d in data.demos]))  # (N, A) normalized
@@ -129,8 +144,10 @@ class DiffusionPolicy(Policy):
         c = self.config
         self.net.check_batch(batch)  # images, proprio, tracks / text_emb
         if batch["images"].shape[1] != c.frame_history:
-            raise ValueError(f"images has {batch['images'].shape[1]} frames, Diffusion Policy reads exactly "
-                             f"{c.frame_history} (the observation horizon)")  # fmt: skip
+            raise ValueError(
+                f"images has {batch['images'].shape[1]} frames, Diffusion Policy reads exactly "
+                f"{c.frame_history} (the observation horizon)"
+            )
         if with_actions:
             chunk = batch.get("action_chunk")
             want = (batch["images"].shape[0], c.pred_horizon, c.action_dim)
@@ -260,19 +277,34 @@ class DiffusionPolicy(Policy):
         cfg = self.config
         cache = None
         if self.track_model is not None:
-            cache = build_track_cache(self.track_model, dataset, demos, self.views, embeddings, cfg.num_points,
-                                      progress=progress)  # fmt: skip
+            cache = build_track_cache(
+                self.track_model, dataset, demos, self.views, embeddings, cfg.num_points, progress=progress
+            )
         windows = PolicyWindowConfig(frame_history=cfg.frame_history, augment=False, color_jitter=False)
-        data = ChunkWindowDataset(dataset, demos, self.views, cache, embeddings, self.action_norm,
-                                  self.proprio_norm, windows, allow_action_free=True,
-                                  proprio_keys=self.runtime["proprio_keys"], pred_horizon=cfg.pred_horizon)  # fmt: skip
+        data = ChunkWindowDataset(
+            dataset,
+            demos,
+            self.views,
+            cache,
+            embeddings,
+            self.action_norm,
+            self.proprio_norm,
+            windows,
+            allow_action_free=True,
+            proprio_keys=self.runtime["proprio_keys"],
+            pred_horizon=cfg.pred_horizon,
+        )
         generator = torch.Generator().manual_seed(cfg.sample_seed)
         was_training = self.training
         self.eval()
         errors = []
         try:
-            for batch in tqdm(DataLoader(data, batch_size=batch_size, shuffle=False), desc="offline", unit="batch",
-                              disable=not progress):  # fmt: skip
+            for batch in tqdm(
+                DataLoader(data, batch_size=batch_size, shuffle=False),
+                desc="offline",
+                unit="batch",
+                disable=not progress,
+            ):
                 with inference_autocast(self.precision, self, self.acting_net):
                     chunk = self.sample_chunk(self._encode_window(self.acting_net, batch), generator)  # (B, H, A)
                 errors.append((chunk[:, 0].float() - batch["action_chunk"][:, 0]).pow(2).mean(-1).numpy())

@@ -83,21 +83,29 @@ class ConditionalUnet1D(nn.Module):
         self.down = nn.ModuleList()
         for i, (c_in, c_out) in enumerate(itertools.pairwise(widths)):
             last = i == len(dims) - 1
-            self.down.append(nn.ModuleList([
-                ResidualBlock(c_in, c_out, cond, kernel, groups),
-                ResidualBlock(c_out, c_out, cond, kernel, groups),
-                nn.Conv1d(c_out, c_out, 3, stride=2, padding=1) if not last else nn.Identity(),
-            ]))  # fmt: skip
+            self.down.append(
+                nn.ModuleList(
+                    [
+                        ResidualBlock(c_in, c_out, cond, kernel, groups),
+                        ResidualBlock(c_out, c_out, cond, kernel, groups),
+                        nn.Conv1d(c_out, c_out, 3, stride=2, padding=1) if not last else nn.Identity(),
+                    ]
+                )
+            )
         self.middle = nn.ModuleList([ResidualBlock(dims[-1], dims[-1], cond, kernel, groups) for _ in range(2)])
         self.up = nn.ModuleList()
         # One up level per down level but the first, each doubling the length again; the first down
         # level's output is not used as a skip (as in Chi et al.'s network).
         for c_out, c_in in reversed(list(itertools.pairwise(dims))):
-            self.up.append(nn.ModuleList([
-                ResidualBlock(2 * c_in, c_out, cond, kernel, groups),
-                ResidualBlock(c_out, c_out, cond, kernel, groups),
-                nn.ConvTranspose1d(c_out, c_out, 4, stride=2, padding=1),
-            ]))  # fmt: skip
+            self.up.append(
+                nn.ModuleList(
+                    [
+                        ResidualBlock(2 * c_in, c_out, cond, kernel, groups),
+                        ResidualBlock(c_out, c_out, cond, kernel, groups),
+                        nn.ConvTranspose1d(c_out, c_out, 4, stride=2, padding=1),
+                    ]
+                )
+            )
         self.out = nn.Sequential(ConvBlock(dims[0], dims[0], kernel, groups), nn.Conv1d(dims[0], action_dim, 1))
 
     def forward(self, sample: torch.Tensor, steps: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:

@@ -69,8 +69,9 @@ class R3MModel(nn.Module):
         # the language part add, so every (video j, instruction i) pair costs one addition.
         self.score_video = nn.Linear(2 * E, c.lang_hidden)
         self.score_text = nn.Linear(c.text_dim, c.lang_hidden, bias=False)
-        self.score_out = nn.Sequential(nn.ReLU(), nn.Linear(c.lang_hidden, c.lang_hidden), nn.ReLU(),
-                                       nn.Linear(c.lang_hidden, 1))  # fmt: skip
+        self.score_out = nn.Sequential(
+            nn.ReLU(), nn.Linear(c.lang_hidden, c.lang_hidden), nn.ReLU(), nn.Linear(c.lang_hidden, 1)
+        )
 
     def embed(self, images: torch.Tensor) -> torch.Tensor:
         """(N, 3, S, S) float in [0, 1] -> (N, E)."""

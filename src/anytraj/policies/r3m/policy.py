@@ -50,8 +50,10 @@ class R3MPolicy(ATMPolicy):
         pretrained, meta = load_r3m(source)
         width, size = pretrained.config.width, pretrained.config.image_size
         if size != data.image_size or meta["dataset"]["views"] != data.views:
-            raise ValueError(f"R3M encoder {source} was pre-trained on {size} px views {meta['dataset']['views']}, "
-                             f"the policy reads {data.image_size} px views {data.views}")  # fmt: skip
+            raise ValueError(
+                f"R3M encoder {source} was pre-trained on {size} px views {meta['dataset']['views']}, "
+                f"the policy reads {data.image_size} px views {data.views}"
+            )
 
         def make(**derived: Any) -> R3MPolicyConfig:
             config = make_config(**derived, encoder_width=width)
@@ -61,6 +63,9 @@ class R3MPolicy(ATMPolicy):
 
         policy, train_set, extra = super().build_training(make, data, upstream)
         policy.trunk.load_state_dict(pretrained.encoder.state_dict())
-        extra |= {"r3m_encoder_source": str(source), "r3m_pretraining": meta.get("pretraining"),
-                  "r3m_encoder_steps": (meta.get("training") or {}).get("step")}  # fmt: skip
+        extra |= {
+            "r3m_encoder_source": str(source),
+            "r3m_pretraining": meta.get("pretraining"),
+            "r3m_encoder_steps": (meta.get("training") or {}).get("step"),
+        }
         return policy, train_set, extra

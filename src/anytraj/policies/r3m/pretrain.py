@@ -51,8 +51,15 @@ class R3MVideoDataset(H5WindowDataset):
     """One item per (episode, view) video: "frames" (4, 3, S, S) = [frame 0, s0, s1, s2] with s0 < s1 < s2
     drawn anew from (seed, epoch, index), each frame RandomShift-ed on its own; "text_emb" (D,)."""
 
-    def __init__(self, dataset: Path, demos: list[str], views: list[str], embeddings: dict[str, np.ndarray],
-                 shift_pad: int = 4, seed: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        dataset: Path,
+        demos: list[str],
+        views: list[str],
+        embeddings: dict[str, np.ndarray],
+        shift_pad: int = 4,
+        seed: int = 0,
+    ) -> None:
         super().__init__(dataset, seed)
         self.shift_pad = shift_pad
         with Dataset(dataset) as ds:
@@ -175,8 +182,10 @@ def held_out_validation(dataset: Path) -> Callable[[Path], dict[str, float]]:
         held_out, views = held_out_videos(ds), ds.views()
         instructions = sorted({str(ds.attrs(d)["instruction"]) for d in held_out})
     if not held_out:
-        raise ValueError(f"{dataset}: no held-out (valid) videos to validate R3M's pre-training on, which the "
-                         "converge budget rule needs")  # fmt: skip
+        raise ValueError(
+            f"{dataset}: no held-out (valid) videos to validate R3M's pre-training on, which the "
+            "converge budget rule needs"
+        )
     videos: dict[str, R3MVideoDataset] = {}  # text encoder -> the held-out videos: embedded once per run
 
     def validate(checkpoint: Path) -> dict[str, float]:
@@ -202,10 +211,20 @@ def stage_config(budget: StageBudget) -> dict[str, Any]:
     rule = budget.converge
     steps = min(budget.pretrain_steps or MAX_STEPS, MAX_STEPS)
     length = {"max_steps": steps} if rule is None else rule.train_fields(MAX_EPOCHS, VALID_EVERY_EPOCHS)
-    train_cfg = TrainConfig(out_dir="", **length, batch_size=budget.pretrain_batch_size, lr=budget.pretrain_lr,
-                            warmup_epochs=budget.pretrain_warmup_epochs, precision="fp32", seed=0)  # fmt: skip
-    config = {"preset": "small", "model": r3m_config_from_preset("small").to_dict(),
-              "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    train_cfg = TrainConfig(
+        out_dir="",
+        **length,
+        batch_size=budget.pretrain_batch_size,
+        lr=budget.pretrain_lr,
+        warmup_epochs=budget.pretrain_warmup_epochs,
+        precision="fp32",
+        seed=0,
+    )
+    config = {
+        "preset": "small",
+        "model": r3m_config_from_preset("small").to_dict(),
+        "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")},
+    }
     if rule is not None:
         config["validation"] = "the R3M objective on the valid split's videos, one fixed triplet each"
     return config
@@ -233,9 +252,13 @@ def run_stage(run: UpstreamRun) -> dict[str, Any]:
     with preserved_global_state():
         torch.manual_seed(train_cfg.seed)
         untrained = time_contrastive_accuracy(R3MModel(model.config), run.dataset, held_out, meta["dataset"]["views"])
-    metrics |= {"held-out time-contrastive accuracy": trained["accuracy"],
-                "held-out time-contrastive accuracy, untrained encoder": untrained["accuracy"],
-                "held-out triplets": trained["triplets"]}  # fmt: skip
-    note = ("In-domain pre-training (no Ego4D weights offline). Accuracy: how often, for frames s0 < s1 < s2 of a "
-            "held-out video, s1 is nearer to s0 than s2 in the embedding (chance 0.5).")  # fmt: skip
+    metrics |= {
+        "held-out time-contrastive accuracy": trained["accuracy"],
+        "held-out time-contrastive accuracy, untrained encoder": untrained["accuracy"],
+        "held-out triplets": trained["triplets"],
+    }
+    note = (
+        "In-domain pre-training (no Ego4D weights offline). Accuracy: how often, for frames s0 < s1 < s2 of a "
+        "held-out video, s1 is nearer to s0 than s2 in the embedding (chance 0.5)."
+    )
     return {"metrics": metrics, "note": note, "details": {"trained": trained, "untrained": untrained}}

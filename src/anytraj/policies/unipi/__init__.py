@@ -14,24 +14,40 @@ from anytraj.policies.unipi.modeling_unipi import GoalConditionedNet, VideoDiffu
 from anytraj.policies.unipi.policy import UniPiPolicy
 from anytraj.policies.upstream import UpstreamStage, register_upstream
 
-register_policy("unipi", UniPiPolicy, model_type="unipi_policy", presets=PRESETS, fixed={"replan": False},
-                description="UniPi: a video diffusion model's 7-frame plan from the first frame, followed open loop "
-                            "by a goal-conditioned policy (sub-goal i until done)",
-                health=partial(unipi_health, kind=video_model.PLAN_KIND))  # fmt: skip
-register_policy("unipi_replan", UniPiPolicy, model_type="unipi_policy", presets=PRESETS, fixed={"replan": True},
-                description="UniPi-Replan: the video model predicts the frame 8 steps ahead every 8 steps; "
-                            "the same goal-conditioned policy follows it",
-                health=partial(unipi_health, kind=video_model.REPLAN_KIND))  # fmt: skip
+register_policy(
+    "unipi",
+    UniPiPolicy,
+    model_type="unipi_policy",
+    presets=PRESETS,
+    fixed={"replan": False},
+    description="UniPi: a video diffusion model's 7-frame plan from the first frame, followed open loop "
+    "by a goal-conditioned policy (sub-goal i until done)",
+    health=partial(unipi_health, kind=video_model.PLAN_KIND),
+)
+register_policy(
+    "unipi_replan",
+    UniPiPolicy,
+    model_type="unipi_policy",
+    presets=PRESETS,
+    fixed={"replan": True},
+    description="UniPi-Replan: the video model predicts the frame 8 steps ahead every 8 steps; "
+    "the same goal-conditioned policy follows it",
+    health=partial(unipi_health, kind=video_model.REPLAN_KIND),
+)
 register_bench_command(BENCH_COMMAND)
-for _kind, _what in ((video_model.PLAN_KIND, "7 frames spaced evenly to the episode end"),
-                     (video_model.REPLAN_KIND, "the frame 8 steps ahead")):  # fmt: skip
-    register_upstream(UpstreamStage(
-        kind=_kind,
-        description=f"UniPi's language-conditioned video diffusion model (AVDC's recipe, 32 px, in-domain) on every "
-                    f"training video: a frame + the instruction -> {_what}",
-        config=partial(video_model.stage_config, _kind),
-        run=video_model.run_stage,
-        checkpoint=video_model.stage_checkpoint,
-    ))  # fmt: skip
+for _kind, _what in (
+    (video_model.PLAN_KIND, "7 frames spaced evenly to the episode end"),
+    (video_model.REPLAN_KIND, "the frame 8 steps ahead"),
+):
+    register_upstream(
+        UpstreamStage(
+            kind=_kind,
+            description=f"UniPi's language-conditioned video diffusion model (AVDC's recipe, 32 px, in-domain) on every "
+            f"training video: a frame + the instruction -> {_what}",
+            config=partial(video_model.stage_config, _kind),
+            run=video_model.run_stage,
+            checkpoint=video_model.stage_checkpoint,
+        )
+    )
 
 __all__ = ["GoalConditionedNet", "UniPiPolicy", "UniPiPolicyConfig", "VideoDiffusionModel", "VideoModelConfig"]

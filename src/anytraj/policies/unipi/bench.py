@@ -57,9 +57,17 @@ def bench_unipi(
         c = tt.config
         images, text = torch.rand(2, 3, c.image_size, c.image_size), torch.randn(2, c.text_dim)
         grid = torch.rand(2, 32, 2)
-        models.append(("atm", preset, f"track transformer, 2 views x 32 points, {c.image_size} px", episode_steps,
-                       lambda tt=tt, images=images, text=text, grid=grid: tt.predict(images, text, grid),
-                       tt.num_parameters(), None))  # fmt: skip
+        models.append(
+            (
+                "atm",
+                preset,
+                f"track transformer, 2 views x 32 points, {c.image_size} px",
+                episode_steps,
+                lambda tt=tt, images=images, text=text, grid=grid: tt.predict(images, text, grid),
+                tt.num_parameters(),
+                None,
+            )
+        )
     for preset in video_presets:
         for method, kind in (("unipi", "plan"), ("unipi_replan", "replan")):
             for steps in sample_steps or (video_model_config(preset, kind).sample_steps,):
@@ -69,10 +77,19 @@ def bench_unipi(
                 per_episode = 1 if kind == "plan" else math.ceil(episode_steps / c.frame_stride)
                 what = f"{c.num_frames} frames" if kind == "plan" else f"1 frame {c.frame_stride} steps ahead"
                 guidance = "" if c.guidance_scale == 1.0 else f", guidance {c.guidance_scale} (2 passes per step)"
-                models.append((method, preset, f"video UNet, {what}, {c.image_size} px, {c.sample_steps} DDIM steps"
-                               f"{guidance}", per_episode, lambda m=model, cond=cond, text=text: m.sample(
-                                   cond, text, generator=torch.Generator().manual_seed(0)),
-                               model.num_parameters(), steps))  # fmt: skip
+                models.append(
+                    (
+                        method,
+                        preset,
+                        f"video UNet, {what}, {c.image_size} px, {c.sample_steps} DDIM steps{guidance}",
+                        per_episode,
+                        lambda m=model, cond=cond, text=text: m.sample(
+                            cond, text, generator=torch.Generator().manual_seed(0)
+                        ),
+                        model.num_parameters(),
+                        steps,
+                    )
+                )
     rows = []
     for method, preset, description, per_episode, fn, params, steps in models:
         flops = call_flops(fn)
@@ -84,9 +101,20 @@ def bench_unipi(
                     fn()
 
             ms = median_ms(run, repeats)
-            rows.append({"method": method, "preset": preset, "precision": precision, "what": description,
-                         "params": params, "flops": flops, "ms": ms, "per_episode": per_episode, "sample_steps": steps,
-                         "peak_share": flops / (ms / 1e3) / peaks[precision]})  # fmt: skip
+            rows.append(
+                {
+                    "method": method,
+                    "preset": preset,
+                    "precision": precision,
+                    "what": description,
+                    "params": params,
+                    "flops": flops,
+                    "ms": ms,
+                    "per_episode": per_episode,
+                    "sample_steps": steps,
+                    "peak_share": flops / (ms / 1e3) / peaks[precision],
+                }
+            )
     return {"rows": rows, "peaks": peaks, "threads": torch.get_num_threads(), "episode_steps": episode_steps}
 
 
@@ -135,10 +163,14 @@ def write_unipi_report(result: dict, out: Path, command: str) -> str:
         video_rows = [r for r in result["rows"] if r["method"] != "atm" and r["precision"] == atm_small["precision"]]
         for r in sorted(video_rows, key=lambda r: r["method"] != "unipi_replan"):
             flops, ms = r["flops"] / atm_small["flops"], r["ms"] / atm_small["ms"]
-            ratios.append(f"{names[r['method']]} at {r['sample_steps']} DDIM steps {flops:.1f}x the FLOPs and "
-                          f"{ms:.1f}x the latency of one ATM (small) generation")  # fmt: skip
-        paper = [f"{names[m]} {PAPER_V100[m][0] / PAPER_V100['atm'][0]:.1f}x / {PAPER_V100[m][1] / PAPER_V100['atm'][1]:.0f}x"
-                 for m in ("unipi_replan", "unipi")]  # fmt: skip
+            ratios.append(
+                f"{names[r['method']]} at {r['sample_steps']} DDIM steps {flops:.1f}x the FLOPs and "
+                f"{ms:.1f}x the latency of one ATM (small) generation"
+            )
+        paper = [
+            f"{names[m]} {PAPER_V100[m][0] / PAPER_V100['atm'][0]:.1f}x / {PAPER_V100[m][1] / PAPER_V100['atm'][1]:.0f}x"
+            for m in ("unipi_replan", "unipi")
+        ]
         if ratios:
             lines += [f"Per generation here: {'; '.join(ratios)} (paper: {', '.join(paper)}).", ""]
     text = "\n".join(lines)
@@ -154,10 +186,13 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
         "--precisions", default=None, help="fp32,bf16 (default: bf16 too only where the CPU computes it natively)"
     )
     p.add_argument(
-        "--sample-steps", type=positive_int_list, default=(), metavar="N,M,...",
+        "--sample-steps",
+        type=positive_int_list,
+        default=(),
+        metavar="N,M,...",
         help="DDIM step counts to time the video models at, a row each (default: the preset's, 10); a trained "
         "UniPi policy's count is its config.json's sample_steps",
-    )  # fmt: skip
+    )
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/unipi.md"))
 
 

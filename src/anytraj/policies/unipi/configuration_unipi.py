@@ -97,22 +97,35 @@ class VideoModelConfig:
 
     def __post_init__(self) -> None:
         self.channel_mult = [int(m) for m in self.channel_mult]
-        for name in ("image_size", "num_frames", "text_dim", "width", "layers_per_block", "attention_head_dim",
-                     "norm_groups", "train_timesteps", "sample_steps"):  # fmt: skip
+        for name in (
+            "image_size",
+            "num_frames",
+            "text_dim",
+            "width",
+            "layers_per_block",
+            "attention_head_dim",
+            "norm_groups",
+            "train_timesteps",
+            "sample_steps",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"VideoModelConfig.{name} must be > 0, got {getattr(self, name)}")
         if not self.channel_mult or min(self.channel_mult) <= 0:
             raise ValueError(f"channel_mult must be a non-empty list of positive ints, got {self.channel_mult}")
         if self.image_size % 2 ** (len(self.channel_mult) - 1):
-            raise ValueError(f"image_size {self.image_size} must be divisible by 2^(levels - 1) = "
-                             f"{2 ** (len(self.channel_mult) - 1)} (the UNet halves the map between levels)")  # fmt: skip
+            raise ValueError(
+                f"image_size {self.image_size} must be divisible by 2^(levels - 1) = "
+                f"{2 ** (len(self.channel_mult) - 1)} (the UNet halves the map between levels)"
+            )
         bad = [self.width * m for m in self.channel_mult if (self.width * m) % self.norm_groups]
         if bad:
             raise ValueError(f"level widths {bad} are not multiples of norm_groups {self.norm_groups}")
         lowest = self.width * self.channel_mult[-1]
         if self.attention and lowest % self.attention_head_dim:
-            raise ValueError(f"the lowest level's width {lowest} is not a multiple of attention_head_dim "
-                             f"{self.attention_head_dim} (the heads would not cover its channels)")  # fmt: skip
+            raise ValueError(
+                f"the lowest level's width {lowest} is not a multiple of attention_head_dim "
+                f"{self.attention_head_dim} (the heads would not cover its channels)"
+            )
         if self.frame_stride is not None and self.frame_stride <= 0:
             raise ValueError(f"frame_stride must be > 0 or None, got {self.frame_stride}")
         if not 0.0 <= self.text_drop_prob < 1.0 or self.min_snr_gamma < 0 or self.guidance_scale < 0:
@@ -202,8 +215,10 @@ class UniPiPolicyConfig(TrackPolicyConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.early_fusion or self.late_fusion or self.bc_mode:
-            raise ValueError("UniPi's policy reads no tracks and no instruction token: early_fusion, late_fusion "
-                             "and bc_mode must be False")  # fmt: skip
+            raise ValueError(
+                "UniPi's policy reads no tracks and no instruction token: early_fusion, late_fusion "
+                "and bc_mode must be False"
+            )
         if self.sample_steps is not None and self.sample_steps <= 0:
             raise ValueError(f"UniPiPolicyConfig.sample_steps must be > 0 or None, got {self.sample_steps}")
         for name in ("goal_size", "t_max", "replan_every"):

@@ -20,14 +20,26 @@ def unipi_health(inputs: HealthInputs, kind: str) -> list[HealthCheck]:
     copy_moving = inputs.stage_metric(kind, "held-out MSE, copying, moving pixels")
     return [
         below("the video model's held-out plans beat copying the condition frame", generated, copy, detail),
-        below("... and where the scene moves (what a copy cannot fake)", moving, copy_moving,
-              "pixel MSE in [0, 1] over the pixels whose true value differs from the condition frame's by > 0.05, "
-              "the stage's DDIM steps"),
-        below(f"with the true future frames as goals, held-out action error {GOAL_GAIN:.0%} below BC's", true_goals,
-              None if bc is None else (1 - GOAL_GAIN) * bc, "the policy uses its goals" if bc is not None else no_bc),
-        at_most("with the generated goals, held-out action error not above BC's", own_goals, bc,
-                "the closed loop replayed on the held-out episodes" if bc is not None else no_bc),
-    ]  # fmt: skip
+        below(
+            "... and where the scene moves (what a copy cannot fake)",
+            moving,
+            copy_moving,
+            "pixel MSE in [0, 1] over the pixels whose true value differs from the condition frame's by > 0.05, "
+            "the stage's DDIM steps",
+        ),
+        below(
+            f"with the true future frames as goals, held-out action error {GOAL_GAIN:.0%} below BC's",
+            true_goals,
+            None if bc is None else (1 - GOAL_GAIN) * bc,
+            "the policy uses its goals" if bc is not None else no_bc,
+        ),
+        at_most(
+            "with the generated goals, held-out action error not above BC's",
+            own_goals,
+            bc,
+            "the closed loop replayed on the held-out episodes" if bc is not None else no_bc,
+        ),
+    ]
 
 
 def _plan_error(inputs: HealthInputs, kind: str) -> tuple[float | None, str]:

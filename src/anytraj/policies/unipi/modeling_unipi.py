@@ -57,8 +57,12 @@ def schedulers(config: VideoModelConfig):
     """(DDPM for training, DDIM for sampling) over the same cosine schedule, v-prediction."""
     from diffusers import DDIMScheduler, DDPMScheduler
 
-    common = {"num_train_timesteps": config.train_timesteps, "beta_schedule": config.beta_schedule,
-              "prediction_type": "v_prediction", "clip_sample": True}  # fmt: skip
+    common = {
+        "num_train_timesteps": config.train_timesteps,
+        "beta_schedule": config.beta_schedule,
+        "prediction_type": "v_prediction",
+        "clip_sample": True,
+    }
     ddim = DDIMScheduler(**common, set_alpha_to_one=True, steps_offset=0, timestep_spacing="trailing")
     return DDPMScheduler(**common), ddim
 
@@ -75,12 +79,19 @@ class Denoiser(nn.Module):
         down, up = ["DownBlock2D"] * levels, ["UpBlock2D"] * levels
         if c.attention:
             down[-1], up[0] = "AttnDownBlock2D", "AttnUpBlock2D"
-        self.unet = UNet2DModel(sample_size=c.image_size, in_channels=3 + 3 * c.num_frames,
-                                out_channels=3 * c.num_frames, block_out_channels=c.block_out_channels,
-                                down_block_types=tuple(down), up_block_types=tuple(up),
-                                layers_per_block=c.layers_per_block, norm_num_groups=c.norm_groups,
-                                attention_head_dim=c.attention_head_dim, add_attention=c.attention,
-                                class_embed_type="identity")  # fmt: skip
+        self.unet = UNet2DModel(
+            sample_size=c.image_size,
+            in_channels=3 + 3 * c.num_frames,
+            out_channels=3 * c.num_frames,
+            block_out_channels=c.block_out_channels,
+            down_block_types=tuple(down),
+            up_block_types=tuple(up),
+            layers_per_block=c.layers_per_block,
+            norm_num_groups=c.norm_groups,
+            attention_head_dim=c.attention_head_dim,
+            add_attention=c.attention,
+            class_embed_type="identity",
+        )
         E = c.time_embed_dim
         self.text_mlp = nn.Sequential(nn.Linear(c.text_dim, E), nn.SiLU(), nn.Linear(E, E))  # (B, D) -> (B, E)
 
@@ -125,12 +136,15 @@ class VideoDiffusionModel(nn.Module):
         s, N = c.image_size, c.num_frames
         cond, frames, text = batch.get("cond"), batch.get("frames"), batch.get("text_emb")
         if cond is None or cond.ndim != 4 or tuple(cond.shape[1:]) != (3, s, s):
-            raise ValueError(f"batch 'cond' must be (B, 3, {s}, {s}) in [0, 1], got "
-                             f"{None if cond is None else tuple(cond.shape)}")  # fmt: skip
+            raise ValueError(
+                f"batch 'cond' must be (B, 3, {s}, {s}) in [0, 1], got {None if cond is None else tuple(cond.shape)}"
+            )
         B = cond.shape[0]
         if frames is None or tuple(frames.shape) != (B, N, 3, s, s):
-            raise ValueError(f"batch 'frames' must be (B, N, 3, s, s) = {(B, N, 3, s, s)}, got "
-                             f"{None if frames is None else tuple(frames.shape)}")  # fmt: skip
+            raise ValueError(
+                f"batch 'frames' must be (B, N, 3, s, s) = {(B, N, 3, s, s)}, got "
+                f"{None if frames is None else tuple(frames.shape)}"
+            )
         if text is None or tuple(text.shape) != (B, c.text_dim):
             raise ValueError(
                 f"batch 'text_emb' must be (B, {c.text_dim}), got {None if text is None else tuple(text.shape)}"
@@ -229,8 +243,11 @@ class GoalConditionedNet(nn.Module):
     def with_goal(self, images: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """images (N, V, 3, S, S), goal (N, 3, s, s) in [0, 1] -> (N, V + 1, 3, S, S), the goal upsampled (bilinear)."""
         S = images.shape[-1]
-        up = goal if goal.shape[-1] == S else F.interpolate(goal.to(images.dtype), size=(S, S), mode="bilinear",
-                                                            align_corners=False)  # fmt: skip
+        up = (
+            goal
+            if goal.shape[-1] == S
+            else F.interpolate(goal.to(images.dtype), size=(S, S), mode="bilinear", align_corners=False)
+        )
         return torch.cat([images, up.to(images.dtype).unsqueeze(1)], dim=1)
 
     def encode(self, images: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:

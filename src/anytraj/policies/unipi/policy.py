@@ -59,8 +59,9 @@ class GoalWindowDataset(PolicyWindowDataset):
     `sample_goal` from (seed, epoch, index), "goal_step" () its index, and "done" (F,) per window step. The goal
     frames are the video model's training frames (`load_video`: area-resized, uint8), kept per episode."""
 
-    def __init__(self, *args: Any, goal_view: str, goal_size: int, t_max: int, next_frame_prob: float,
-                 **kwargs: Any) -> None:  # fmt: skip
+    def __init__(
+        self, *args: Any, goal_view: str, goal_size: int, t_max: int, next_frame_prob: float, **kwargs: Any
+    ) -> None:
         super().__init__(*args, **kwargs)
         self.goal_view, self.goal_size, self.t_max, self.next_frame_prob = goal_view, goal_size, t_max, next_frame_prob
         self._goals: dict[str, torch.Tensor] = {}
@@ -147,15 +148,29 @@ class UniPiPolicy(Policy):
         if not target.exists():  # the run folder's own copy: a policy folder never depends on runs elsewhere
             copy_folder(source, target)
         window_cfg = PolicyWindowConfig(frame_history=config.frame_history, seed=data.seed)
-        train_set = GoalWindowDataset(data.dataset, data.demos, data.views, None, data.embeddings, data.action_norm,
-                                      data.proprio_norm, window_cfg, proprio_keys=data.proprio_keys,
-                                      goal_view=config.goal_view, goal_size=config.goal_size, t_max=config.t_max,
-                                      next_frame_prob=config.next_frame_prob)  # fmt: skip
+        train_set = GoalWindowDataset(
+            data.dataset,
+            data.demos,
+            data.views,
+            None,
+            data.embeddings,
+            data.action_norm,
+            data.proprio_norm,
+            window_cfg,
+            proprio_keys=data.proprio_keys,
+            goal_view=config.goal_view,
+            goal_size=config.goal_size,
+            t_max=config.t_max,
+            next_frame_prob=config.next_frame_prob,
+        )
         torch.manual_seed(data.seed)  # same seed, same initial weights (the caller restores the RNG)
         policy = cls(config)
-        extra = {"video_model": f"../{VIDEO_MODEL_DIR}", "video_model_source": str(source),
-                 "window": asdict(window_cfg),
-                 "sample_steps_held_out_mse": {str(k): v for k, v in sweep.items()}}  # fmt: skip
+        extra = {
+            "video_model": f"../{VIDEO_MODEL_DIR}",
+            "video_model_source": str(source),
+            "window": asdict(window_cfg),
+            "sample_steps_held_out_mse": {str(k): v for k, v in sweep.items()},
+        }
         return policy, train_set, extra
 
     # -- training ----------------------------------------------------------------------------
@@ -193,8 +208,12 @@ class UniPiPolicy(Policy):
         action_mse, done_mse = (action_sq * mask).sum() / n, (done_sq * mask).sum() / n
         loss = action_mse + c.done_weight * done_mse
         hits = (((out[..., c.action_dim] > c.done_threshold) == (batch["done"] > 0.5)).float() * mask).sum() / n
-        return loss, {"loss": loss.item(), "action_mse": action_mse.item(), "done_mse": done_mse.item(),
-                      "done_acc": hits.item()}  # fmt: skip
+        return loss, {
+            "loss": loss.item(),
+            "action_mse": action_mse.item(),
+            "done_mse": done_mse.item(),
+            "done_acc": hits.item(),
+        }
 
     # -- runtime -----------------------------------------------------------------------------
     def setup_runtime(self, meta: dict[str, Any], path: Path) -> None:
@@ -219,8 +238,9 @@ class UniPiPolicy(Policy):
         video = self.video_model
         vc = video.config
         if self._oracle is not None:
-            steps = clip_indices(len(self._oracle), min(self.step, len(self._oracle) - 1), vc.num_frames,
-                                 vc.frame_stride)  # fmt: skip
+            steps = clip_indices(
+                len(self._oracle), min(self.step, len(self._oracle) - 1), vc.num_frames, vc.frame_stride
+            )
             return self._oracle[torch.from_numpy(steps)]
         cond = frames_to_unit(obs[f"{self.config.goal_view}_rgb"])[None]  # (1, 3, H, W)
         text = torch.from_numpy(self._text)[None]
@@ -256,8 +276,9 @@ class UniPiPolicy(Policy):
                 goal = self.goal[None]  # (1, 3, s, s)
                 if self._encoded_with != self.goal_changes:  # a new goal: the whole window again
                     frames = torch.cat([f for f, _ in self._history])  # (T, V, 3, H, W)
-                    self._encodings = deque(self.net.encode(frames, goal.expand(len(frames), -1, -1, -1)).split(1),
-                                            maxlen=c.frame_history)  # fmt: skip
+                    self._encodings = deque(
+                        self.net.encode(frames, goal.expand(len(frames), -1, -1, -1)).split(1), maxlen=c.frame_history
+                    )
                     self._encoded_with = self.goal_changes
                 else:
                     self._encodings.append(self.net.encode(frame, goal))
@@ -284,8 +305,12 @@ class UniPiPolicy(Policy):
         def image(x: torch.Tensor) -> np.ndarray:
             return (x.float().clamp(0, 1) * 255).round().to(torch.uint8).movedim(-3, -1).numpy()
 
-        return {"plan": image(self.plan), "goal": image(self.goal), "goal_index": np.asarray(self.goal_index),
-                "done": np.asarray(self.last_done, dtype=np.float32)}  # fmt: skip
+        return {
+            "plan": image(self.plan),
+            "goal": image(self.goal),
+            "goal_index": np.asarray(self.goal_index),
+            "done": np.asarray(self.last_done, dtype=np.float32),
+        }
 
     def video_frame(self, image: np.ndarray) -> np.ndarray:
         """The first view upscaled 4x beside the sub-goal it follows, above the generated plan (unipi) with the
@@ -343,8 +368,10 @@ def _load_run_video_model(meta: dict[str, Any], path: Path):
     run_dir = path.parent.resolve()
     folder = (path / entry).resolve()
     if run_dir not in folder.parents:
-        raise CheckpointError(f"{where}: field 'video_model' ({entry!r}) resolves to {folder}, outside the policy's "
-                              f"run folder {run_dir}; only a video model inside it is loaded")  # fmt: skip
+        raise CheckpointError(
+            f"{where}: field 'video_model' ({entry!r}) resolves to {folder}, outside the policy's "
+            f"run folder {run_dir}; only a video model inside it is loaded"
+        )
     if not (folder / WEIGHTS_FILE).exists():
         raise CheckpointError(f"{path}: its video model {folder} is missing (the run folder should hold it)")
     model, _ = load_video_model(folder)

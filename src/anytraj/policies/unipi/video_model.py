@@ -87,8 +87,14 @@ class VideoClipDataset(H5WindowDataset):
     predicts from it, "text_emb" (D,); the start frame drawn anew from (seed, epoch, index). Each video is read
     and resized once (`load_video`) and kept: mw10's 550 training videos take ~135 MB at 32 px."""
 
-    def __init__(self, dataset: Path, demos: list[str], config: VideoModelConfig, embeddings: dict[str, np.ndarray],
-                 seed: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        dataset: Path,
+        demos: list[str],
+        config: VideoModelConfig,
+        embeddings: dict[str, np.ndarray],
+        seed: int = 0,
+    ) -> None:
         super().__init__(dataset, seed)
         self.config = config
         with Dataset(dataset) as ds:
@@ -188,8 +194,10 @@ def held_out_validation(dataset: Path) -> Callable[[Path], dict[str, float]]:
         held_out = held_out_videos(ds)
         instructions = sorted({str(ds.attrs(d)["instruction"]) for d in held_out})
     if not held_out:
-        raise ValueError(f"{dataset}: no held-out (valid) videos to validate the video model on, which the converge "
-                         "budget rule needs")  # fmt: skip
+        raise ValueError(
+            f"{dataset}: no held-out (valid) videos to validate the video model on, which the converge "
+            "budget rule needs"
+        )
 
     clips: dict[str, VideoClipDataset] = {}  # (text encoder, model shape) -> the held-out clips: made once per run
 
@@ -387,8 +395,12 @@ def write_strips(check: dict[str, Any], folder: Path, replan: bool, rows: int = 
             by_video.setdefault(clip.demo, []).append(clip)
         strip_rows = []
         for clips in by_video.values():  # one row per video: its clips, each [t | predicted | real] stacked
-            tiles = [np.concatenate([_to_uint8(c.cond, scale), _to_uint8(c.generated[0], scale),
-                                     _to_uint8(c.true[0], scale)], axis=0) for c in clips[:10]]  # fmt: skip
+            tiles = [
+                np.concatenate(
+                    [_to_uint8(c.cond, scale), _to_uint8(c.generated[0], scale), _to_uint8(c.true[0], scale)], axis=0
+                )
+                for c in clips[:10]
+            ]
             strip_rows.append(np.concatenate([np.pad(t, ((0, gap), (0, gap), (0, 0))) for t in tiles], axis=1))
         width = max(r.shape[1] for r in strip_rows)
         strip = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in strip_rows], axis=0)
@@ -398,15 +410,27 @@ def write_strips(check: dict[str, Any], folder: Path, replan: bool, rows: int = 
             row_images = []
             for clips in by_video.values():
                 c = clips[min(k, len(clips) - 1)]
-                row_images.append(np.concatenate([_to_uint8(c.cond, 2 * scale), _to_uint8(c.generated[0], 2 * scale),
-                                                  _to_uint8(c.true[0], 2 * scale)], axis=1))  # fmt: skip
+                row_images.append(
+                    np.concatenate(
+                        [
+                            _to_uint8(c.cond, 2 * scale),
+                            _to_uint8(c.generated[0], 2 * scale),
+                            _to_uint8(c.true[0], 2 * scale),
+                        ],
+                        axis=1,
+                    )
+                )
             video.append(np.concatenate(row_images, axis=0))
     folder.mkdir(parents=True, exist_ok=True)
     png = folder / STRIP_PNG
     Image.fromarray(strip).save(png)
     mp4 = folder / STRIP_MP4
-    with atomic_file(mp4, keep_suffix=True) as tmp, imageio.get_writer(tmp, format="FFMPEG", mode="I", fps=2, codec="libx264",
-                                                     pixelformat="yuv420p", quality=7, macro_block_size=2) as writer:  # fmt: skip
+    with (
+        atomic_file(mp4, keep_suffix=True) as tmp,
+        imageio.get_writer(
+            tmp, format="FFMPEG", mode="I", fps=2, codec="libx264", pixelformat="yuv420p", quality=7, macro_block_size=2
+        ) as writer,
+    ):
         for frame in video:
             writer.append_data(np.pad(frame, ((0, frame.shape[0] % 2), (0, frame.shape[1] % 2), (0, 0)), mode="edge"))
     return [png, mp4]
@@ -423,12 +447,24 @@ def stage_config(kind: str, budget: StageBudget) -> dict[str, Any]:
     rule = budget.converge
     steps = min(budget.pretrain_steps or MAX_STEPS, MAX_STEPS)
     length = {"max_steps": steps} if rule is None else rule.train_fields(MAX_EPOCHS, VALID_EVERY_EPOCHS)
-    train_cfg = TrainConfig(out_dir="", **length, batch_size=min(budget.pretrain_batch_size, MAX_BATCH),
-                            lr=budget.pretrain_lr, warmup_steps=max(1, steps // 20), grad_clip=1.0, weight_decay=0.0,
-                            precision="fp32", seed=0)  # fmt: skip
+    train_cfg = TrainConfig(
+        out_dir="",
+        **length,
+        batch_size=min(budget.pretrain_batch_size, MAX_BATCH),
+        lr=budget.pretrain_lr,
+        warmup_steps=max(1, steps // 20),
+        grad_clip=1.0,
+        weight_decay=0.0,
+        precision="fp32",
+        seed=0,
+    )
     model = video_model_config(STAGE_PRESET, KIND_OF_STAGE[kind])
-    config = {"preset": STAGE_PRESET, "kind": KIND_OF_STAGE[kind], "model": model.to_dict(),
-              "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    config = {
+        "preset": STAGE_PRESET,
+        "kind": KIND_OF_STAGE[kind],
+        "model": model.to_dict(),
+        "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")},
+    }
     if rule is not None:
         config["validation"] = "the EMA weights' denoising loss on one fixed clip of each valid-split video"
     return config
@@ -448,13 +484,20 @@ def run_stage(run: UpstreamRun) -> dict[str, Any]:
     target = export_video_model(chosen_checkpoint(run.run_dir), stage_checkpoint(run.run_dir))
     model, meta = load_video_model(target)
     c = model.config
-    metrics: dict[str, Any] = {"training videos": meta["dataset"]["videos"], "steps": result.step,
-                               "resolution (px)": c.image_size, "parameters": model.num_parameters(),
-                               "DDIM steps": c.sample_steps}  # fmt: skip
+    metrics: dict[str, Any] = {
+        "training videos": meta["dataset"]["videos"],
+        "steps": result.step,
+        "resolution (px)": c.image_size,
+        "parameters": model.num_parameters(),
+        "DDIM steps": c.sample_steps,
+    }
     if validate is not None:
         metrics |= {"epochs": result.epochs, "stopped early": result.stopped_early}
-    what = ("7 frames spaced evenly to the episode end, from frame 0" if kind == "plan"
-            else f"the frame {c.frame_stride} steps ahead, from frames 0, {c.frame_stride}, ...")  # fmt: skip
+    what = (
+        "7 frames spaced evenly to the episode end, from frame 0"
+        if kind == "plan"
+        else f"the frame {c.frame_stride} steps ahead, from frames 0, {c.frame_stride}, ..."
+    )
     with Dataset(run.dataset) as ds:
         held_out = held_out_videos(ds)
         instructions = sorted({str(ds.attrs(d)["instruction"]) for d in held_out})
@@ -465,20 +508,24 @@ def run_stage(run: UpstreamRun) -> dict[str, Any]:
     if check is None:
         return {"metrics": metrics, "note": f"Predicts {what}. The held-out videos are too short to check."}
     strips = write_strips(check, target, replan=kind == "replan")
-    metrics |= {"held-out generation MSE": check["generated_mse"],
-                "held-out MSE, copying the condition frame": check["copy_mse"],
-                "held-out generation MSE, last frame": check["generated_mse_per_frame"][-1],
-                "held-out MSE, copying, last frame": check["copy_mse_per_frame"][-1],
-                "held-out generation MSE, moving pixels": check["generated_mse_moving"],
-                "held-out MSE, copying, moving pixels": check["copy_mse_moving"],
-                "held-out share of moving pixels": check["moving_fraction"],
-                "held-out clips": check["clips"]}  # fmt: skip
+    metrics |= {
+        "held-out generation MSE": check["generated_mse"],
+        "held-out MSE, copying the condition frame": check["copy_mse"],
+        "held-out generation MSE, last frame": check["generated_mse_per_frame"][-1],
+        "held-out MSE, copying, last frame": check["copy_mse_per_frame"][-1],
+        "held-out generation MSE, moving pixels": check["generated_mse_moving"],
+        "held-out MSE, copying, moving pixels": check["copy_mse_moving"],
+        "held-out share of moving pixels": check["moving_fraction"],
+        "held-out clips": check["clips"],
+    }
     # The results folder keeps the checkpoint under upstream/<stage>/checkpoint/ (the stage runs in out/<stage>/),
     # beside the report: links relative to the report.
     stored = f"upstream/{run.run_dir.name}/checkpoint"
-    note = (f"In-domain video diffusion at {c.image_size} px, predicting {what}. MSE of pixels in [0, 1] against the "
-            f"true frames (EMA weights, DDIM {c.sample_steps} steps, guidance {c.guidance_scale}), next to copying "
-            f"the condition frame. Generated next to real frames: [{STRIP_PNG}]({stored}/{STRIP_PNG}), "
-            f"[{STRIP_MP4}]({stored}/{STRIP_MP4}).")  # fmt: skip
+    note = (
+        f"In-domain video diffusion at {c.image_size} px, predicting {what}. MSE of pixels in [0, 1] against the "
+        f"true frames (EMA weights, DDIM {c.sample_steps} steps, guidance {c.guidance_scale}), next to copying "
+        f"the condition frame. Generated next to real frames: [{STRIP_PNG}]({stored}/{STRIP_PNG}), "
+        f"[{STRIP_MP4}]({stored}/{STRIP_MP4})."
+    )
     details = {k: v for k, v in check.items() if k != "arrays"} | {"strips": [p.name for p in strips]}
     return {"metrics": metrics, "note": note, "details": details}

@@ -10,16 +10,23 @@ from anytraj.policies.vpt.health import vpt_health
 from anytraj.policies.vpt.modeling_vpt import InverseDynamicsModel
 from anytraj.policies.vpt.policy import UPSTREAM_KIND, VPTPolicy
 
-register_policy("vpt", VPTPolicy, presets=PRESETS, fixed={"bc_mode": True},
-                description="VPT: BC on labeled + IDM-pseudo-labeled videos (the same network and budget as BC)",
-                health=vpt_health)  # fmt: skip
-register_upstream(UpstreamStage(
-    kind=UPSTREAM_KIND,
-    description="VPT's inverse dynamics model: trained on the labeled episodes, pseudo-labels the action-free "
-                "training videos (non-causal: frames on both sides of t, every view, proprio)",
-    config=idm.stage_config,
-    run=idm.run_stage,
-    checkpoint=idm.stage_checkpoint,
-))  # fmt: skip
+register_policy(
+    "vpt",
+    VPTPolicy,
+    presets=PRESETS,
+    fixed={"bc_mode": True},
+    description="VPT: BC on labeled + IDM-pseudo-labeled videos (the same network and budget as BC)",
+    health=vpt_health,
+)
+register_upstream(
+    UpstreamStage(
+        kind=UPSTREAM_KIND,
+        description="VPT's inverse dynamics model: trained on the labeled episodes, pseudo-labels the action-free "
+        "training videos (non-causal: frames on both sides of t, every view, proprio)",
+        config=idm.stage_config,
+        run=idm.run_stage,
+        checkpoint=idm.stage_checkpoint,
+    )
+)
 
 __all__ = ["InverseDynamicsConfig", "InverseDynamicsModel", "VPTPolicy", "VPTPolicyConfig"]

@@ -62,8 +62,10 @@ class IDMWindowDataset(H5WindowDataset):
         self.views, self.context, self.shift_pad = views, context, shift_pad
         with Dataset(dataset) as ds:
             episodes = {d: ds.episode(d, keys=list(proprio_keys)) for d in demos}
-        self.data = {d: (action_norm.normalize(ep.actions), proprio_norm.normalize(proprio_of(ep.obs, proprio_keys)))
-                     for d, ep in episodes.items()}  # fmt: skip
+        self.data = {
+            d: (action_norm.normalize(ep.actions), proprio_norm.normalize(proprio_of(ep.obs, proprio_keys)))
+            for d, ep in episodes.items()
+        }
         self.samples = [(d, t) for d in demos for t in range(len(self.data[d][0]))]
 
     def __len__(self) -> int:
@@ -110,11 +112,17 @@ def train_inverse_dynamics(
     actions = np.concatenate([ep.actions for ep in episodes])
     proprio = np.concatenate([proprio_of(ep.obs, proprio_keys) for ep in episodes])
     action_norm, proprio_norm = Normalizer.fit(actions), Normalizer.fit(proprio)
-    config = idm_config_from_preset(preset, image_size=episodes[0].obs[f"{views[0]}_rgb"].shape[1],
-                                    num_views=len(views), proprio_dim=proprio.shape[1], action_dim=actions.shape[1],
-                                    **(model_overrides or {}))  # fmt: skip
-    train_set = IDMWindowDataset(dataset, demos, views, config.context, action_norm, proprio_norm, proprio_keys,
-                                 seed=train_cfg.seed)  # fmt: skip
+    config = idm_config_from_preset(
+        preset,
+        image_size=episodes[0].obs[f"{views[0]}_rgb"].shape[1],
+        num_views=len(views),
+        proprio_dim=proprio.shape[1],
+        action_dim=actions.shape[1],
+        **(model_overrides or {}),
+    )
+    train_set = IDMWindowDataset(
+        dataset, demos, views, config.context, action_norm, proprio_norm, proprio_keys, seed=train_cfg.seed
+    )
     with preserved_global_state():
         torch.manual_seed(train_cfg.seed)  # same seed, same initial weights
         model = InverseDynamicsModel(config)
@@ -217,8 +225,12 @@ def held_out_error(checkpoint: str | Path, dataset: str | Path, progress: bool =
 
     def row(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
         idm, mean = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
-        return {"idm_mse": float(idm.mean()), "mean_action_mse": float(mean.mean()), "frames": int(idm.size),
-                "episodes": len(pairs)}  # fmt: skip
+        return {
+            "idm_mse": float(idm.mean()),
+            "mean_action_mse": float(mean.mean()),
+            "frames": int(idm.size),
+            "episodes": len(pairs),
+        }
 
     return {"split": "valid", "results": {task: row(pairs) for task, pairs in sorted(per_task.items())}}
 
@@ -231,11 +243,15 @@ def stage_config(budget: StageBudget) -> dict[str, Any]:
     selection: it trains on the labeled episodes as they do), batch and learning rate (seed 0); fp32, as R3M's."""
     rule = budget.converge
     length = {"max_steps": budget.policy_steps} if rule is None else rule.train_fields(rule.policy_epochs)
-    train_cfg = policy_train_config("", **length, batch_size=budget.policy_batch_size, lr=budget.policy_lr,
-                                    precision="fp32", seed=0)  # fmt: skip
-    config = {"preset": "small", "model": idm_config_from_preset("small").to_dict(),
-              "labeled_per_task": budget.labeled_per_task,
-              "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")}}  # fmt: skip
+    train_cfg = policy_train_config(
+        "", **length, batch_size=budget.policy_batch_size, lr=budget.policy_lr, precision="fp32", seed=0
+    )
+    config = {
+        "preset": "small",
+        "model": idm_config_from_preset("small").to_dict(),
+        "labeled_per_task": budget.labeled_per_task,
+        "train": {k: v for k, v in train_cfg.to_dict().items() if k not in ("out_dir", "progress")},
+    }
     if rule is not None:
         config["validation"] = "held-out pseudo-label MSE (normalized actions) on the valid split's episodes"
     return config
@@ -249,8 +265,10 @@ def held_out_validation(dataset: Path, progress: bool = False) -> Callable[[Path
     """A checkpoint -> {"loss": its held-out pseudo-label MSE, ...}: the converge rule's validation of the IDM."""
     with Dataset(dataset) as ds:
         if not any(ds.episode(d, keys=[]).actions is not None for d in held_out_videos(ds)):
-            raise ValueError(f"{dataset}: no held-out (valid) episode with actions to validate the inverse dynamics "
-                             "model on, which the converge budget rule needs")  # fmt: skip
+            raise ValueError(
+                f"{dataset}: no held-out (valid) episode with actions to validate the inverse dynamics "
+                "model on, which the converge budget rule needs"
+            )
 
     def validate(checkpoint: Path) -> dict[str, float]:
         every = held_out_error(checkpoint, dataset, progress)["results"]["all"]
@@ -265,8 +283,9 @@ def run_stage(run: UpstreamRun) -> dict[str, Any]:
     train_cfg = TrainConfig.from_dict({**run.config["train"], "out_dir": str(run.run_dir), "progress": run.progress})
     resume = run.resume and (run.run_dir / "resume" / "training_state.pt").exists()
     validate = None if train_cfg.early_stop_patience is None else held_out_validation(run.dataset)
-    result = train_inverse_dynamics(run.dataset, train_cfg, run.config["labeled_per_task"], run.config["preset"],
-                                    resume=resume, validate=validate)  # fmt: skip
+    result = train_inverse_dynamics(
+        run.dataset, train_cfg, run.config["labeled_per_task"], run.config["preset"], resume=resume, validate=validate
+    )
     chosen = chosen_checkpoint(run.run_dir)
     with np.load(write_pseudo_labels(chosen, run.dataset, run.progress)) as labels:
         frames = [len(labels[name]) for name in labels.files if name != "__dataset__"]
@@ -278,9 +297,14 @@ def run_stage(run: UpstreamRun) -> dict[str, Any]:
         note = "No held-out episodes with true actions: the pseudo-label error is not measured."
     else:
         every = check["results"]["all"]
-        metrics |= {"held-out action MSE, IDM": every["idm_mse"], "held-out action MSE, mean action": every["mean_action_mse"],
-                    "held-out frames": every["frames"]}  # fmt: skip
-        note = ("Pseudo-label error of the inverse dynamics model on the held-out action-free episodes against "
-                "their true actions (normalized action units), next to always predicting the labeled episodes' "
-                "mean action.")  # fmt: skip
+        metrics |= {
+            "held-out action MSE, IDM": every["idm_mse"],
+            "held-out action MSE, mean action": every["mean_action_mse"],
+            "held-out frames": every["frames"],
+        }
+        note = (
+            "Pseudo-label error of the inverse dynamics model on the held-out action-free episodes against "
+            "their true actions (normalized action units), next to always predicting the labeled episodes' "
+            "mean action."
+        )
     return {"metrics": metrics, "note": note, "details": check}

@@ -77,8 +77,9 @@ class VPTPolicy(ATMPolicy):
         idm = require_upstream(upstream, UPSTREAM_KIND, "vpt")
         _, idm_meta = load_inverse_dynamics(idm)
         if idm_meta["dataset"]["views"] != data.views:
-            raise ValueError(f"inverse dynamics model {idm} saw views {idm_meta['dataset']['views']}, "
-                             f"the policy reads {data.views}")  # fmt: skip
+            raise ValueError(
+                f"inverse dynamics model {idm} saw views {idm_meta['dataset']['views']}, the policy reads {data.views}"
+            )
         with Dataset(data.dataset) as ds:
             free = action_free_training_demos(ds)
             instructions = sorted({str(ds.attrs(d)["instruction"]) for d in free} - set(data.embeddings))
@@ -88,8 +89,16 @@ class VPTPolicy(ATMPolicy):
             embeddings |= embed_instructions(instructions, data.text_cfg, cache_path=data.out_dir / "text_cache.json")
         config = make_config(num_points=NUM_POINTS, track_horizon=16)
         window_cfg = PolicyWindowConfig(frame_history=config.frame_history, seed=data.seed)
-        windows = (data.dataset, data.demos + free, data.views, None, embeddings, data.action_norm, data.proprio_norm,
-                   window_cfg)  # fmt: skip
+        windows = (
+            data.dataset,
+            data.demos + free,
+            data.views,
+            None,
+            embeddings,
+            data.action_norm,
+            data.proprio_norm,
+            window_cfg,
+        )
         common = {"proprio_keys": data.proprio_keys, "actions_override": labels}
         if config.pseudo_ratio is None:
             train_set = PolicyWindowDataset(*windows, **common)
