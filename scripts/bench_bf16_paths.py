@@ -6,6 +6,10 @@ machines slow down by up to 2x for seconds at a time) fall on every candidate al
 round counts, against the fastest probe. Writes a markdown table (stdout, or --out).
 
     python scripts/bench_bf16_paths.py [--compile] [--rounds 20] [--out FILE]
+        [--checkpoint TRAINED_TT --dataset DATASET_WITH_TRACKS --split SPLIT]
+
+With a trained track transformer and an annotated dataset, each path's track error on the dataset's split is
+added (`evaluate_checkpoint`, as `anytraj eval-tracks` reports it), the same windows and points for every path.
 """
 
 from __future__ import annotations
@@ -104,7 +108,39 @@ def bench(preset: str, rounds: int, compile_too: bool) -> list[dict]:
     ]
 
 
-def report(rows: list[dict], command: str) -> str:
+def track_errors(checkpoint: Path, dataset: Path, split: str) -> list[dict]:
+    """The trained model's track error on `split` of `dataset` in each eager path (compilation changes only the
+    reduction order)."""
+    rows = []
+    for name, (precision, fast) in {"fp32": ("fp32", True), "bf16 autocast": ("bf16", False),
+                                    "bf16 fast path": ("bf16", True)}.items():  # fmt: skip
+        os.environ[FAST_PATH_ENV] = "1" if fast else "0"
+        rows.append({"path": name, **_evaluate(checkpoint, dataset, split, precision)})
+    os.environ.pop(FAST_PATH_ENV, None)
+    return rows
+
+
+def _evaluate(checkpoint: Path, dataset: Path, split: str, precision: str) -> dict:
+    """`evaluate_checkpoint` with its model run in `precision`, as the policies run it."""
+    from anytraj.models import evaluation_track_transformer as evaluation
+
+    inner = evaluation.evaluate_track_model
+
+    def in_precision(model, *args, **kwargs):
+        with inference_autocast(precision, model):
+            return inner(model, *args, **kwargs)
+
+    evaluation.evaluate_track_model = in_precision
+    try:
+        out = evaluation.evaluate_checkpoint(checkpoint, dataset, split=split, progress=False)
+    finally:
+        evaluation.evaluate_track_model = inner
+    overall = out["results"]["all"]
+    return {"episodes": out["episodes"], "windows": overall["windows"], "ade_px": overall["ade_px"],
+            "fde_px": overall["fde_px"], "stay_ade_px": overall["stay_ade_px"]}  # fmt: skip
+
+
+def report(rows: list[dict], command: str, errors: list[dict] | None = None, source: str = "") -> str:
     lines = [
         "# bf16 inference paths of the track transformer",
         "",
@@ -134,7 +170,30 @@ def report(rows: list[dict], command: str) -> str:
         f"{r['probe']:.0f} | {r['deviation']:.2e} | {r['first_call_s']:.1f} |"
         for r in rows
     ]
+    if errors:
+        fp32 = errors[0]["ade_px"]
+        lines += ["", f"Held-out track error of {source}: {errors[0]['episodes']} episodes, {errors[0]['windows']} "
+                  "windows, 32 points each, the same for every path (pixels at 128 px; 'stay' = every point stays "
+                  "where it is).", "",
+                  "| path | ADE (px) | FDE (px) | ADE vs fp32 | stay ADE (px) |", "|---|---:|---:|---:|---:|"]  # fmt: skip
+        lines += [f"| {e['path']} | {e['ade_px']:.3f} | {e['fde_px']:.3f} | {100 * (e['ade_px'] / fp32 - 1):+.2f} % | "
+                  f"{e['stay_ade_px']:.3f} |" for e in errors]  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def _collected_by(dataset: Path | None) -> str:
+    """ ", collected with <its recorded collect config>" for an anytraj-collected dataset (so that the page says how
+    to make it again), else ""."""
+    from anytraj.data.format import Dataset
+
+    if dataset is None:
+        return ""
+    with Dataset(dataset) as ds:
+        recorded = ds.env_args.get("collect")
+    if not isinstance(recorded, dict):
+        return ""
+    keys = ("env_name", "tasks", "episodes_per_task", "labeled_per_task", "valid_fraction", "image_size", "seed")
+    return ", collected with " + ", ".join(f"{k}={recorded[k]}" for k in keys if k in recorded)
 
 
 def main() -> None:
@@ -143,10 +202,19 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--compile", action="store_true", help="also each path through torch.compile")
     parser.add_argument("--out", type=Path)
+    parser.add_argument("--checkpoint", type=Path, help="a trained track transformer, for the track error")
+    parser.add_argument("--dataset", type=Path, help="an annotated dataset to measure the track error on")
+    parser.add_argument("--split", default="valid")
     args = parser.parse_args()
+    if (args.checkpoint is None) != (args.dataset is None):
+        parser.error("--checkpoint and --dataset go together")
     rows = [row for preset in args.presets.split(",") for row in bench(preset, args.rounds, args.compile)]
+    errors = track_errors(args.checkpoint, args.dataset, args.split) if args.checkpoint else None
     command = "python scripts/bench_bf16_paths.py" + (" --compile" if args.compile else "")
-    text = report(rows, command)
+    if args.checkpoint:
+        command += f" --checkpoint {args.checkpoint} --dataset {args.dataset} --split {args.split}"
+    source = f"the checkpoint {args.checkpoint} on {args.dataset} ({args.split}{_collected_by(args.dataset)})"
+    text = report(rows, command, errors, source)
     if args.out:
         from anytraj.atomic import write_text_atomic
 
