@@ -15,7 +15,7 @@ COMMANDS = [
     ["tasks"], ["collect"], ["info"], ["annotate"], ["import-videos"], ["train-tracks"], ["train-policy"],
     ["eval"], ["eval-offline"], ["eval-tracks"], ["benchmark"], ["cross-embodiment"], ["viz"], ["viz", "tracks"], ["viz", "predict"],
     ["viz", "attention"], ["bench"], ["bench", "collect"], ["bench", "tracking"], ["bench", "tracks"],
-    ["bench", "policy"], ["bench", "unipi"], ["bench", "training"], ["export-lerobot"], ["import-lerobot"], ["import-libero"], ["serve"], ["report"], ["supersede"], ["train-upstream"],
+    ["bench", "policy"], ["bench", "unipi"], ["bench", "training"], ["export-lerobot"], ["import-lerobot"], ["import-libero"], ["serve"], ["report"], ["supersede"], ["carry"], ["train-upstream"],
 ]  # fmt: skip
 
 

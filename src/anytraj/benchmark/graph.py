@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from anytraj.benchmark.carry import carry_in, drop_carried
 from anytraj.benchmark.claims import claim
 from anytraj.benchmark.stages import StageRunner, fingerprint
 
@@ -38,7 +39,9 @@ class Graph:
 
     def __init__(self, runner: StageRunner, claims: Path | None = None) -> None:
         self.runner = runner
-        self.claims = claims  # the results folder whose claims `claim` steps are made under
+        # the results folder: whose claims `claim` steps are made under, and where stages carried from another
+        # machine wait (benchmark/carry.py)
+        self.claims = claims
         self._seen: set[str] = set()
 
     def ensure(self, step: Step) -> None:
@@ -59,7 +62,11 @@ class Graph:
         if not done:
             for upstream in step.upstream:
                 self.ensure(upstream)
+            if self.claims is not None:  # a partial run another machine left in the results folder resumes here
+                carry_in(self.runner, self.claims, step.name, step.fp)
         self.runner.run(step.name, step.config, step.outputs, step.fn, [u.fp for u in step.upstream])
+        if not done and self.claims is not None:
+            drop_carried(self.claims, step.name)
 
 
 def noop(resume: bool) -> None:

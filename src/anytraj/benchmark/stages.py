@@ -89,7 +89,9 @@ class StageRunner:
             for path in outputs:
                 _remove(path)
         done.unlink(missing_ok=True)
-        write_json_atomic(pending, {"name": name, "fingerprint": fp, "config": config})
+        # the outputs, relative to the run folder, so that the partial stage can be carried to another machine
+        relative = [_relative(Path(path), self.run_dir) for path in outputs]
+        write_json_atomic(pending, {"name": name, "fingerprint": fp, "config": config, "outputs": relative})
         self.log(f"[{name}] {'resuming' if resume else 'running'}")
         start = time.perf_counter()
         fn(resume)
@@ -129,6 +131,14 @@ class StageRunner:
 
     def stage_times(self) -> list[dict[str, Any]]:
         return [{"name": r.name, "seconds": r.seconds, "skipped": r.skipped, "source": r.source} for r in self.records]
+
+
+def _relative(path: Path, root: Path) -> str:
+    """`path` relative to `root` when under it (POSIX separators), else absolute."""
+    try:
+        return path.resolve().relative_to(root.resolve()).as_posix()
+    except ValueError:
+        return str(path.resolve())
 
 
 def _read(path: Path) -> dict[str, Any] | None:

@@ -129,6 +129,21 @@ def cmd_supersede(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_carry(args: argparse.Namespace) -> int:
+    """Copy a run folder's interrupted stages into a results folder, for a run on another machine to resume."""
+    from anytraj.benchmark.carry import carry_out
+
+    run_dir = Path(args.run)
+    if not (run_dir / "stages").is_dir():
+        raise FileNotFoundError(
+            f"{run_dir} holds no stages/ folder: expected a benchmark run folder "
+            "(for cross-embodiment: its --out folder's benchmark/)"
+        )
+    carried = carry_out(run_dir, args.results)
+    print(f"carried {len(carried)} stage(s) to {Path(args.results) / 'in_progress'}: commit it with the results folder")
+    return 0
+
+
 def rerender(folder: Path, results: dict | None = None) -> None:
     """results.json (less superseded methods, with today's health checks) and the report, from the folder."""
     from anytraj.atomic import write_json_atomic
@@ -303,6 +318,15 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("results", type=Path, help="a results folder, e.g. docs/results/mw10")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser(
+        "carry",
+        help="copy a benchmark run folder's interrupted stages (a training run and its resume point) into a results "
+        "folder's in_progress/, so that the same benchmark on another machine resumes them",
+    )
+    p.add_argument("run", type=Path, help="the run folder, e.g. runs/mw10 (cross-embodiment: <out>/benchmark)")
+    p.add_argument("--results", type=Path, required=True, help="the results folder the benchmark stores into")
+    p.set_defaults(func=cmd_carry)
 
     p = sub.add_parser(
         "supersede",
