@@ -19,6 +19,7 @@ PACKAGE = SRC / "anytraj"
 # Bottom up. viz imports nothing above layer 2 (`viz predict` loads a track transformer), and policies draw
 # their own rollout frames with it (`Policy.video_frame`), so it sits at 2.
 LAYERS: dict[str, int] = {
+    "argtypes": 0,
     "atomic": 0,
     "config_io": 0,
     "workers": 0,

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from anytraj.argtypes import command_line, positive_int, positive_int_list
 from anytraj.atomic import write_text_atomic
 from anytraj.models.bench import call_flops, cpu_description, matmul_peak, median_ms
 from anytraj.policies.bench_hooks import BenchCommand, bench_precisions
@@ -179,8 +180,6 @@ def write_unipi_report(result: dict, out: Path, command: str) -> str:
 
 
 def add_bench_arguments(p: argparse.ArgumentParser) -> None:
-    from anytraj.cli.common import positive_int, positive_int_list
-
     p.add_argument("--repeats", type=positive_int, default=5)
     p.add_argument(
         "--precisions", default=None, help="fp32,bf16 (default: bf16 too only where the CPU computes it natively)"
@@ -197,8 +196,6 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_bench_command(args: argparse.Namespace) -> int:
-    from anytraj.cli.common import command_line
-
     precisions = bench_precisions(args.precisions, "bench unipi")
     result = bench_unipi(repeats=args.repeats, precisions=precisions, sample_steps=args.sample_steps)
     print(write_unipi_report(result, args.out, command=command_line(args.argv)))
