@@ -89,7 +89,8 @@ def inference_autocast(precision: str, *modules: nn.Module | None) -> Iterator[N
 def bf16_weights(*modules: nn.Module | None, enabled: bool = True) -> Iterator[None]:
     """Inside the block every Linear / Conv weight and bias of `modules` is its cached bf16 copy, so bf16
     autocast finds it already cast; the fp32 tensors are put back after. For inference only (the copies take
-    no gradient). `enabled=False` (fp32), or ANYTRAJ_BF16_FAST_PATH=0, is a no-op."""
+    no gradient), and one thread at a time per module (the policy server runs inference on one thread).
+    `enabled=False` (fp32), or ANYTRAJ_BF16_FAST_PATH=0, is a no-op."""
     enabled = enabled and fast_path_enabled()
     layers = {
         id(m): m
