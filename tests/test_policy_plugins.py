@@ -20,7 +20,6 @@ from anytraj.benchmark.config import benchmark_config
 from anytraj.benchmark.pipeline import run_benchmark
 from anytraj.config_io import dataclass_from_dict
 from anytraj.envs import make
-from anytraj.models.training_track_transformer import train_track_transformer
 from anytraj.policies import (
     Policy,
     PolicyNeeds,
@@ -60,18 +59,19 @@ def _cfg(out: Path, steps: int) -> TrainConfig:
 
 @pytest.fixture(scope="module")
 def upstream(tiny_dataset, tiny_tracks, tmp_path_factory) -> dict[str, Path]:
-    from anytraj.policies.r3m.pretrain import train_r3m
-    from anytraj.policies.unipi.video_model import train_video_model
-    from anytraj.policies.vpt.idm import train_inverse_dynamics
+    """Every upstream kind a registered policy needs, made as its plug-in registered it (`register_upstream`), at
+    the tiny benchmark's budget: no test code names a method's trainer."""
+    from anytraj.benchmark.pipeline import stage_config
+    from anytraj.policies.upstream import upstream_stage
 
-    tt = train_track_transformer(tiny_dataset, _cfg(tmp_path_factory.mktemp("tt"), 2),
-                                 model_overrides={"dim": 32, "depth": 1, "heads": 2})  # fmt: skip
-    idm = train_inverse_dynamics(tiny_dataset, _cfg(tmp_path_factory.mktemp("idm"), 2), 1, preset="tiny")
-    r3m = train_r3m(tiny_dataset, _cfg(tmp_path_factory.mktemp("r3m"), 2), preset="tiny")
-    video = {kind: train_video_model(tiny_dataset, _cfg(tmp_path_factory.mktemp(kind), 2), kind, preset="tiny")
-             for kind in ("plan", "replan")}  # fmt: skip
-    return {"track_transformer": tt.last_path, "inverse_dynamics": idm.last_path, "r3m_encoder": r3m.last_path,
-            "video_model": video["plan"].last_path, "video_model_replan": video["replan"].last_path}  # fmt: skip
+    tiny = benchmark_config("tiny", labeled_per_task=1)  # the tiny dataset labels one episode per task
+    kinds = sorted({kind for name in available_policies() for kind in policy_needs(name).upstream})
+    made = {}
+    for kind in kinds:
+        spec, out = upstream_stage(kind), tmp_path_factory.mktemp(kind)
+        spec.run(UpstreamRun(tiny_dataset, out, stage_config(tiny, spec), resume=False, progress=False))
+        made[kind] = spec.checkpoint(out)
+    return made
 
 
 @pytest.mark.parametrize("name", available_policies())
