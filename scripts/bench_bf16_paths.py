@@ -1,7 +1,7 @@
 """Compare the track transformer's inference paths on this CPU: fp32, plain bf16 autocast, and the bf16 fast path
 (training/bf16_inference.py), optionally each compiled with torch.compile.
 
-The candidates run round-robin, interleaved with a bf16 matmul probe, so that the host's slow phases (these
+The candidates run round-robin (`interleaved_stats`), interleaved with a bf16 matmul probe (`PeakProbe`), so that the host's slow phases (these
 machines slow down by up to 2x for seconds at a time) fall on every candidate alike; each candidate's fastest
 round counts, against the fastest probe. Writes a markdown table (stdout, or --out).
 
@@ -19,30 +19,19 @@ import os
 import platform
 import time
 from datetime import date
+from functools import partial
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from anytraj.models.bench import call_flops, cpu_description
+from anytraj.models.bench import PeakProbe, call_flops, cpu_description, interleaved_stats
 from anytraj.models.configuration_track_transformer import config_from_preset
 from anytraj.models.modeling_track_transformer import TrackTransformer
 from anytraj.training.bf16_inference import FAST_PATH_ENV, inference_autocast
 
-PROBE_SIZE = 2048
+PROBE_SIZE = 2048  # PeakProbe's matmul (models/bench.py: matmul_peak)
 VIEWS = 2  # one control step: both views in one batch
-
-
-def probe_flops_per_s() -> float:
-    """bf16 matmul FLOP/s of one PROBE_SIZE matmul."""
-    a, b = (
-        torch.randn(PROBE_SIZE, PROBE_SIZE, dtype=torch.bfloat16),
-        torch.randn(PROBE_SIZE, PROBE_SIZE, dtype=torch.bfloat16),
-    )
-    a @ b
-    start = time.perf_counter()
-    a @ b
-    return 2 * PROBE_SIZE**3 / (time.perf_counter() - start)
 
 
 def candidates(model: TrackTransformer, inputs: tuple, compile_too: bool) -> dict:
@@ -82,16 +71,10 @@ def bench(preset: str, rounds: int, compile_too: bool) -> list[dict]:
             out = run_once(model, inputs, precision, fast, fn)  # the first call compiles
             compile_s[name] = time.perf_counter() - start
             deviation[name] = (out.float() - exact).abs().mean().item()
-            for _ in range(2):
-                run_once(model, inputs, precision, fast, fn)
-        fastest = dict.fromkeys(cands, float("inf"))
-        probe = 0.0
-        for _ in range(rounds):
-            probe = max(probe, probe_flops_per_s())
-            for name, (precision, fast, fn) in cands.items():
-                start = time.perf_counter()
-                run_once(model, inputs, precision, fast, fn)
-                fastest[name] = min(fastest[name], time.perf_counter() - start)
+        probe = PeakProbe(("bf16",))
+        timed = {name: partial(run_once, model, inputs, *cand) for name, cand in cands.items()}
+        fastest = {name: stats[1] for name, stats in interleaved_stats(timed, rounds, probe).items()}
+        peak = probe.peaks["bf16"]
     os.environ.pop(FAST_PATH_ENV, None)
     return [
         {
@@ -99,8 +82,8 @@ def bench(preset: str, rounds: int, compile_too: bool) -> list[dict]:
             "path": name,
             "ms": 1e3 * fastest[name],
             "gflop": flops / 1e9,
-            "share": flops / fastest[name] / probe,
-            "probe": probe / 1e9,
+            "share": flops / fastest[name] / peak,
+            "probe": peak / 1e9,
             "deviation": deviation[name],
             "first_call_s": compile_s[name],
         }

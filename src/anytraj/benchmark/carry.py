@@ -20,10 +20,10 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
-from typing import Any
 
 from anytraj.atomic import atomic_folder, copy_folder, write_json_atomic
 from anytraj.benchmark.stages import StageRunner
+from anytraj.benchmark.store import read_json
 
 CARRY_DIR = "in_progress"
 # The largest stage carried: a small policy's or track transformer's run folder (best/, last/, resume/ with its
@@ -79,11 +79,11 @@ def carry_in(runner: StageRunner, results: Path, name: str, fp: str) -> bool:
     """Put a carried copy of stage `name` with fingerprint `fp` back into `runner`'s run folder, with its pending
     record, so that the stage resumes; True when it did. A run folder already resuming that stage keeps its own."""
     folder = carried_dir(results, name)
-    record = _read(folder / PENDING_FILE)
+    record = read_json(folder / PENDING_FILE)
     if record is None or record.get("fingerprint") != fp:
         return False
     pending = runner.record_path(name, pending=True)
-    if (_read(pending) or {}).get("fingerprint") == fp:
+    if (read_json(pending) or {}).get("fingerprint") == fp:
         return False  # this machine's own partial run is at least as far
     for out in record.get("outputs", []):
         source, target = folder / FILES_DIR / out, runner.run_dir / out
@@ -106,10 +106,3 @@ def _size(path: Path) -> int:
     if path.is_file():
         return path.stat().st_size
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else 0
-
-
-def _read(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None

@@ -223,8 +223,9 @@ def _run_plan(
 
     results: dict = {}
     # with Ray, the entries the results folder holds are restored here; the others become tasks
-    stored = [b for b in plan.runs if store.matching(b.method.name, b.seed, b.evaluation.fp) is not None]
-    missing = [] if backend == "local" else [b for b in plan.runs if b not in stored]
+    missing = []
+    if backend != "local":
+        missing = [b for b in plan.runs if store.matching(b.method.name, b.seed, b.evaluation.fp) is None]
     as_tasks = {(b.method.name, b.seed) for b in missing}
     for b in plan.runs:
         if (b.method.name, b.seed) not in as_tasks:

@@ -95,21 +95,6 @@ def write_cpu_section(out: Path, title: str, body: str) -> str:
     return text
 
 
-def latency_stats(fn, repeats: int) -> tuple[float, float]:
-    """(median, fastest) seconds of `fn()` over `repeats` calls, after 3 warm-up calls. The median is the
-    latency a user sees; the fastest is what a share of the peak is computed from (the peak being the fastest
-    matmul of the same run), so that a slow phase of the host counts against neither."""
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    times.sort()
-    return times[len(times) // 2], times[0]
-
-
 def interleaved_stats(
     fns: dict[str, Callable[[], object]], repeats: int, probe: PeakProbe | None = None
 ) -> dict[str, tuple[float, float]]:
@@ -132,7 +117,7 @@ def interleaved_stats(
 
 def median_latency(fn, repeats: int) -> float:
     """Median seconds of `fn()` over `repeats` calls, after 3 warm-up calls."""
-    return latency_stats(fn, repeats)[0]
+    return interleaved_stats({"fn": fn}, repeats)["fn"][0]
 
 
 def median_ms(fn, repeats: int) -> float:
