@@ -465,6 +465,35 @@ def test_a_validate_function_selects_best_from_the_saved_weights_without_touchin
         train(fresh_model(), data, None, base_config(tmp_path / "y"), validate=lambda path: {"mse": 1.0})
 
 
+def test_select_on_picks_best_and_stops_by_the_named_metric_not_the_loss(tmp_path):
+    """With select_on="track_loss", best/ is the epoch of the lowest track_loss while the loss rises, and early
+    stopping counts stale track_loss validations; a metric the validation lacks fails by name."""
+    data = ToyDataset(64)
+    losses, tracks = iter([1.0, 2.0, 3.0, 4.0]), iter([3.0, 1.0, 1.5, 1.2])  # loss best at epoch 0, track at 1
+    seen = []
+
+    def validate(checkpoint: Path) -> dict[str, float]:
+        model, _ = load_checkpoint(checkpoint)
+        seen.append(model.net[0].weight.detach().clone())
+        return {"loss": next(losses), "track_loss": next(tracks)}
+
+    cfg = base_config(tmp_path / "run", epochs=5, select_on="track_loss", early_stop_patience=2)
+    result = train(fresh_model(), data, None, cfg, validate=validate)
+    assert len(seen) == 4 and result.best_metric == 1.0  # stopped after 4 of 5 epochs: two stale track_losses
+    best, _ = load_checkpoint(tmp_path / "run" / "best")
+    assert torch.equal(best.net[0].weight, seen[1])
+    assert _metrics(tmp_path / "run")[-1] == {"step": 32, "epoch": 3, "early_stop": 1.0, "best/track_loss": 1.0}
+    assert "select_on" in cfg.to_dict() and "select_on" not in base_config(tmp_path).to_dict()
+    with pytest.raises(ValueError, match="select_on='track_loss' is not among the validation metrics"):
+        train(
+            fresh_model(),
+            data,
+            None,
+            base_config(tmp_path / "z", select_on="track_loss"),
+            validate=lambda p: {"loss": 1.0},
+        )
+
+
 @pytest.mark.e2e
 @pytest.mark.parametrize("trial", range(3))
 def test_sigkill_at_a_random_moment_resumes_bit_identically(tmp_path, trial):

@@ -218,6 +218,13 @@ def add_train_args(p: argparse.ArgumentParser, defaults: str) -> None:
         default=None,
         help=f"the relative improvement that counts {default('early_stop_min_delta')}",
     )
+    p.add_argument(
+        "--select-on",
+        default=None,
+        metavar="METRIC",
+        help="the validation metric best/ and early stopping go by, lower is better (e.g. track_loss for the "
+        f"track transformer) {default('select_on')}",
+    )
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out exactly")
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (opt-in)")
@@ -236,6 +243,7 @@ def train_flags(args: argparse.Namespace) -> dict[str, Any]:
         "num_workers": args.num_workers,
         "early_stop_patience": args.early_stop_patience,
         "early_stop_min_delta": args.early_stop_min_delta,
+        "select_on": args.select_on,
         "progress": not args.quiet,
         "tensorboard": not args.no_tensorboard,
         "wandb": args.wandb,

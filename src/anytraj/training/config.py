@@ -61,6 +61,9 @@ class TrainConfig:
     early_stop_patience: int | None = None
     # The relative improvement that counts (0.01: 1 % lower). Any lower loss still replaces best/.
     early_stop_min_delta: float = 0.01
+    # The validation metric best/ and early stopping go by (lower is better): "loss" is the training objective;
+    # a model trained with an auxiliary loss may be selected on its main term (the track transformer: "track_loss").
+    select_on: str = "loss"
     # Save the resume point (model + optimizer + schedule + RNG states) every this many steps,
     # besides every epoch end; None saves only at epoch ends.
     save_every_steps: int | None = 1000
@@ -98,16 +101,21 @@ class TrainConfig:
             raise ValueError("need lr > 0, weight_decay >= 0 and 0 <= min_lr_ratio <= 1")
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise ValueError(f"grad_clip must be > 0 or None, got {self.grad_clip}")
+        if not self.select_on:
+            raise ValueError("select_on must name a validation metric, e.g. 'loss'")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
 
     def to_dict(self) -> dict[str, Any]:
         """As recorded in checkpoints and stage fingerprints. Early stopping is left out while off: its fields
-        came after results were committed, whose fingerprints must stay valid (from_dict fills them in)."""
+        came after results were committed, whose fingerprints must stay valid (from_dict fills them in); so
+        is the selection metric while it is the loss."""
         d = dataclasses.asdict(self)
         d["betas"] = list(self.betas)
         if self.early_stop_patience is None:
             del d["early_stop_patience"], d["early_stop_min_delta"]
+        if self.select_on == "loss":
+            del d["select_on"]  # likewise: the default leaves earlier fingerprints valid
         return d
 
     @classmethod

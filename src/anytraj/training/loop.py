@@ -425,7 +425,7 @@ class _Loop:
             entry = {"step": self.step, "epoch": epoch, **{f"valid/{k}": v for k, v in metrics.items()}}
             self._record(entry)
             self.last_valid = entry
-            loss = metrics.get("loss")
+            loss = self._selection_metric(metrics)
             improved = loss is not None and math.isfinite(loss) and (self.best is None or loss < self.best)
             self._update_early_stop(loss, epoch)
             if improved:
@@ -451,15 +451,23 @@ class _Loop:
         if patience is not None and self.stale >= patience and self.step < self.total:
             self.stopped = True
             entry = {"step": self.step, "epoch": epoch, "early_stop": 1.0}
-            self._record(entry if self.best is None else {**entry, "best/loss": self.best})
+            self._record(entry if self.best is None else {**entry, f"best/{self.cfg.select_on}": self.best})
             if self.env.is_main:
                 logger.info(
-                    "early stop after epoch %d: %d validations without a %.0f%% improvement; best loss %.4g",
+                    "early stop after epoch %d: %d validations without a %.0f%% improvement; best %s %.4g",
                     epoch + 1,
                     patience,
                     100 * self.cfg.early_stop_min_delta,
+                    self.cfg.select_on,
                     self.best if self.best is not None else math.nan,
                 )
+
+    def _selection_metric(self, metrics: dict[str, float]) -> float | None:
+        """The validation metric best/ and early stopping go by (cfg.select_on)."""
+        name = self.cfg.select_on
+        if name != "loss" and name not in metrics:
+            raise ValueError(f"select_on={name!r} is not among the validation metrics {sorted(metrics)}")
+        return metrics.get(name)
 
     def _validate_checkpoint(self, epoch: int) -> dict[str, float]:
         """The caller's validation of this epoch's weights, saved as last/ for it to load (e.g. a policy's

@@ -42,9 +42,12 @@ def stage_config(budget: StageBudget, model_overrides: dict[str, Any]) -> dict[s
 
     early_stop = {}
     if budget.converge is not None:
+        # Chosen on the held-out track error, the policies' input: the image term's validation is a reconstruction
+        # of unmasked patches (no masking at validation), which rises as the masked objective trains.
         early_stop = {
             "early_stop_patience": budget.converge.patience,
             "early_stop_min_delta": budget.converge.min_delta,
+            "select_on": "track_loss",
         }
     train_cfg = track_train_config(
         "",
@@ -84,17 +87,20 @@ def run_stage(run: UpstreamRun) -> dict[str, Any]:
         resume=resume,
         tasks=config.get("video_tasks"),
     )
-    return held_out_summary(run.run_dir / "metrics.jsonl")
+    return held_out_summary(run.run_dir / "metrics.jsonl", train_cfg.select_on)
 
 
-def held_out_summary(metrics: Path) -> dict[str, Any] | None:
-    """The best validation of a run (the checkpoint handed on): its held-out loss and track error."""
+def held_out_summary(metrics: Path, select_on: str = "loss") -> dict[str, Any] | None:
+    """The best validation of a run by its selection metric (the checkpoint handed on): its held-out loss and
+    track error."""
     rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
-    valid = [r for r in rows if r.get("valid/loss") is not None]
+    valid = [r for r in rows if r.get(f"valid/{select_on}") is not None]
     if not valid:
         return None
-    best = min(valid, key=lambda r: r["valid/loss"])
+    best = min(valid, key=lambda r: r[f"valid/{select_on}"])
     metrics_out = {"held-out loss": best["valid/loss"], "validations": len(valid), "best epoch": best["epoch"] + 1}
+    if select_on != "loss":
+        metrics_out[f"held-out {select_on.replace('_', ' ')}"] = best[f"valid/{select_on}"]
     if best.get("valid/track_l2_px") is not None:
         metrics_out["held-out track error (px)"] = best["valid/track_l2_px"]
     note = (
