@@ -45,7 +45,8 @@ def test_the_policy_report_shows_the_default_precision_per_model(tmp_path, monke
     assert seen[0].presets == ("small",) and seen[0].env_ms > 0
     if cpu_has_native_bf16():
         table = text[text.index("| preset | model | fp32 (ms)") :]
-        assert table.count("| small |") == 4  # ATM's step, Diffusion Policy's and ATM-DP's inference step, the toy's
+        # ATM's two models (each measured apart), Diffusion Policy's and ATM-DP's inference step, the toy's
+        assert table.count("| small |") == 5 and "ATM's small step at the defaults: track transformer" in table
         assert "| small | Toy: its step |" in table
     else:
         assert "every model runs fp32" in text

@@ -92,9 +92,13 @@ def test_the_first_step_measures_and_leaves_the_episode_as_it_was(tiny_policies,
     chosen = measured.precision
     entries = json.loads(native_bf16.read_text())
     assert [e["choice"] for k, e in entries.items() if "ATMPolicy" in k] == [chosen]
+    # ATM's track transformer was measured on its own (its choice may differ from the policy's); BC has none
+    tt_choices = [e["choice"] for k, e in entries.items() if "track_transformer" in k]
+    assert len(tt_choices) == (1 if kind == "atm" else 0)
     torch.manual_seed(0)
     by_hand = load_policy(tiny_policies[kind])
     by_hand.precision = chosen
+    by_hand.track_precision = tt_choices[0] if tt_choices else None
     assert np.array_equal(np.stack(acted), np.stack(_episode(by_hand)))
     assert torch.equal(torch.get_rng_state(), rng_after)  # the timed steps drew nothing from the global RNG
     with pytest.raises(ValueError, match="precision must be"):

@@ -50,6 +50,23 @@ def test_permuting_query_points_permutes_predictions():
     assert model.predict(b["image"], b["text_emb"], query[:, :2]).shape == (3, 2, 8, 2)
 
 
+def test_inference_computes_only_the_track_tokens_of_the_last_block_with_the_same_tracks():
+    """predict skips the image head and the last block's image and text outputs (nobody reads them): its
+    tracks are the full forward pass's, to float rounding (fp32 here, pinned)."""
+    model = tiny(depth=3).eval()
+    for p in model.parameters():  # every weight non-trivial, the zero-initialized head included
+        torch.nn.init.normal_(p, std=0.2)
+    b = make_batch(model.config)
+    query = b["tracks"][:, :, 0]
+    mask = model.image_mask(3, mask_images=False)
+    full, patches = model._predict(model.normalize_image(b["image"]), b["text_emb"], query, mask)
+    assert patches is not None and patches.shape == (3, model.config.num_patches, 8 * 8 * 3)
+    fast = model.predict(b["image"], b["text_emb"], query)
+    torch.testing.assert_close(fast, full, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(fast[:, :, 1:], query.unsqueeze(2).expand_as(fast[:, :, 1:]))
+    torch.testing.assert_close(model.predict_tracks(b, mask_images=False), full, atol=1e-5, rtol=1e-5)
+
+
 def test_hidden_future_positions_do_not_leak():
     model = tiny(mask_ratio=0.5)
     torch.nn.init.normal_(model.track_head.weight, std=0.5)

@@ -78,7 +78,8 @@ def test_captured_weights_are_the_attention_the_model_applies(model):
         torch.testing.assert_close(A.sum(-1), torch.ones(B, SMALL["heads"], N))
         v = module.qkv(x)[..., 2 * D :].view(B, N, SMALL["heads"], -1).transpose(1, 2)  # (B, h, N, d)
         y = module.proj((A @ v).transpose(1, 2).reshape(B, N, D))  # attention applied by hand
-        torch.testing.assert_close(y, out, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(y[:, N - out.shape[1] :], out, rtol=1e-5, atol=1e-5)  # the rows it computed
+    assert seen[-1][2].shape[1] < seen[0][2].shape[1]  # predict's last block: the track tokens only
 
 
 def test_maps_average_heads_steps_and_points(model):

@@ -250,8 +250,9 @@ def _default_precision_lines(result: dict) -> list[str]:
     from anytraj.training.precision import BF16_MAX_TIME_RATIO, cpu_has_native_bf16
 
     timed: dict[tuple[str, str], dict[str, float]] = {}
-    for r in result["rows"]:
-        timed.setdefault((r["preset"], "ATM: TT + policy step"), {})[r["precision"]] = r["step_ms"]
+    for r in result["rows"]:  # ATM measures its two models apart: each may keep its own precision
+        timed.setdefault((r["preset"], "ATM: track transformer"), {})[r["precision"]] = r["track_transformer_ms"]
+        timed.setdefault((r["preset"], "ATM: policy step"), {})[r["precision"]] = r["policy_ms"]
     for section in result.get("sections", {}).values():
         for model, times in section.step_ms.items():
             timed.setdefault(model, {}).update(times)
@@ -263,13 +264,23 @@ def _default_precision_lines(result: dict) -> list[str]:
     lines += [
         f"A policy times its first step in both precisions and keeps bf16 only at <= {BF16_MAX_TIME_RATIO} x the "
         "fp32 time (`measured_precision`, cached per CPU kind and model in ~/.cache/anytraj/inference_precision.json; "
-        "ANYTRAJ_INFERENCE_PRECISION forces one). The same rule on this run's medians:",
+        "ANYTRAJ_INFERENCE_PRECISION forces one). ATM and ATM-DP measure their track transformer on its own, so the "
+        "two models may run in different precisions. The same rule on this run's medians:",
         "",
         "| preset | model | fp32 (ms) | bf16 (ms) | bf16 / fp32 | default |",
         "|---|---|---:|---:|---:|---|",
     ]
+    chosen: dict[tuple[str, str], tuple[str, float]] = {}
     for (preset, model), t in timed.items():
         ratio = t["bf16"] / t["fp32"]
         choice = "bf16" if ratio <= BF16_MAX_TIME_RATIO else "fp32"
+        chosen[preset, model] = choice, t[choice]
         lines.append(f"| {preset} | {model} | {t['fp32']:.1f} | {t['bf16']:.1f} | {ratio:.2f} | {choice} |")
+    lines.append("")
+    for preset in dict.fromkeys(r["preset"] for r in result["rows"]):
+        (tt_p, tt_ms), (pol_p, pol_ms) = chosen[preset, "ATM: track transformer"], chosen[preset, "ATM: policy step"]
+        lines.append(
+            f"ATM's {preset} step at the defaults: track transformer {tt_p} {tt_ms:.1f} ms + policy {pol_p} "
+            f"{pol_ms:.1f} ms = {tt_ms + pol_ms:.1f} ms."
+        )
     return lines + [""]

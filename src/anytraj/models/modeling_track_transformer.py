@@ -73,14 +73,21 @@ class SelfAttention(nn.Module):
         self.proj = nn.Linear(dim, dim)
         self.resid_dropout = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, queries_from: int = 0) -> torch.Tensor:
+        """x (B, N, D) -> (B, Nq, D) for the queries x[:, queries_from:] (Nq = N - queries_from)."""
         B, N, D = x.shape
-        q, k, v = self.qkv(x).split(D, dim=2)  # 3 x (B, N, D)
-        q = q.view(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
-        k = k.view(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
-        v = v.view(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
-        y = attention(q, k, v, dropout_p=self.attn_dropout if self.training else 0.0)  # (B, h, N, D/h)
-        y = y.transpose(1, 2).reshape(B, N, D)  # (B, N, D)
+        if queries_from == 0:
+            q, k, v = self.qkv(x).split(D, dim=2)  # 3 x (B, N, D)
+        else:  # the same projection, its query third only for the tokens asked for
+            w, b = self.qkv.weight, self.qkv.bias
+            q = F.linear(x[:, queries_from:], w[:D], b[:D])  # (B, Nq, D)
+            k, v = F.linear(x, w[D:], b[D:]).split(D, dim=2)  # 2 x (B, N, D)
+        Nq = q.shape[1]
+        q = q.reshape(B, Nq, self.heads, D // self.heads).transpose(1, 2)  # (B, h, Nq, D/h)
+        k = k.reshape(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
+        v = v.reshape(B, N, self.heads, D // self.heads).transpose(1, 2)  # (B, h, N, D/h)
+        y = attention(q, k, v, dropout_p=self.attn_dropout if self.training else 0.0)  # (B, h, Nq, D/h)
+        y = y.transpose(1, 2).reshape(B, Nq, D)  # (B, Nq, D)
         return self.resid_dropout(self.proj(y))
 
 
@@ -105,8 +112,10 @@ class Block(nn.Module):
         self.ln_2 = nn.LayerNorm(dim)
         self.mlp = MLP(dim, mlp_ratio, dropout)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.ln_1(x))
+    def forward(self, x: torch.Tensor, queries_from: int = 0) -> torch.Tensor:
+        """x (B, N, D) -> (B, N - queries_from, D): only tokens queries_from: are computed (they still attend
+        to all N), for a last block whose other outputs nobody reads."""
+        x = x[:, queries_from:] + self.attn(self.ln_1(x), queries_from)
         x = x + self.mlp(self.ln_2(x))
         return x
 
@@ -200,10 +209,16 @@ class TrackTransformer(nn.Module):
         return (image - self.pixel_mean) / self.pixel_std
 
     def _predict(
-        self, image: torch.Tensor, text_emb: torch.Tensor, query: torch.Tensor, mask: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self,
+        image: torch.Tensor,
+        text_emb: torch.Tensor,
+        query: torch.Tensor,
+        mask: torch.Tensor,
+        with_patches: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Normalized image (B, C, S, S), text (B, text_dim), query points (B, K, 2), mask (B, P)
-        -> predicted tracks (B, K, H, 2), reconstructed normalized patches (B, P, p*p*C)."""
+        -> predicted tracks (B, K, H, 2), reconstructed normalized patches (B, P, p*p*C) or, without
+        `with_patches` (inference), None: the last block then computes only the track tokens."""
         c = self.config
         B, K, _ = query.shape
         H, tp, Hp = c.horizon, c.track_patch_size, c.num_track_patches
@@ -223,14 +238,15 @@ class TrackTransformer(nn.Module):
         x_trk = (x_trk + self.track_pos).reshape(B, K * Hp, -1) + self.track_type  # (B, K*H/tp, D)
 
         x = torch.cat([x_img, x_txt, x_trk], dim=1)  # (B, P + 1 + K*H/tp, D)
-        for block in self.blocks:
-            x = block(x)
-        x = self.ln_f(x)  # (B, N, D)
-
         P = c.num_patches
-        offsets = self.track_head(x[:, P + 1 :]).float()  # (B, K*H/tp, tp*2)
+        for block in self.blocks[:-1]:
+            x = block(x)
+        x = self.blocks[-1](x, queries_from=0 if with_patches else P + 1)  # (B, N, D) or (B, K*H/tp, D)
+        x = self.ln_f(x)
+
+        offsets = self.track_head(x[:, -K * Hp :]).float()  # (B, K*H/tp, tp*2)
         tracks = query.unsqueeze(2).float() + offsets.reshape(B, K, Hp * tp, 2)  # (B, K, H, 2)
-        patches = self.image_head(x[:, :P]).float()  # (B, P, p*p*C)
+        patches = self.image_head(x[:, :P]).float() if with_patches else None  # (B, P, p*p*C)
         return tracks, patches
 
     def _check_batch(self, image: torch.Tensor, text_emb: torch.Tensor, tracks: torch.Tensor | None = None) -> None:
@@ -252,7 +268,7 @@ class TrackTransformer(nn.Module):
         self._check_batch(batch["image"], batch["text_emb"], batch["tracks"])
         mask = self.image_mask(batch["image"].shape[0], mask_images, generator, batch["image"].device)
         tracks, _ = self._predict(
-            self.normalize_image(batch["image"]), batch["text_emb"], batch["tracks"][:, :, 0], mask
+            self.normalize_image(batch["image"]), batch["text_emb"], batch["tracks"][:, :, 0], mask, False
         )
         return tracks
 
@@ -268,7 +284,7 @@ class TrackTransformer(nn.Module):
         self.eval()
         try:
             mask = self.image_mask(image.shape[0], mask_images=False, device=image.device)
-            tracks, _ = self._predict(self.normalize_image(image), text_emb, query_points, mask)
+            tracks, _ = self._predict(self.normalize_image(image), text_emb, query_points, mask, with_patches=False)
         finally:
             self.train(was_training)
         return tracks

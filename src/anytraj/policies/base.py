@@ -90,6 +90,7 @@ class Policy(nn.Module):
         self.runtime: dict[str, Any] = {}
         self._precision_set: str | None = None  # by hand (`policy.precision = ...`)
         self._precision_measured: str | None = None  # by `ensure_precision` on the first step
+        self._precision_trial: str | None = None  # the one `ensure_precision` is timing
 
     # -- declared needs and training ---------------------------------------------------------
     @classmethod
@@ -241,7 +242,14 @@ class Policy(nn.Module):
     def precision(self) -> str:
         """ "fp32" or "bf16", what this policy acts in: set by hand, else `ANYTRAJ_INFERENCE_PRECISION`, else
         the one `ensure_precision` measured faster on this CPU (fp32 before it has)."""
-        return self._precision_set or forced_inference_precision() or self._precision_measured or "fp32"
+        trial, measured = self._precision_trial, self._precision_measured
+        return trial or self._precision_set or forced_inference_precision() or measured or "fp32"
+
+    @property
+    def precision_by_hand(self) -> str | None:
+        """The precision set by hand (`policy.precision = ...`), else None. A policy with a second model (ATM's
+        track transformer) lets that model follow it, and otherwise measures that model's own."""
+        return self._precision_set
 
     @precision.setter
     def precision(self, value: str | None) -> None:
@@ -253,13 +261,13 @@ class Policy(nn.Module):
         """Called by `select_action` before it acts: unless the precision is set or forced, time this step
         in fp32 and in bf16 (from the same episode state, which is put back, as are the RNGs) and keep
         the faster, bf16 only when clearly so; once per CPU kind and model (`measured_precision`)."""
-        if self._precision_set or self._precision_measured or forced_inference_precision():
+        if self._precision_trial or self._precision_set or self._precision_measured or forced_inference_precision():
             return
         state = {k: v for k, v in vars(self).items() if k not in _MODULE_ATTRIBUTES and k != "runtime"}
         saved = copy.deepcopy(state)
 
         def step(precision: str) -> None:  # each timed step on its own copy of the episode state
-            vars(self).update(copy.deepcopy(saved), _precision_set=precision)
+            vars(self).update(copy.deepcopy(saved), _precision_trial=precision)
             self.select_action(obs)
 
         modules = {

@@ -46,7 +46,9 @@ GAP = 6  # px of white between the views
 
 @contextmanager
 def capture_attention(model: TrackTransformer) -> Iterator[list[torch.Tensor]]:
-    """While open, every forward of `model` appends each block's attention weights (B, heads, N, N), fp32."""
+    """While open, every forward of `model` appends each block's attention weights (B, heads, N, N), fp32. In
+    `predict` the last block computes only the track tokens' outputs: its other rows are the weights those tokens
+    would have had (the maps read only the track tokens' rows)."""
     weights: list[torch.Tensor] = []
 
     def hook(module: SelfAttention, args: tuple[torch.Tensor, ...], _output: torch.Tensor) -> None:

@@ -41,6 +41,8 @@ class ATMPolicy(TrackPolicy, Policy):
         self._history: deque = deque(maxlen=config.frame_history)
         self._text: np.ndarray | None = None
         self.last_tracks: np.ndarray | None = None  # (V, K, horizon, 2) predicted for the newest frame
+        # The track transformer's precision by hand; None: the policy's by hand, else measured for the TT alone.
+        self.track_precision: str | None = None
 
     # -- declared needs and training ---------------------------------------------------------
     @classmethod
@@ -99,8 +101,11 @@ class ATMPolicy(TrackPolicy, Policy):
         if self.track_model is None:  # BC: the same network with tracks zeroed
             return np.zeros((len(self.views), cfg.num_points, cfg.track_horizon, 2), dtype=np.float32)
         frames = np.stack([obs[f"{v}_rgb"] for v in self.views])  # (V, H, W, 3): one batch of V
-        # All views share the instruction; predict_grid_tracks runs them as one batch.
-        return predict_grid_tracks(self.track_model, frames, self._text, cfg.num_points, precision=self.precision)
+        # All views share the instruction; predict_grid_tracks runs them as one batch, in the precision set by
+        # hand or forced, else in the one measured for the track transformer alone (it may differ from the
+        # policy's: on an AVX-512 bf16 CPU the small TT runs 2x faster in bf16, the small policy slower).
+        precision = self.track_precision or self.precision_by_hand
+        return predict_grid_tracks(self.track_model, frames, self._text, cfg.num_points, precision=precision)
 
     @torch.no_grad()
     def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:

@@ -206,7 +206,10 @@ class DiffusionPolicy(Policy):
         if self.track_model is None:
             return np.zeros((len(self.views), c.num_points, c.track_horizon, 2), dtype=np.float32)
         frames = np.stack([obs[f"{v}_rgb"] for v in self.views])  # (V, H, W, 3)
-        tracks = predict_grid_tracks(self.track_model, frames, self._text, c.num_points, precision=self.precision)
+        # the track transformer in its own measured precision unless one is set by hand or forced (as in ATM)
+        tracks = predict_grid_tracks(
+            self.track_model, frames, self._text, c.num_points, precision=self.precision_by_hand
+        )
         return tracks  # (V, K, H_track, 2)
 
     @torch.no_grad()
