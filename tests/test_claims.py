@@ -106,9 +106,10 @@ def test_two_benchmarks_sharing_a_results_folder_make_each_entry_and_stage_once(
 
 
 @pytest.mark.e2e
-def test_the_benchmark_on_ray_makes_the_local_backends_entries(tiny_dataset, tiny_tracks, tmp_path):
-    """The tiny benchmark with each (method, seed) branch as a Ray task on a local instance (2 CPUs) stores the
-    same evaluations and held-out errors as the local backend, and a rerun restores every entry without Ray."""
+def test_the_benchmark_on_ray_makes_the_local_backends_entries(tiny_dataset, tiny_tracks, tmp_path, capsys):
+    """The tiny benchmark with its upstream stages and each (method, seed) branch as Ray tasks on a local
+    instance (2 CPUs) stores the same evaluations and held-out errors as the local backend, and a rerun restores
+    every entry without Ray."""
     from anytraj.benchmark.config import benchmark_config
     from anytraj.benchmark.pipeline import run_benchmark
 
@@ -117,7 +118,12 @@ def test_the_benchmark_on_ray_makes_the_local_backends_entries(tiny_dataset, tin
                                results=str(tmp_path / name / "results"), workers=2)  # fmt: skip
         return run_benchmark(cfg, tmp_path / name / "run", progress=False, backend=backend)
 
-    local, ray = bench("local", "local"), bench("ray", "ray")
+    local = bench("local", "local")
+    ray = bench("ray", "ray")
+    made = capsys.readouterr().out
+    # the stage graph as tasks: the track transformer and its held-out evaluation, then the two branches
+    for task in ("track_transformer", "track_eval", "seed0/atm", "seed0/bc"):
+        assert f"[{task}] made by a Ray task" in made, made
     assert ray["methods"] == local["methods"] and ray["offline_action_mse"] == local["offline_action_mse"]
 
     def timeless(value):  # wall times differ between any two runs

@@ -114,6 +114,34 @@ def test_a_job_error_is_raised_as_itself_and_workers_get_the_env(ray_session, mo
     assert ray_worker_env()["ANYTRAJ_INFERENCE_PRECISION"] == "fp32"
 
 
+def test_a_graph_of_jobs_starts_each_after_its_upstream_and_asks_for_its_resources(ray_session, tmp_path):
+    """Job i starts only once after[i] have finished (each copies its upstream's file, which fails if that is
+    not written yet), a job asking for more than the cluster has is refused rather than left waiting, and a
+    cycle is refused before any task starts."""
+    import shutil
+
+    from anytraj.workers import map_graph
+
+    (tmp_path / "raw").write_text("frames")
+    names = ["data", "tt", "idm", "atm", "vpt"]
+    sources = ["raw", "data", "data", "tt", "idm"]
+    jobs = [(str(tmp_path / src), str(tmp_path / name)) for src, name in zip(sources, names, strict=True)]
+    after = [[], [0], [0], [1], [2, 0]]
+    done = list(map_graph(shutil.copyfile, jobs, after, workers=2))
+    order = [i for i, _ in done]
+    assert sorted(order) == [0, 1, 2, 3, 4] and order[0] == 0 and [r for _, r in done] == [jobs[i][1] for i in order]
+    assert order.index(3) > order.index(1) and order.index(4) > order.index(2)
+    assert all((tmp_path / name).read_text() == "frames" for name in names)
+    with pytest.raises(FileNotFoundError):  # the job's own error, raised as itself
+        list(map_graph(shutil.copyfile, [(str(tmp_path / "never"), str(tmp_path / "x"))], [[]], workers=1))
+    with pytest.raises(ValueError, match="form a cycle"):
+        list(map_graph(shutil.copyfile, jobs[:2], [[1], [0]], workers=2))
+    with pytest.raises(ValueError, match="indices of other jobs"):
+        list(map_graph(shutil.copyfile, jobs[:1], [[0]], workers=2))
+    with pytest.raises(ValueError, match="num_gpus=1"):  # this instance has no GPU
+        list(map_graph(shutil.copyfile, jobs[:1], [[]], workers=1, resources=[{"num_gpus": 1}]))
+
+
 def test_bad_backend_options_fail_before_anything_is_written(tmp_path, monkeypatch, capsys):
     with pytest.raises(ValueError, match="--backend"):
         check_backend("dask")

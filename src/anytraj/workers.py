@@ -24,11 +24,15 @@ results as they finish, on one of two backends:
   the kernel if this process dies) or on the cluster at `ray_address` / `RAY_ADDRESS` (outstanding
   tasks cancelled when the iteration ends early: Ctrl-C, an error, `close()`).
 
+`map_graph(fn, jobs, after, ...)` runs jobs with dependencies as Ray tasks: job i starts once the jobs
+`after[i]` have finished, each asking for its own resources (CPUs, GPUs).
+
 Layer 0: imports nothing from anytraj, so any layer may use it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import importlib.util
 import itertools
@@ -56,7 +60,7 @@ RAY_WORKER_ENV_DEFAULTS = {"MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
 FORWARDED_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
 RAY_WAIT_SECONDS = 1.0  # ray.wait timeout: how soon Ctrl-C is noticed while every task runs
 
-__all__ = ["BACKENDS", "POLL_SECONDS", "BackendUnavailableError", "check_backend", "init_worker", "map_unordered",
+__all__ = ["BACKENDS", "POLL_SECONDS", "BackendUnavailableError", "check_backend", "init_worker", "map_graph", "map_unordered",
            "ray_worker_env", "worker_pool"]  # fmt: skip
 
 
@@ -226,6 +230,109 @@ def _ray_init(ray, address: str | None, workers: int) -> bool:
 def _ray_map(fn, jobs, workers, initializer, initargs, address) -> Iterator[Any]:
     if not jobs:  # nothing left to do (a resumed run): no cluster to start
         return
+    with _ray_session(workers, address) as (ray, pending):
+        task = ray.remote(_ray_task).options(num_cpus=1, runtime_env={"env_vars": ray_worker_env()})
+        todo = iter(jobs)
+
+        def submit(count: int) -> None:
+            pending.extend(task.remote(fn, job, initializer, initargs) for job in itertools.islice(todo, count))
+
+        submit(workers)
+        while pending:
+            _, result = _next_result(ray, pending)
+            submit(1)
+            yield result
+
+
+def map_graph(
+    fn: Callable[..., Any],
+    jobs: list[tuple[Any, ...]],
+    after: list[list[int]],
+    workers: int = 1,
+    ray_address: str | None = None,
+    resources: list[dict[str, float]] | None = None,
+) -> Iterator[tuple[int, Any]]:
+    """(i, fn(*jobs[i])) for every job, each a Ray task that starts once the jobs `after[i]` (indices) have
+    finished, at most `workers` in flight, yielded in the order they finish; the first error a job raises is
+    raised here. `resources[i]`: the Ray resources job i asks for (default {"num_cpus": 1}; e.g. "num_gpus").
+    Where the cluster is started for the call (no `ray_address`), it has `workers` CPUs. As `map_unordered`'s
+    Ray backend otherwise: the tasks end when the iteration does."""
+    check_backend("ray", workers, ray_address)
+    if len(after) != len(jobs) or any(not 0 <= d < len(jobs) or d == i for i, ds in enumerate(after) for d in ds):
+        raise ValueError(f"after must list, for each of the {len(jobs)} jobs, indices of other jobs: {after}")
+    _check_acyclic(after)  # before any cluster starts
+    if not jobs:
+        return
+    resources = resources or [{} for _ in jobs]
+    waiting, finished, running = set(range(len(jobs))), set(), {}
+    with _ray_session(workers, ray_address) as (ray, pending):
+        _check_feasible(ray.cluster_resources(), [{"num_cpus": 1, **r} for r in resources])
+        task = ray.remote(_ray_task)
+
+        def submit() -> None:
+            for i in sorted(waiting):
+                if len(pending) >= workers:
+                    return
+                if set(after[i]) <= finished:
+                    options = {"num_cpus": 1, **resources[i]}
+                    threads = str(max(1, int(options["num_cpus"])))  # a task computes with the CPUs it holds
+                    env = {"env_vars": {**ray_worker_env(), "OMP_NUM_THREADS": threads}}
+                    ref = task.options(runtime_env=env, **options).remote(fn, jobs[i], None, ())
+                    waiting.discard(i)
+                    running[ref] = i
+                    pending.append(ref)
+
+        submit()
+        while pending:
+            ref, result = _next_result(ray, pending)
+            index = running.pop(ref)
+            finished.add(index)
+            submit()
+            yield index, result
+
+
+def _check_feasible(cluster: dict[str, float], asked: list[dict[str, float]]) -> None:
+    """A job asking for more of a resource than the whole cluster has would wait forever: refuse it by name."""
+    names = {"num_cpus": "CPU", "num_gpus": "GPU"}
+    for i, resources in enumerate(asked):
+        for option, amount in resources.items():
+            have = cluster.get(names.get(option, option), 0.0)
+            if amount > have:
+                raise ValueError(
+                    f"job {i} asks for {option}={amount}, and the Ray cluster has {have}: it would never start"
+                )
+
+
+def _check_acyclic(after: list[list[int]]) -> None:
+    done: set[int] = set()
+    while len(done) < len(after):
+        ready = {i for i, deps in enumerate(after) if i not in done and set(deps) <= done}
+        if not ready:
+            stuck = sorted(set(range(len(after))) - done)
+            raise ValueError(f"jobs {stuck} can never start: their dependencies form a cycle ({after})")
+        done |= ready
+
+
+def _next_result(ray, pending: list) -> tuple[Any, Any]:
+    """(ref, result) of the next task of `pending` to finish (removed from it); its own exception re-raised."""
+    while True:
+        ready, _ = ray.wait(pending, num_returns=1, timeout=RAY_WAIT_SECONDS)
+        if ready:
+            break
+    ref = ready[0]
+    pending.remove(ref)
+    try:
+        return ref, ray.get(ref)
+    except ray.exceptions.RayTaskError as error:  # the job's own exception, as a local run raises it
+        if isinstance(error.cause, Exception):
+            raise error.cause from error
+        raise
+
+
+@contextlib.contextmanager
+def _ray_session(workers: int, address: str | None) -> Iterator[tuple[Any, list]]:
+    """(ray, pending): Ray connected or started (a local instance of `workers` CPUs), and the list the caller
+    keeps its outstanding task refs in, which are cancelled on the way out (Ctrl-C, an error, an early close)."""
     import ray
 
     started = not ray.is_initialized()  # else the caller's session: used, left running
@@ -234,27 +341,9 @@ def _ray_map(fn, jobs, workers, initializer, initargs, address) -> Iterator[Any]
         if threading.current_thread() is threading.main_thread():
             sigterm = signal.getsignal(signal.SIGTERM)  # ray.init installs its own handler
         local = _ray_init(ray, address, workers)
-    task = ray.remote(_ray_task).options(num_cpus=1, runtime_env={"env_vars": ray_worker_env()})
-    todo = iter(jobs)
     pending: list = []
-
-    def submit(count: int) -> None:
-        pending.extend(task.remote(fn, job, initializer, initargs) for job in itertools.islice(todo, count))
-
     try:
-        submit(workers)
-        while pending:
-            ready, _ = ray.wait(pending, num_returns=1, timeout=RAY_WAIT_SECONDS)
-            for ref in ready:
-                pending.remove(ref)
-                try:
-                    result = ray.get(ref)
-                except ray.exceptions.RayTaskError as error:  # the job's own exception, as a local run raises it
-                    if isinstance(error.cause, Exception):
-                        raise error.cause from error
-                    raise
-                submit(1)
-                yield result
+        yield ray, pending
     finally:
         if not local:
             # On a cluster or in the caller's session: stop the tasks now, not when Ray notices the driver is

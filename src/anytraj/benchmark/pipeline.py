@@ -59,7 +59,7 @@ from anytraj.benchmark.store import MAX_STORED_CHECKPOINT_BYTES, ResultsStore
 from anytraj.config_io import dataclass_from_dict
 from anytraj.policies.upstream import UpstreamRun, registered_upstream, upstream_stage
 from anytraj.training.precision import pinned_precision
-from anytraj.workers import check_backend, map_unordered
+from anytraj.workers import check_backend, map_graph
 
 # ---------------------------------------------------------------------------------------------
 # The plan
@@ -168,9 +168,10 @@ def run_benchmark(
 ) -> dict:
     """Run (or resume) what the methods need; returns the results dict also written to results.json.
 
-    backend "ray": the shared stages (data, upstream stages) run here, then every (method, seed) branch as one
-    Ray task (training, evaluation, held-out error, its entry), `cfg.workers` at a time on a local instance
-    started for the run, or on the cluster at `ray_address`; the entries are the local backend's."""
+    backend "ray": the data step runs here, then the stage graph as Ray tasks (`map_graph`): each upstream stage
+    and held-out evaluation, and each (method, seed) branch (training, evaluation, held-out error, its entry),
+    starting once the stages it reads are made, `cfg.workers` at a time on a local instance started for the
+    run, or on the cluster at `ray_address`; the entries are the local backend's."""
     check_backend(backend, cfg.workers, ray_address)  # a bad backend or address fails before any output
     out = Path(out)
     store = ResultsStore(cfg.results or out)
@@ -196,8 +197,9 @@ def _run_plan(
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "benchmark.json", cfg.to_dict())
     graph = Graph(runner, claims=store.root)
-    for step in plan.evaluations.values():
-        graph.ensure(step)
+    if backend == "local":  # with Ray they are tasks of the stage graph (below)
+        for step in plan.evaluations.values():
+            graph.ensure(step)
     planned = {(b.method.name, b.seed): b.evaluation.fp for b in plan.runs}
     notes = []
     for field_name, path in given_fields(cfg).items():
@@ -231,18 +233,66 @@ def _run_plan(
         if (b.method.name, b.seed) not in as_tasks:
             _make_entry(plan, runner, graph, b.method.name, b.seed, command)
             results = report()
-    if not missing:
+    if backend == "local":
         return results
-    # every branch needs the data and its upstream stages: made here first, then the branches are independent
-    for b in missing:
-        for step in b.train.upstream:
+    if not missing:  # every entry stored: the held-out evaluations are restored (or made) here, without Ray
+        for step in plan.evaluations.values():
             graph.ensure(step)
-    jobs = [(cfg.to_dict(), str(out), command, b.method.name, b.seed) for b in missing]
-    branches = map_unordered(make_entry_task, jobs, workers=cfg.workers, backend=backend, ray_address=ray_address)
-    for method, seed in tqdm(branches, total=len(jobs), desc="entries", unit="entry", disable=not progress):
-        runner.log(f"[seed{seed}/{method}] entry made by a {backend} task")
+        return report()
+    graph.ensure(plan.data)  # here: collection and annotation spread over their own workers
+    stages = _stage_tasks(plan, runner, missing)
+    index = {step.name: i for i, step in enumerate(stages)}
+    jobs, after = [], []
+    for step in stages:  # each upstream stage (or its held-out evaluation) once the stages it reads are made
+        jobs.append((make_stage_task, (cfg.to_dict(), str(out), step.name)))
+        after.append([index[u.name] for u in step.upstream if u.name in index])
+    for b in missing:  # each (method, seed) branch once its upstream stages are made
+        jobs.append((make_entry_task, (cfg.to_dict(), str(out), command, b.method.name, b.seed)))
+        after.append([index[u.name] for u in _closure(b.train.upstream) if u.name in index])
+    done = map_graph(run_task, jobs, after, workers=cfg.workers, ray_address=ray_address)
+    for _, made in tqdm(done, total=len(jobs), desc="stages", unit="stage", disable=not progress):
+        runner.log(f"[{made}] made by a Ray task")
         results = report()
     return results
+
+
+def _closure(steps: list[Step]) -> list[Step]:
+    """`steps` and everything upstream of them, each once, upstream first."""
+    seen: dict[str, Step] = {}
+
+    def visit(step: Step) -> None:
+        if step.name not in seen:
+            for upstream in step.upstream:
+                visit(upstream)
+            seen[step.name] = step
+
+    for step in steps:
+        visit(step)
+    return list(seen.values())
+
+
+def _stage_tasks(plan: Plan, runner: StageRunner, missing: list[Branch]) -> list[Step]:
+    """The stages the Ray backend runs as tasks: the upstream stages the missing branches read and every
+    declared held-out evaluation, with what they build on, less the data step and what is already made."""
+    wanted = [u for b in missing for u in b.train.upstream] + list(plan.evaluations.values())
+    return [s for s in _closure(wanted) if s.name != plan.data.name and not runner.is_done(s.name, s.fp)]
+
+
+def run_task(fn: Callable[..., str], args: tuple) -> str:
+    """A task of the stage graph (`map_graph` pickles functions by name: these are module-level)."""
+    return fn(*args)
+
+
+def make_stage_task(cfg_dict: dict[str, Any], out: str, name: str) -> str:
+    """One upstream stage (or held-out evaluation) in a worker process (a Ray task): the plan made again from
+    the configuration, then the stage made as the local backend makes it (its upstream are done)."""
+    cfg = dataclasses.replace(dataclass_from_dict(BenchmarkConfig, cfg_dict, check_types=False), workers=1)
+    store, runner = ResultsStore(cfg.results or out), StageRunner(out, log=lambda message: None)
+    plan = plan_benchmark(cfg, Path(out), store, progress=False, log=runner.log)
+    steps = {s.name: s for s in _closure([b.train for b in plan.runs] + list(plan.evaluations.values()))}
+    with pinned_precision(cfg.precision):
+        Graph(runner, claims=store.root).ensure(steps[name])
+    return name
 
 
 def _make_entry(plan: Plan, runner: StageRunner, graph: Graph, method: str, seed: int, command: str) -> None:
@@ -255,7 +305,7 @@ def _make_entry(plan: Plan, runner: StageRunner, graph: Graph, method: str, seed
         _store_entry(plan.context, branch, plan.protocol, command)
 
 
-def make_entry_task(cfg_dict: dict[str, Any], out: str, command: str, method: str, seed: int) -> tuple[str, int]:
+def make_entry_task(cfg_dict: dict[str, Any], out: str, command: str, method: str, seed: int) -> str:
     """One (method, seed) branch in a worker process (a Ray task): the plan made again from the configuration
     (deterministic: the same stages and fingerprints), then `_make_entry`. Its evaluation runs in this process."""
     cfg = dataclasses.replace(dataclass_from_dict(BenchmarkConfig, cfg_dict, check_types=False), workers=1)
@@ -263,7 +313,7 @@ def make_entry_task(cfg_dict: dict[str, Any], out: str, command: str, method: st
     plan = plan_benchmark(cfg, Path(out), store, progress=False, log=runner.log)
     with pinned_precision(cfg.precision):
         _make_entry(plan, runner, Graph(runner, claims=store.root), method, seed, command)
-    return method, seed
+    return f"seed{seed}/{method}"
 
 
 def protocol_fingerprint(ctx: PlanContext) -> str:
