@@ -212,16 +212,11 @@ def _hold_task_workers(root: int, seconds: float, held: set[int]) -> None:
 
 @pytest.mark.e2e
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
-    ray_session, tiny_dataset, tmp_path, tmp_path_factory, capsys
-):
-    """The first run starts its own Ray instance and is interrupted once it wrote a part; the rerun
-    (in this process, on the module's instance) finishes it. The run's Ray workers are held (SIGSTOP)
-    from the first part until the interrupt has been noticed, so that it cannot finish first however
-    fast the machine: a run that finished before its Ctrl-C would test nothing."""
-    out, parts = tmp_path / "data.h5", tmp_path / "data.h5.parts"
-    args = ["collect", *TINY_COLLECT, *RAY, "--out", str(out)]
-    env = {**os.environ, "RAY_TMPDIR": str(tmp_path_factory.mktemp("ray_cli"))}
+def _interrupt_once(args: list[str], env: dict[str, str], ready, unfinished) -> None:
+    """Run `anytraj ARGS` in a subprocess that starts its own Ray instance; once ready() (its first unit of
+    work written), hold its Ray workers (SIGSTOP) so that it cannot finish first however fast the machine, check
+    unfinished(), Ctrl-C it, release the workers: it exits 130 saying how to resume, and every Ray process it
+    started ends with it."""
     # SIGINT back to its default in the child: a suite started in the background (`make test &`, nohup)
     # hands its children SIGINT ignored, and the command would then finish despite the Ctrl-C.
     proc = subprocess.Popen([sys.executable, "-m", "anytraj.cli", *args], env=env, stdout=subprocess.DEVNULL,
@@ -232,15 +227,15 @@ def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
     try:
         # Generous: on a loaded 2-core machine (load 5) starting Ray and the first episode took ~150 s.
         deadline = time.monotonic() + 360
-        while not list(parts.glob("*.h5")):
+        while not ready():
             assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
-            assert time.monotonic() < deadline, "no part file after 360 s"
+            assert time.monotonic() < deadline, "nothing written after 360 s"
             started |= _descendants(proc.pid)
             time.sleep(0.02)
         _hold_task_workers(proc.pid, 0.5, held)
         started |= _descendants(proc.pid)
         assert held and len(started) >= 4, (held, started)
-        assert proc.poll() is None and len(list(parts.glob("*.h5"))) < 4, "the run finished before it was held"
+        assert proc.poll() is None and unfinished(), "the run finished before it was held"
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole foreground group
         # held until the driver has seen the interrupt (it polls every RAY_WAIT_SECONDS = 1 s)
         _hold_task_workers(proc.pid, 3.0, held)
@@ -261,6 +256,21 @@ def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
         proc.stderr.close()
+
+
+def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
+    ray_session, tiny_dataset, tmp_path, tmp_path_factory, capsys
+):
+    """The first run starts its own Ray instance and is interrupted once it wrote a part; the rerun
+    (in this process, on the module's instance) finishes it. The run's Ray workers are held (SIGSTOP)
+    from the first part until the interrupt has been noticed, so that it cannot finish first however
+    fast the machine: a run that finished before its Ctrl-C would test nothing."""
+    out, parts = tmp_path / "data.h5", tmp_path / "data.h5.parts"
+    args = ["collect", *TINY_COLLECT, *RAY, "--out", str(out)]
+    env = {**os.environ, "RAY_TMPDIR": str(tmp_path_factory.mktemp("ray_cli"))}
+    # SIGINT back to its default in the child: a suite started in the background (`make test &`, nohup)
+    # hands its children SIGINT ignored, and the command would then finish despite the Ctrl-C.
+    _interrupt_once(args, env, lambda: list(parts.glob("*.h5")), lambda: len(list(parts.glob("*.h5"))) < 4)
     assert not out.exists()
 
     capsys.readouterr()
@@ -270,3 +280,24 @@ def test_collect_on_ray_ends_with_ctrl_c_and_resumes_to_the_local_dataset(
     assert _h5_digest(out) == _h5_digest(tiny_dataset)
     assert not parts.exists()
     assert ray.is_initialized()  # the caller's session is used, not shut down
+
+
+def test_the_benchmark_on_ray_ends_with_ctrl_c_and_resumes(ray_session, tiny_dataset, tiny_tracks, tmp_path,
+                                                            tmp_path_factory, capsys):  # fmt: skip
+    """The tiny benchmark's stage graph on its own Ray instance, interrupted while the track transformer trains in
+    its task: every Ray process ends with the command, and the rerun (on the module's instance) takes the stage up
+    again (its pending record) and makes every entry."""
+    run, results = tmp_path / "run", tmp_path / "results"
+    args = ["benchmark", "--preset", "tiny", "--methods", "atm,bc", "--seeds", "1", "--dataset", str(tiny_dataset),
+            "--set", "labeled_per_task=1", *RAY, "--out", str(run), "--results", str(results), "--quiet"]  # fmt: skip
+    env = {**os.environ, "RAY_TMPDIR": str(tmp_path_factory.mktemp("ray_bench"))}
+    pending = run / "stages" / "track_transformer.pending.json"
+    _interrupt_once(args, env, pending.exists, lambda: not (run / "stages" / "track_transformer.json").exists())
+    assert pending.exists() and not (results / "entries" / "atm").exists()  # nothing finished is lost or made up
+
+    capsys.readouterr()
+    assert main(args) == 0
+    report = json.loads((results / "results.json").read_text())
+    assert set(report["methods"]) == {"atm", "bc"}
+    assert (run / "stages" / "track_transformer.json").exists() and not pending.exists()
+    assert ray.is_initialized()

@@ -249,15 +249,15 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         type=positive_int,
         default=None,
         help="processes for collection, annotation and evaluation; "
-        "with --backend ray, (method, seed) branches in flight",
+        "with --backend ray, stage tasks in flight",
     )
     p.add_argument(
         "--backend",
         choices=("local", "ray"),
         default="local",
-        help="local: every stage in this process, one after another; ray: the shared stages here, then each "
-        "(method, seed) branch as a Ray task, on a local instance of --workers CPUs or the cluster at "
-        "--ray-address (default: %(default)s)",
+        help="local: every stage in this process, one after another; ray: the data here, then every upstream "
+        "stage and (method, seed) branch as a Ray task once the stages it reads are made, on a local instance of "
+        "--workers CPUs or the cluster at --ray-address (default: %(default)s)",
     )
     p.add_argument(
         "--ray-address",
