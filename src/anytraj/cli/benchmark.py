@@ -248,8 +248,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "--workers",
         type=positive_int,
         default=None,
-        help="processes for collection, annotation and evaluation; "
-        "with --backend ray, stage tasks in flight",
+        help="processes for collection, annotation and evaluation; with --backend ray, stage tasks in flight",
     )
     p.add_argument(
         "--backend",
