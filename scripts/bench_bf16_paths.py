@@ -5,7 +5,7 @@ The candidates run round-robin (`interleaved_stats`), interleaved with a bf16 ma
 machines slow down by up to 2x for seconds at a time) fall on every candidate alike; each candidate's fastest
 round counts, against the fastest probe. Writes a markdown table (stdout, or --out).
 
-    python scripts/bench_bf16_paths.py [--compile] [--rounds 20] [--out FILE]
+    python scripts/bench_bf16_paths.py [--compile] [--int8] [--rounds 20] [--out FILE]
         [--checkpoint TRAINED_TT --dataset DATASET_WITH_TRACKS --split SPLIT]
 
 With a trained track transformer and an annotated dataset, each path's track error on the dataset's split is
@@ -34,7 +34,22 @@ PROBE_SIZE = 2048  # PeakProbe's matmul (models/bench.py: matmul_peak)
 VIEWS = 2  # one control step: both views in one batch
 
 
-def candidates(model: TrackTransformer, inputs: tuple, compile_too: bool) -> dict:
+INT8 = "int8 dynamic"  # Linear weights int8, activations quantized per call (VNNI where the CPU has it), fp32 else
+
+
+def int8_dynamic(model: nn.Module) -> nn.Module:
+    """A copy of `model` with every Linear dynamically quantized to int8 (torch.ao's quantize_dynamic)."""
+    import copy
+    import warnings
+
+    from torch.ao.quantization import quantize_dynamic
+
+    with warnings.catch_warnings():  # torch.ao.quantization is deprecated in favour of torchao (not installed)
+        warnings.simplefilter("ignore")
+        return quantize_dynamic(copy.deepcopy(model), {nn.Linear}, dtype=torch.qint8)
+
+
+def candidates(model: TrackTransformer, inputs: tuple, compile_too: bool, int8: bool) -> dict:
     """name -> (precision, fast path on, callable)."""
     predict = model.predict
     paths = {"fp32": ("fp32", True), "bf16 autocast": ("bf16", False), "bf16 fast path": ("bf16", True)}
@@ -42,6 +57,8 @@ def candidates(model: TrackTransformer, inputs: tuple, compile_too: bool) -> dic
     if compile_too:
         compiled = torch.compile(model.predict, dynamic=False)
         out.update({f"{name}, compiled": (precision, fast, compiled) for name, (precision, fast) in paths.items()})
+    if int8:
+        out[INT8] = ("fp32", True, int8_dynamic(model).predict)
     return out
 
 
@@ -51,7 +68,7 @@ def run_once(model: nn.Module, inputs: tuple, precision: str, fast: bool, fn) ->
         return fn(*inputs)
 
 
-def bench(preset: str, rounds: int, compile_too: bool) -> list[dict]:
+def bench(preset: str, rounds: int, compile_too: bool, int8: bool = False) -> list[dict]:
     torch.manual_seed(0)
     model = TrackTransformer(config_from_preset(preset)).eval()
     nn.init.normal_(model.track_head.weight, std=0.05)  # zero at init: every prediction would be the query point
@@ -62,7 +79,7 @@ def bench(preset: str, rounds: int, compile_too: bool) -> list[dict]:
         torch.rand(VIEWS, c.num_points, 2),
     )
     flops = call_flops(lambda: model.predict(*inputs))
-    cands = candidates(model, inputs, compile_too)
+    cands = candidates(model, inputs, compile_too, int8)
     with torch.no_grad():
         exact = run_once(model, inputs, "fp32", True, model.predict)
         compile_s, deviation = {}, {}
@@ -91,25 +108,29 @@ def bench(preset: str, rounds: int, compile_too: bool) -> list[dict]:
     ]
 
 
-def track_errors(checkpoint: Path, dataset: Path, split: str) -> list[dict]:
+def track_errors(checkpoint: Path, dataset: Path, split: str, int8: bool = False) -> list[dict]:
     """The trained model's track error on `split` of `dataset` in each eager path (compilation changes only the
     reduction order)."""
     rows = []
-    for name, (precision, fast) in {"fp32": ("fp32", True), "bf16 autocast": ("bf16", False),
-                                    "bf16 fast path": ("bf16", True)}.items():  # fmt: skip
+    paths = {"fp32": ("fp32", True), "bf16 autocast": ("bf16", False), "bf16 fast path": ("bf16", True)}
+    for name, (precision, fast) in paths.items():
         os.environ[FAST_PATH_ENV] = "1" if fast else "0"
         rows.append({"path": name, **_evaluate(checkpoint, dataset, split, precision)})
     os.environ.pop(FAST_PATH_ENV, None)
+    if int8:
+        rows.append({"path": INT8, **_evaluate(checkpoint, dataset, split, "fp32", quantize=True)})
     return rows
 
 
-def _evaluate(checkpoint: Path, dataset: Path, split: str, precision: str) -> dict:
-    """`evaluate_checkpoint` with its model run in `precision`, as the policies run it."""
+def _evaluate(checkpoint: Path, dataset: Path, split: str, precision: str, quantize: bool = False) -> dict:
+    """`evaluate_checkpoint` with its model run in `precision`, as the policies run it (int8-quantized first
+    with `quantize`)."""
     from anytraj.models import evaluation_track_transformer as evaluation
 
     inner = evaluation.evaluate_track_model
 
     def in_precision(model, *args, **kwargs):
+        model = int8_dynamic(model) if quantize else model
         with inference_autocast(precision, model):
             return inner(model, *args, **kwargs)
 
@@ -134,8 +155,11 @@ def report(rows: list[dict], command: str, errors: list[dict] | None = None, sou
         "off); each also through `torch.compile` (inductor), whose first call compiles ('first call': seconds with "
         "inductor's on-disk cache as this machine had it; 13-16 s for the paper preset from a cold cache). The "
         "policies use the fast path by default; compilation is opt-in (`ANYTRAJ_COMPILE_INFERENCE=1`: the track "
-        "transformer's predictions), since its cost is paid per process and input shape. Not measured yet: int8 "
-        "dynamic quantization, ONNX Runtime, OpenVINO.",
+        "transformer's predictions), since its cost is paid per process and input shape. With --int8 also int8 "
+        "dynamic quantization (torch.ao's `quantize_dynamic` on every Linear: int8 weights, activations quantized "
+        "per call, VNNI kernels where the CPU has them), measured only: no policy runs it (the bar for adopting it is "
+        "a held-out track error within 1 % of fp32's, and a speed-up where the CPU lacks native bf16). Not "
+        "measured yet: ONNX Runtime, OpenVINO.",
         "",
         f"Command: `{command}`  ",
         f"Date: {date.today().isoformat()}  ",
@@ -184,6 +208,7 @@ def main() -> None:
     parser.add_argument("--presets", default="small,paper")
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--compile", action="store_true", help="also each path through torch.compile")
+    parser.add_argument("--int8", action="store_true", help="also int8 dynamic quantization of every Linear")
     parser.add_argument("--out", type=Path)
     parser.add_argument("--checkpoint", type=Path, help="a trained track transformer, for the track error")
     parser.add_argument("--dataset", type=Path, help="an annotated dataset to measure the track error on")
@@ -191,9 +216,10 @@ def main() -> None:
     args = parser.parse_args()
     if (args.checkpoint is None) != (args.dataset is None):
         parser.error("--checkpoint and --dataset go together")
-    rows = [row for preset in args.presets.split(",") for row in bench(preset, args.rounds, args.compile)]
-    errors = track_errors(args.checkpoint, args.dataset, args.split) if args.checkpoint else None
+    rows = [row for preset in args.presets.split(",") for row in bench(preset, args.rounds, args.compile, args.int8)]
+    errors = track_errors(args.checkpoint, args.dataset, args.split, args.int8) if args.checkpoint else None
     command = "python scripts/bench_bf16_paths.py" + (" --compile" if args.compile else "")
+    command += " --int8" if args.int8 else ""
     if args.checkpoint:
         command += f" --checkpoint {args.checkpoint} --dataset {args.dataset} --split {args.split}"
     source = f"the checkpoint {args.checkpoint} on {args.dataset} ({args.split}{_collected_by(args.dataset)})"

@@ -76,8 +76,9 @@ class SelfAttention(nn.Module):
     def forward(self, x: torch.Tensor, queries_from: int = 0) -> torch.Tensor:
         """x (B, N, D) -> (B, Nq, D) for the queries x[:, queries_from:] (Nq = N - queries_from)."""
         B, N, D = x.shape
-        if queries_from == 0:
+        if queries_from == 0 or not isinstance(self.qkv, nn.Linear):  # e.g. int8-quantized: no weight to slice
             q, k, v = self.qkv(x).split(D, dim=2)  # 3 x (B, N, D)
+            q = q[:, queries_from:]  # (B, Nq, D)
         else:  # the same projection, its query third only for the tokens asked for
             w, b = self.qkv.weight, self.qkv.bias
             q = F.linear(x[:, queries_from:], w[:D], b[:D])  # (B, Nq, D)
