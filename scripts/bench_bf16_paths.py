@@ -5,7 +5,7 @@ The candidates run round-robin (`interleaved_stats`), interleaved with a bf16 ma
 machines slow down by up to 2x for seconds at a time) fall on every candidate alike; each candidate's fastest
 round counts, against the fastest probe. Writes a markdown table (stdout, or --out).
 
-    python scripts/bench_bf16_paths.py [--compile] [--int8] [--rounds 20] [--out FILE]
+    python scripts/bench_bf16_paths.py [--compile] [--int8] [--export] [--rounds 20] [--out FILE]
         [--checkpoint TRAINED_TT --dataset DATASET_WITH_TRACKS --split SPLIT]
 
 With a trained track transformer and an annotated dataset, each path's track error on the dataset's split is
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import tempfile
 import time
 from datetime import date
 from functools import partial
@@ -49,7 +50,74 @@ def int8_dynamic(model: nn.Module) -> nn.Module:
         return quantize_dynamic(copy.deepcopy(model), {nn.Linear}, dtype=torch.qint8)
 
 
-def candidates(model: TrackTransformer, inputs: tuple, compile_too: bool, int8: bool) -> dict:
+EXPORTED = ("ONNX Runtime fp32", "OpenVINO fp32", "OpenVINO bf16")
+
+
+class _Predict(nn.Module):
+    """`predict` as a module's forward, for the ONNX exporter."""
+
+    def __init__(self, model: TrackTransformer) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, image: torch.Tensor, text: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+        return self.model.predict(image, text, query)
+
+
+class Exported:
+    """The track transformer's `predict`, exported to ONNX (fixed batch `batch`) and run by ONNX Runtime or
+    OpenVINO: callable on torch tensors of that batch; `predict` takes any batch, in chunks of it (the last one
+    padded), so that `evaluate_track_model` can run it as it runs the model."""
+
+    def __init__(self, model: TrackTransformer, inputs: tuple, runtime: str, folder: Path) -> None:
+        import numpy as np
+
+        self.config, self.batch = model.config, len(inputs[0])
+        path = folder / f"track_transformer_{model.config.dim}_{self.batch}.onnx"
+        if not path.exists():
+            torch.onnx.export(_Predict(model.eval()), inputs, str(path), input_names=["image", "text", "query"],
+                              output_names=["tracks"], dynamo=True, opset_version=18, verbose=False)  # fmt: skip
+        threads = torch.get_num_threads()
+        if runtime.startswith("ONNX Runtime"):
+            import onnxruntime as ort
+
+            options = ort.SessionOptions()
+            options.intra_op_num_threads = threads
+            session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            self._run = lambda feed: session.run(None, feed)[0]
+        else:
+            import openvino as ov
+
+            hint = "bf16" if runtime.endswith("bf16") else "f32"
+            config = {"INFERENCE_PRECISION_HINT": hint, "INFERENCE_NUM_THREADS": threads}
+            compiled = ov.Core().compile_model(str(path), "CPU", config)
+            self._run = lambda feed: compiled(feed)[0]
+        self._np = np
+
+    def __call__(self, image: torch.Tensor, text: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+        feed = {"image": image.numpy(), "text": text.numpy(), "query": query.numpy()}
+        return torch.from_numpy(self._np.asarray(self._run(feed)))
+
+    def eval(self) -> Exported:
+        return self
+
+    def predict(self, image: torch.Tensor, text: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+        out, n = [], len(image)
+        for start in range(0, n, self.batch):
+            parts = [t[start : start + self.batch] for t in (image, text, query)]
+            short = self.batch - len(parts[0])
+            parts = [torch.cat([t, t[-1:].expand(short, *t.shape[1:])]) if short else t for t in parts]
+            out.append(self(*parts)[: self.batch - short])
+        return torch.cat(out)
+
+
+def exported_available() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("onnxruntime", "openvino", "onnxscript"))
+
+
+def candidates(model: TrackTransformer, inputs: tuple, compile_too: bool, int8: bool, export: Path | None) -> dict:
     """name -> (precision, fast path on, callable)."""
     predict = model.predict
     paths = {"fp32": ("fp32", True), "bf16 autocast": ("bf16", False), "bf16 fast path": ("bf16", True)}
@@ -59,6 +127,8 @@ def candidates(model: TrackTransformer, inputs: tuple, compile_too: bool, int8: 
         out.update({f"{name}, compiled": (precision, fast, compiled) for name, (precision, fast) in paths.items()})
     if int8:
         out[INT8] = ("fp32", True, int8_dynamic(model).predict)
+    if export is not None:
+        out.update({name: ("fp32", True, Exported(model, inputs, name, export)) for name in EXPORTED})
     return out
 
 
@@ -68,7 +138,7 @@ def run_once(model: nn.Module, inputs: tuple, precision: str, fast: bool, fn) ->
         return fn(*inputs)
 
 
-def bench(preset: str, rounds: int, compile_too: bool, int8: bool = False) -> list[dict]:
+def bench(preset: str, rounds: int, compile_too: bool, int8: bool = False, export: Path | None = None) -> list[dict]:
     torch.manual_seed(0)
     model = TrackTransformer(config_from_preset(preset)).eval()
     nn.init.normal_(model.track_head.weight, std=0.05)  # zero at init: every prediction would be the query point
@@ -79,7 +149,7 @@ def bench(preset: str, rounds: int, compile_too: bool, int8: bool = False) -> li
         torch.rand(VIEWS, c.num_points, 2),
     )
     flops = call_flops(lambda: model.predict(*inputs))
-    cands = candidates(model, inputs, compile_too, int8)
+    cands = candidates(model, inputs, compile_too, int8, export)
     with torch.no_grad():
         exact = run_once(model, inputs, "fp32", True, model.predict)
         compile_s, deviation = {}, {}
@@ -108,7 +178,9 @@ def bench(preset: str, rounds: int, compile_too: bool, int8: bool = False) -> li
     ]
 
 
-def track_errors(checkpoint: Path, dataset: Path, split: str, int8: bool = False) -> list[dict]:
+def track_errors(
+    checkpoint: Path, dataset: Path, split: str, int8: bool = False, export: Path | None = None
+) -> list[dict]:
     """The trained model's track error on `split` of `dataset` in each eager path (compilation changes only the
     reduction order)."""
     rows = []
@@ -118,20 +190,30 @@ def track_errors(checkpoint: Path, dataset: Path, split: str, int8: bool = False
         rows.append({"path": name, **_evaluate(checkpoint, dataset, split, precision)})
     os.environ.pop(FAST_PATH_ENV, None)
     if int8:
-        rows.append({"path": INT8, **_evaluate(checkpoint, dataset, split, "fp32", quantize=True)})
+        rows.append({"path": INT8, **_evaluate(checkpoint, dataset, split, "fp32", convert=int8_dynamic)})
+    for name in EXPORTED if export is not None else ():
+
+        def exported(model, name=name):
+            c = model.config
+            inputs = (torch.rand(VIEWS, 3, c.image_size, c.image_size), torch.randn(VIEWS, c.text_dim),
+                      torch.rand(VIEWS, c.num_points, 2))  # fmt: skip
+            return Exported(model, inputs, name, export / "trained")
+
+        (export / "trained").mkdir(exist_ok=True)
+        rows.append({"path": name, **_evaluate(checkpoint, dataset, split, "fp32", convert=exported)})
     return rows
 
 
-def _evaluate(checkpoint: Path, dataset: Path, split: str, precision: str, quantize: bool = False) -> dict:
-    """`evaluate_checkpoint` with its model run in `precision`, as the policies run it (int8-quantized first
-    with `quantize`)."""
+def _evaluate(checkpoint: Path, dataset: Path, split: str, precision: str, convert=None) -> dict:
+    """`evaluate_checkpoint` with its model run in `precision`, as the policies run it (or `convert(model)`: an
+    int8-quantized copy, an exported runtime)."""
     from anytraj.models import evaluation_track_transformer as evaluation
 
     inner = evaluation.evaluate_track_model
 
     def in_precision(model, *args, **kwargs):
-        model = int8_dynamic(model) if quantize else model
-        with inference_autocast(precision, model):
+        model = convert(model) if convert is not None else model
+        with inference_autocast(precision, model if isinstance(model, nn.Module) else None):
             return inner(model, *args, **kwargs)
 
     evaluation.evaluate_track_model = in_precision
@@ -158,8 +240,10 @@ def report(rows: list[dict], command: str, errors: list[dict] | None = None, sou
         "transformer's predictions), since its cost is paid per process and input shape. With --int8 also int8 "
         "dynamic quantization (torch.ao's `quantize_dynamic` on every Linear: int8 weights, activations quantized "
         "per call, VNNI kernels where the CPU has them), measured only: no policy runs it (the bar for adopting it is "
-        "a held-out track error within 1 % of fp32's, and a speed-up where the CPU lacks native bf16). Not "
-        "measured yet: ONNX Runtime, OpenVINO.",
+        "a held-out track error within 1 % of fp32's, and a speed-up where the CPU lacks native bf16). With --export "
+        "also `predict` exported to ONNX (torch.onnx's dynamo exporter, opset 18, fixed batch) and run by ONNX "
+        "Runtime (fp32, MLAS kernels) and OpenVINO (fp32, and bf16 by its INFERENCE_PRECISION_HINT), with as many "
+        "threads as torch; measured only (the numpy round trip included), and not part of anytraj's install.",
         "",
         f"Command: `{command}`  ",
         f"Date: {date.today().isoformat()}  ",
@@ -209,6 +293,9 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=20)
     parser.add_argument("--compile", action="store_true", help="also each path through torch.compile")
     parser.add_argument("--int8", action="store_true", help="also int8 dynamic quantization of every Linear")
+    parser.add_argument("--export", action="store_true",
+                        help="also exported to ONNX, run by ONNX Runtime and OpenVINO (pip install onnxruntime "
+                        "openvino onnxscript: not part of anytraj's install)")  # fmt: skip
     parser.add_argument("--out", type=Path)
     parser.add_argument("--checkpoint", type=Path, help="a trained track transformer, for the track error")
     parser.add_argument("--dataset", type=Path, help="an annotated dataset to measure the track error on")
@@ -216,10 +303,17 @@ def main() -> None:
     args = parser.parse_args()
     if (args.checkpoint is None) != (args.dataset is None):
         parser.error("--checkpoint and --dataset go together")
-    rows = [row for preset in args.presets.split(",") for row in bench(preset, args.rounds, args.compile, args.int8)]
-    errors = track_errors(args.checkpoint, args.dataset, args.split, args.int8) if args.checkpoint else None
+    if args.export and not exported_available():
+        parser.error("--export needs onnxruntime, openvino and onnxscript: pip install onnxruntime openvino onnxscript")
+    with tempfile.TemporaryDirectory() as tmp:
+        export = Path(tmp) if args.export else None
+        presets = args.presets.split(",")
+        rows = [row for p in presets for row in bench(p, args.rounds, args.compile, args.int8, export)]
+        errors = None
+        if args.checkpoint:
+            errors = track_errors(args.checkpoint, args.dataset, args.split, args.int8, export)
     command = "python scripts/bench_bf16_paths.py" + (" --compile" if args.compile else "")
-    command += " --int8" if args.int8 else ""
+    command += (" --int8" if args.int8 else "") + (" --export" if args.export else "")
     if args.checkpoint:
         command += f" --checkpoint {args.checkpoint} --dataset {args.dataset} --split {args.split}"
     source = f"the checkpoint {args.checkpoint} on {args.dataset} ({args.split}{_collected_by(args.dataset)})"
