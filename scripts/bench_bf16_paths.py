@@ -15,6 +15,7 @@ added (`evaluate_checkpoint`, as `anytraj eval-tracks` reports it), the same win
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import tempfile
@@ -226,6 +227,17 @@ def _evaluate(checkpoint: Path, dataset: Path, split: str, precision: str, conve
             "fde_px": overall["fde_px"], "stay_ade_px": overall["stay_ade_px"]}  # fmt: skip
 
 
+def _runtime_versions() -> str:
+    """ ", onnxruntime X, openvino Y" where they are installed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    found = []
+    for name in ("onnxruntime", "openvino"):
+        with contextlib.suppress(PackageNotFoundError):
+            found.append(f"{name} {version(name)}")
+    return "".join(f", {v}" for v in found)
+
+
 def report(rows: list[dict], command: str, errors: list[dict] | None = None, source: str = "") -> str:
     lines = [
         "# bf16 inference paths of the track transformer",
@@ -247,7 +259,8 @@ def report(rows: list[dict], command: str, errors: list[dict] | None = None, sou
         "",
         f"Command: `{command}`  ",
         f"Date: {date.today().isoformat()}  ",
-        f"Machine: {platform.machine()}, {cpu_description()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}",
+        f"Machine: {platform.machine()}, {cpu_description()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"
+        + (_runtime_versions() if any(r["path"] in EXPORTED for r in rows) else ""),
         "",
         f"The track transformer on {VIEWS} views (one control step), random weights with a non-zero track head. Fastest "
         f"of the rounds, against the fastest {PROBE_SIZE}x{PROBE_SIZE} bf16 matmul of the same rounds ('share'). "
