@@ -14,6 +14,7 @@ import torch
 from tqdm.auto import tqdm
 
 from anytraj.data.format import Dataset
+from anytraj.models.openvino_predict import openvino_predict, tt_runtime
 from anytraj.tracking.sampling import fixed_policy_grid
 from anytraj.training.bf16_inference import compiled, inference_autocast
 from anytraj.training.precision import measured_precision, model_key
@@ -35,8 +36,12 @@ def predict_grid_tracks(
     grid = torch.from_numpy(fixed_policy_grid(num_points).astype(np.float32))  # (K, 2)
     text = torch.from_numpy(np.asarray(text_emb, dtype=np.float32))
 
+    runtime = tt_runtime()  # "openvino": exported and run by OpenVINO (models/openvino_predict.py)
+
     def predict(p: str, chunk: torch.Tensor) -> torch.Tensor:
         B = len(chunk)
+        if runtime == "openvino":
+            return openvino_predict(model, p)(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
         with inference_autocast(p, model):
             return compiled(model, "predict")(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
 
@@ -44,7 +49,8 @@ def predict_grid_tracks(
     for start in range(0, len(frames), batch_size):
         chunk = torch.from_numpy(frames[start : start + batch_size]).permute(0, 3, 1, 2).float() / 255.0
         if precision is None:
-            key = model_key(getattr(model, "config", None), tuple(chunk.shape), num_points)
+            on = () if runtime == "torch" else (runtime,)  # the torch runtime's keys as they were
+            key = model_key(getattr(model, "config", None), tuple(chunk.shape), num_points, *on)
             precision = measured_precision("track_transformer", key, lambda p, chunk=chunk: predict(p, chunk))
         out.append(predict(precision, chunk).float().numpy())
     return np.concatenate(out).astype(np.float32)

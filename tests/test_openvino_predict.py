@@ -1,0 +1,68 @@
+"""The track transformer's opt-in OpenVINO runtime (ANYTRAJ_TT_RUNTIME=openvino): the tracks torch predicts,
+in fp32 to float rounding and in bf16 as closely as torch's own bf16; exported again after a weight changes;
+used by `predict_grid_tracks` (what ATM's policies and track caches call) only when asked for."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from anytraj.models.configuration_track_transformer import TrackTransformerConfig
+from anytraj.models.modeling_track_transformer import TrackTransformer
+from anytraj.models.openvino_predict import RUNTIME_ENV, exports, openvino_predict, tt_runtime
+from anytraj.policies.atm.track_cache import predict_grid_tracks
+from anytraj.training.bf16_inference import inference_autocast
+
+pytest.importorskip("openvino")
+
+TINY = dict(image_size=32, patch_size=8, num_points=4, horizon=8, track_patch_size=4, dim=32, depth=2, heads=2,
+            text_dim=16)  # fmt: skip
+
+
+def _model() -> TrackTransformer:
+    torch.manual_seed(0)
+    model = TrackTransformer(TrackTransformerConfig(**TINY)).eval()
+    torch.nn.init.normal_(model.track_head.weight, std=0.3)  # zero at init: every track would be its query point
+    return model
+
+
+def _inputs(B: int = 3) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(1)
+    return torch.rand(B, 3, 32, 32, generator=g), torch.randn(B, 16, generator=g), torch.rand(B, 4, 2, generator=g)
+
+
+def test_openvino_gives_torchs_tracks_and_follows_changed_weights():
+    model, inputs = _model(), _inputs()
+    exact = model.predict(*inputs)
+    assert not torch.allclose(exact[:, :, 1:], inputs[2][:, :, None].expand_as(exact[:, :, 1:]))
+    torch.testing.assert_close(openvino_predict(model, "fp32")(*inputs), exact, atol=1e-5, rtol=1e-5)
+    with inference_autocast("bf16", model):
+        torch_bf16 = model.predict(*inputs).float()
+    bf16 = openvino_predict(model, "bf16")(*inputs)
+    assert (bf16 - exact).abs().mean() <= 3 * (torch_bf16 - exact).abs().mean() + 1e-4
+    assert exports(model) == 2  # fp32 and bf16 at this batch
+    with torch.no_grad():  # what an optimizer step or a load does: the export must not be reused
+        model.track_head.weight.mul_(-1.0)
+    torch.testing.assert_close(openvino_predict(model, "fp32")(*inputs), model.predict(*inputs), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        openvino_predict(model, "fp32")(*_inputs(2)), model.predict(*_inputs(2)), atol=1e-5, rtol=1e-5
+    )  # fmt: skip  (another batch size: another export)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        openvino_predict(model, "fp16")
+
+
+def test_predict_grid_tracks_runs_openvino_only_when_asked(monkeypatch):
+    model = _model()
+    frames = (np.random.default_rng(0).random((5, 32, 32, 3)) * 255).astype(np.uint8)
+    text = np.random.default_rng(1).standard_normal(16).astype(np.float32)
+    monkeypatch.delenv(RUNTIME_ENV, raising=False)
+    reference = predict_grid_tracks(model, frames, text, num_points=4, batch_size=2, precision="fp32")
+    assert tt_runtime() == "torch" and exports(model) == 0
+    monkeypatch.setenv(RUNTIME_ENV, "openvino")
+    tracks = predict_grid_tracks(model, frames, text, num_points=4, batch_size=2, precision="fp32")
+    assert exports(model) == 2  # exported once per batch shape (2, then the last frame's 1), then reused
+    np.testing.assert_allclose(tracks, reference, atol=1e-5)
+    monkeypatch.setenv(RUNTIME_ENV, "onnx")
+    with pytest.raises(ValueError, match="ANYTRAJ_TT_RUNTIME must be one of"):
+        predict_grid_tracks(model, frames, text, num_points=4)
