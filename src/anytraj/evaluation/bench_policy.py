@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import platform
 from datetime import date
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -106,9 +107,12 @@ def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str,
         return run
 
     parts = {"tt": track_transformer, "full": policy_full, "step": policy_step}
-    stats = interleaved_stats(
-        {(part, p): as_run(fn, p) for p in precisions for part, fn in parts.items()}, repeats, probe
-    )
+    timed = {(part, p): as_run(fn, p) for p in precisions for part, fn in parts.items()}
+    if openvino_available():  # ANYTRAJ_TT_RUNTIME=openvino: outside the bf16 weights swap, as ATM calls it
+        from anytraj.models.openvino_predict import openvino_predict
+
+        timed.update({("tt_openvino", p): partial(openvino_predict(tt, p), images, text, grid) for p in precisions})
+    stats = interleaved_stats(timed, repeats, probe)
     rows = []
     for precision in precisions:
         (tt_ms, tt_best), (full_ms, _), (step_ms, step_best) = [
@@ -130,6 +134,9 @@ def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str,
                 "step_ms": tt_ms + step_ms,
                 "total_ms": tt_ms + step_ms + env_ms,
                 "tt_fastest_ms": tt_best,
+                "tt_openvino_ms": 1e3 * stats["tt_openvino", precision][0]
+                if ("tt_openvino", precision) in stats
+                else None,
                 "policy_fastest_ms": step_best,
                 "flops": flops,
                 "tt_params": tt.num_parameters(),
@@ -239,10 +246,39 @@ def write_policy_report(result: dict, out: Path, command: str) -> str:
                 f"| `{e['op']}` | {e['ms']:.2f} | {100 * e['share']:.0f} % | {e['calls']:.0f} |" for e in r["profile"]
             ]
             lines.append("")
+    lines += _openvino_lines(result)
     for section in result.get("sections", {}).values():
         lines += section.lines
     lines += _default_precision_lines(result)
     return write_cpu_section(out, "Closed-loop control step latency", "\n".join(lines))
+
+
+def openvino_available() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("openvino", "onnxscript"))
+
+
+def _openvino_lines(result: dict) -> list[str]:
+    """The ATM step with the track transformer on OpenVINO (ANYTRAJ_TT_RUNTIME=openvino), from the same rounds."""
+    rows = [r for r in result["rows"] if r.get("tt_openvino_ms") is not None]
+    if not rows:
+        return []
+    lines = [
+        "### The track transformer on OpenVINO",
+        "",
+        "`ANYTRAJ_TT_RUNTIME=openvino` (models/openvino_predict.py): the track transformer exported to ONNX and run "
+        "by OpenVINO, in the same interleaved rounds as the table above (the policy stays on torch).",
+        "",
+        "| preset | precision | TT, torch (ms) | TT, OpenVINO (ms) | OpenVINO TT + policy step (ms) |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['preset']} | {r['precision']} | {r['track_transformer_ms']:.1f} | {r['tt_openvino_ms']:.1f} | "
+            f"{r['tt_openvino_ms'] + r['policy_ms']:.1f} |"
+        )
+    return [*lines, ""]
 
 
 def _default_precision_lines(result: dict) -> list[str]:
