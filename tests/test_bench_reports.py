@@ -42,7 +42,8 @@ def test_the_policy_report_shows_the_default_precision_per_model(tmp_path, monke
     assert cpu_description() in text and "### Default inference precision" in text
     assert "### Where the small step's time goes (fp32)" in text and "| `aten::" in text
     assert "### Diffusion Policy and ATM-DP" in text and "### The toy policy\n\ntoy line" in text
-    assert "### The track transformer on OpenVINO" in text and result["rows"][0]["tt_openvino_ms"] > 0
+    row = result["rows"][0]
+    assert "### On OpenVINO" in text and row["tt_openvino_ms"] > 0 and row["step_openvino_ms"] > 0
     assert seen[0].presets == ("small",) and seen[0].env_ms > 0
     if cpu_has_native_bf16():
         table = text[text.index("| preset | model | fp32 (ms)") :]

@@ -108,10 +108,20 @@ def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str,
 
     parts = {"tt": track_transformer, "full": policy_full, "step": policy_step}
     timed = {(part, p): as_run(fn, p) for p in precisions for part, fn in parts.items()}
-    if openvino_available():  # ANYTRAJ_TT_RUNTIME=openvino: outside the bf16 weights swap, as ATM calls it
-        from anytraj.models.openvino_predict import openvino_predict
+    if openvino_available():  # ANYTRAJ_INFERENCE_RUNTIME=openvino: outside the bf16 weights swap, as ATM calls it
+        from anytraj.training.openvino_runtime import openvino_function
 
-        timed.update({("tt_openvino", p): partial(openvino_predict(tt, p), images, text, grid) for p in precisions})
+        ov_tt = {p: openvino_function(tt, "predict", tt.predict, p) for p in precisions}
+        timed.update({("tt_openvino", p): partial(ov_tt[p], images, text, grid) for p in precisions})
+
+        def openvino_step(p: str) -> None:  # what ATMPolicy.select_action runs on OpenVINO
+            frame = batch["images"][0, :1]
+            openvino_function(policy, "encode", lambda i, t: policy.encode_frames(i, t, None), p)(frame, frame_tracks)
+            openvino_function(policy, "decode_proprio", policy.decode_actions, p)(
+                encodings, batch["proprio"], window_tracks.contiguous()
+            )
+
+        timed.update({("step_openvino", p): partial(openvino_step, p) for p in precisions})
     stats = interleaved_stats(timed, repeats, probe)
     rows = []
     for precision in precisions:
@@ -134,9 +144,11 @@ def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str,
                 "step_ms": tt_ms + step_ms,
                 "total_ms": tt_ms + step_ms + env_ms,
                 "tt_fastest_ms": tt_best,
-                "tt_openvino_ms": 1e3 * stats["tt_openvino", precision][0]
-                if ("tt_openvino", precision) in stats
-                else None,
+                **{
+                    f"{part}_ms": 1e3 * stats[part, precision][0]
+                    for part in ("tt_openvino", "step_openvino")
+                    if (part, precision) in stats
+                },
                 "policy_fastest_ms": step_best,
                 "flops": flops,
                 "tt_params": tt.num_parameters(),
@@ -260,23 +272,25 @@ def openvino_available() -> bool:
 
 
 def _openvino_lines(result: dict) -> list[str]:
-    """The ATM step with the track transformer on OpenVINO (ANYTRAJ_TT_RUNTIME=openvino), from the same rounds."""
+    """The ATM step on OpenVINO (ANYTRAJ_INFERENCE_RUNTIME=openvino), from the same rounds."""
     rows = [r for r in result["rows"] if r.get("tt_openvino_ms") is not None]
     if not rows:
         return []
     lines = [
-        "### The track transformer on OpenVINO",
+        "### On OpenVINO",
         "",
-        "`ANYTRAJ_TT_RUNTIME=openvino` (models/openvino_predict.py): the track transformer exported to ONNX and run "
-        "by OpenVINO, in the same interleaved rounds as the table above (the policy stays on torch).",
+        "`ANYTRAJ_INFERENCE_RUNTIME=openvino` (training/openvino_runtime.py): the track transformer and the policy "
+        "step's two networks exported to ONNX and run by OpenVINO, timed in the same interleaved rounds as the "
+        "table above.",
         "",
-        "| preset | precision | TT, torch (ms) | TT, OpenVINO (ms) | OpenVINO TT + policy step (ms) |",
-        "|---|---|---:|---:|---:|",
+        "| preset | precision | TT, torch (ms) | TT, OpenVINO (ms) | policy step, torch (ms) | policy step, OpenVINO "
+        "(ms) | TT + policy, OpenVINO (ms) |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['preset']} | {r['precision']} | {r['track_transformer_ms']:.1f} | {r['tt_openvino_ms']:.1f} | "
-            f"{r['tt_openvino_ms'] + r['policy_ms']:.1f} |"
+            f"{r['policy_ms']:.1f} | {r['step_openvino_ms']:.1f} | {r['tt_openvino_ms'] + r['step_openvino_ms']:.1f} |"
         )
     return [*lines, ""]
 

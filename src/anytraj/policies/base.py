@@ -27,6 +27,7 @@ from torch import nn
 
 from anytraj.data.policy_windows import PROPRIO_KEYS, Normalizer, proprio_of
 from anytraj.text.encoder import TextEncoder, TextEncoderConfig
+from anytraj.training.openvino_runtime import inference_runtime
 from anytraj.training.precision import forced_inference_precision, measured_precision, model_key
 
 # nn.Module's own attributes: everything else a policy keeps in its __dict__ is episode state.
@@ -274,8 +275,10 @@ class Policy(nn.Module):
             k: getattr(v, "config", type(v).__name__) for k, v in self.runtime.items() if isinstance(v, nn.Module)
         }
         shapes = {k: np.shape(v) for k, v in sorted(obs.items())}
+        runtime = inference_runtime()  # OpenVINO's choice is its own (the torch runtime's keys as they were)
+        key = model_key(self.config, modules, shapes, *(() if runtime == "torch" else (runtime,)))
         try:
-            choice = measured_precision(type(self).__name__, model_key(self.config, modules, shapes), step)
+            choice = measured_precision(type(self).__name__, key, step)
         finally:
             vars(self).update(state)  # the untouched originals
         self._precision_measured = choice

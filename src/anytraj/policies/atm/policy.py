@@ -26,6 +26,7 @@ from anytraj.policies.base import Policy, PolicyNeeds, TrainingData
 from anytraj.policies.common.configuration_track_policy import TrackPolicyConfig
 from anytraj.policies.common.modeling_track_policy import TrackPolicy
 from anytraj.training.bf16_inference import inference_autocast
+from anytraj.training.openvino_runtime import inference_runtime, openvino_function
 
 TRACK_MODEL_DIR = "track_transformer"
 NUM_POINTS = 32  # the fixed grid per view (paper)
@@ -121,8 +122,9 @@ class ATMPolicy(TrackPolicy, Policy):
         self.last_tracks = raw_tracks
         was_training = self.training
         self.eval()
+        openvino = inference_runtime() == "openvino"  # the two networks below on OpenVINO, the glue on torch
         try:
-            with inference_autocast(self.precision, self):
+            with inference_autocast("fp32" if openvino else self.precision, self):
                 frame = {
                     "images": torch.from_numpy(images.transpose(0, 3, 1, 2))[None, None],  # (1, 1, V, 3, H, W)
                     "tracks": torch.from_numpy(raw_tracks)[None, None],  # (1, 1, V, K, H_track, 2)
@@ -131,16 +133,38 @@ class ATMPolicy(TrackPolicy, Policy):
                 text = (
                     self.text_token(torch.from_numpy(self._text)[None]) if self.config.bc_mode else None
                 )  # (1, 1, Ds)
-                encoding = self.encode_frames(frame["images"][:, 0], tracks, text)  # (1, Dt)
+                encode, decode = self.encode_frames, self.decode_actions
+                if openvino:
+                    encode, decode = self._openvino_step()
+                encoding = encode(frame["images"][:, 0], tracks, text)  # (1, Dt)
                 self._history.append((encoding, torch.from_numpy(self.proprio(obs))[None], tracks))
                 window = [torch.stack(parts, dim=1) for parts in zip(*self._history, strict=True)]
                 frames, proprio, window_tracks = window  # (1, T, Dt), (1, T, P), (1, T, V, K, L, 2)
                 proprio = proprio if self.config.use_proprio else None
-                actions = self.decode_actions(frames, proprio, window_tracks)  # (1, T, A)
+                actions = decode(frames, proprio, window_tracks)  # (1, T, A)
         finally:
             self.train(was_training)
         action = self.action_norm.unnormalize(actions[0, -1].float().numpy())
         return np.clip(action, -1.0, 1.0)
+
+    def _openvino_step(self) -> tuple[Callable[..., torch.Tensor], Callable[..., torch.Tensor]]:
+        """encode_frames and decode_actions as OpenVINO runs them (ANYTRAJ_INFERENCE_RUNTIME=openvino), in this
+        policy's precision; the optional text and proprio inputs fixed by the config, as the exporter needs."""
+        p = self.precision
+
+        def encode(images: torch.Tensor, tracks: torch.Tensor, text: torch.Tensor | None) -> torch.Tensor:
+            if text is None:
+                return openvino_function(self, "encode", lambda i, t: self.encode_frames(i, t, None), p)(images, tracks)
+            return openvino_function(self, "encode_text", self.encode_frames, p)(images, tracks, text)
+
+        def decode(frames: torch.Tensor, proprio: torch.Tensor | None, tracks: torch.Tensor) -> torch.Tensor:
+            if proprio is None:
+                return openvino_function(self, "decode", lambda f, t: self.decode_actions(f, None, t), p)(
+                    frames, tracks
+                )
+            return openvino_function(self, "decode_proprio", self.decode_actions, p)(frames, proprio, tracks)
+
+        return encode, decode
 
     def extras(self) -> dict[str, np.ndarray]:
         """{"tracks": (V, K, horizon, 2)}: the future predicted for the newest frame's grid (ATM only)."""

@@ -14,9 +14,9 @@ import torch
 from tqdm.auto import tqdm
 
 from anytraj.data.format import Dataset
-from anytraj.models.openvino_predict import openvino_predict, tt_runtime
 from anytraj.tracking.sampling import fixed_policy_grid
 from anytraj.training.bf16_inference import compiled, inference_autocast
+from anytraj.training.openvino_runtime import inference_runtime, openvino_function
 from anytraj.training.precision import measured_precision, model_key
 
 
@@ -36,12 +36,14 @@ def predict_grid_tracks(
     grid = torch.from_numpy(fixed_policy_grid(num_points).astype(np.float32))  # (K, 2)
     text = torch.from_numpy(np.asarray(text_emb, dtype=np.float32))
 
-    runtime = tt_runtime()  # "openvino": exported and run by OpenVINO (models/openvino_predict.py)
+    runtime = inference_runtime()  # "openvino": exported and run by OpenVINO (training/openvino_runtime.py)
 
     def predict(p: str, chunk: torch.Tensor) -> torch.Tensor:
         B = len(chunk)
         if runtime == "openvino":
-            return openvino_predict(model, p)(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
+            return openvino_function(model, "predict", model.predict, p)(
+                chunk, text.expand(B, -1), grid.expand(B, -1, -1)
+            )
         with inference_autocast(p, model):
             return compiled(model, "predict")(chunk, text.expand(B, -1), grid.expand(B, -1, -1))
 

@@ -1,6 +1,6 @@
-"""The track transformer's opt-in OpenVINO runtime (ANYTRAJ_TT_RUNTIME=openvino): the tracks torch predicts,
-in fp32 to float rounding and in bf16 as closely as torch's own bf16; exported again after a weight changes;
-used by `predict_grid_tracks` (what ATM's policies and track caches call) only when asked for."""
+"""The opt-in OpenVINO runtime (ANYTRAJ_INFERENCE_RUNTIME=openvino): the track transformer's tracks and an ATM
+policy's actions as torch computes them, in fp32 to float rounding and in bf16 about as closely as torch's own
+bf16; exported again after a weight changes and not otherwise; used only when asked for."""
 
 from __future__ import annotations
 
@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 import torch
 
+from anytraj import load_policy
+from anytraj.envs import make
 from anytraj.models.configuration_track_transformer import TrackTransformerConfig
 from anytraj.models.modeling_track_transformer import TrackTransformer
-from anytraj.models.openvino_predict import RUNTIME_ENV, exports, openvino_predict, tt_runtime
 from anytraj.policies.atm.track_cache import predict_grid_tracks
 from anytraj.training.bf16_inference import inference_autocast
+from anytraj.training.openvino_runtime import RUNTIME_ENV, exports, inference_runtime, openvino_function
 
 pytest.importorskip("openvino")
 
@@ -36,20 +38,22 @@ def test_openvino_gives_torchs_tracks_and_follows_changed_weights():
     model, inputs = _model(), _inputs()
     exact = model.predict(*inputs)
     assert not torch.allclose(exact[:, :, 1:], inputs[2][:, :, None].expand_as(exact[:, :, 1:]))
-    torch.testing.assert_close(openvino_predict(model, "fp32")(*inputs), exact, atol=1e-5, rtol=1e-5)
+    predict = {p: openvino_function(model, "predict", model.predict, p) for p in ("fp32", "bf16")}
+    torch.testing.assert_close(predict["fp32"](*inputs), exact, atol=1e-5, rtol=1e-5)
     with inference_autocast("bf16", model):
         torch_bf16 = model.predict(*inputs).float()
-    bf16 = openvino_predict(model, "bf16")(*inputs)
+    bf16 = predict["bf16"](*inputs)
     assert (bf16 - exact).abs().mean() <= 3 * (torch_bf16 - exact).abs().mean() + 1e-4
-    assert exports(model) == 2  # fp32 and bf16 at this batch
+    made = exports()
+    for _ in range(3):  # alternating functions and precisions reuse their exports
+        predict["fp32"](*inputs), predict["bf16"](*inputs)
+    assert exports() == made and exports(model) == 2
     with torch.no_grad():  # what an optimizer step or a load does: the export must not be reused
         model.track_head.weight.mul_(-1.0)
-    torch.testing.assert_close(openvino_predict(model, "fp32")(*inputs), model.predict(*inputs), atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(
-        openvino_predict(model, "fp32")(*_inputs(2)), model.predict(*_inputs(2)), atol=1e-5, rtol=1e-5
-    )  # fmt: skip  (another batch size: another export)
+    torch.testing.assert_close(predict["fp32"](*inputs), model.predict(*inputs), atol=1e-5, rtol=1e-5)
+    assert exports() == made + 1 and exports(model) == 1  # the stale ones dropped
     with pytest.raises(ValueError, match="precision must be one of"):
-        openvino_predict(model, "fp16")
+        openvino_function(model, "predict", model.predict, "fp16")
 
 
 def test_predict_grid_tracks_runs_openvino_only_when_asked(monkeypatch):
@@ -58,11 +62,36 @@ def test_predict_grid_tracks_runs_openvino_only_when_asked(monkeypatch):
     text = np.random.default_rng(1).standard_normal(16).astype(np.float32)
     monkeypatch.delenv(RUNTIME_ENV, raising=False)
     reference = predict_grid_tracks(model, frames, text, num_points=4, batch_size=2, precision="fp32")
-    assert tt_runtime() == "torch" and exports(model) == 0
+    assert inference_runtime() == "torch" and exports(model) == 0
     monkeypatch.setenv(RUNTIME_ENV, "openvino")
     tracks = predict_grid_tracks(model, frames, text, num_points=4, batch_size=2, precision="fp32")
-    assert exports(model) == 2  # exported once per batch shape (2, then the last frame's 1), then reused
+    assert exports(model) == 2  # once per batch shape (2, then the last frame's 1), then reused
     np.testing.assert_allclose(tracks, reference, atol=1e-5)
     monkeypatch.setenv(RUNTIME_ENV, "onnx")
-    with pytest.raises(ValueError, match="ANYTRAJ_TT_RUNTIME must be one of"):
+    with pytest.raises(ValueError, match="ANYTRAJ_INFERENCE_RUNTIME must be one of"):
         predict_grid_tracks(model, frames, text, num_points=4)
+
+
+@pytest.mark.parametrize("kind", ["atm", "bc"])
+def test_a_policy_acts_on_openvino_as_on_torch(tiny_policies, monkeypatch, kind):
+    """A whole episode (its window filling up, BC's text token) in fp32: the same actions to float rounding."""
+
+    def episode() -> np.ndarray:
+        policy = load_policy(tiny_policies[kind])
+        policy.precision = "fp32"
+        env = make("metaworld", "reach", image_size=64)
+        policy.reset(env.instruction)
+        obs, _ = env.reset(seed=4)
+        actions = []
+        for _ in range(5):
+            actions.append(policy.select_action(obs))
+            obs, *_ = env.step(actions[-1])
+        env.close()
+        return np.stack(actions)
+
+    monkeypatch.delenv(RUNTIME_ENV, raising=False)
+    reference = episode()
+    monkeypatch.setenv(RUNTIME_ENV, "openvino")
+    before = exports()
+    np.testing.assert_allclose(episode(), reference, atol=1e-4)
+    assert exports() > before  # it did run on OpenVINO
