@@ -14,6 +14,10 @@ if not os.environ.get("ANYTRAJ_CACHE_DIR"):
     os.environ["ANYTRAJ_CACHE_DIR"] = tempfile.mkdtemp(prefix="anytraj-test-cache-")
     atexit.register(shutil.rmtree, os.environ["ANYTRAJ_CACHE_DIR"], True)
 
+# anytraj before torch, as the CLI imports them: MKL's kernels are chosen when torch loads (anytraj/mkl_vendor.py)
+import anytraj  # noqa: F401
+
+# isort: split
 import pytest
 import torch
 

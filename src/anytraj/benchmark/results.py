@@ -163,6 +163,7 @@ def _stage_summaries(store: ResultsStore, planned: dict[str, str], used: set[str
 
 
 def software_versions() -> dict[str, str]:
+    from anytraj import mkl_vendor
     from anytraj.training.precision import inference_precision
 
     versions = {
@@ -170,6 +171,7 @@ def software_versions() -> dict[str, str]:
         "platform": platform.platform(),
         "cpu": _cpu_model(),
         "inference_precision": inference_precision(),
+        "mkl_avx512_on_amd": mkl_vendor.status(),
     }
     for package in ("anytraj", "torch", "mujoco", "metaworld", "numpy", "h5py", "transformers"):
         try:

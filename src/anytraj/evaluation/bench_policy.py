@@ -122,6 +122,12 @@ def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str,
             )
 
         timed.update({("step_openvino", p): partial(openvino_step, p) for p in precisions})
+
+        def openvino_atm_step(p: str) -> None:  # both back to back, as one select_action on OpenVINO runs them
+            ov_tt[p](images, text, grid)
+            openvino_step(p)
+
+        timed.update({("atm_step_openvino", p): partial(openvino_atm_step, p) for p in precisions})
     stats = interleaved_stats(timed, repeats, probe)
     rows = []
     for precision in precisions:
@@ -146,9 +152,14 @@ def _bench_preset(name: str, repeats: int, env_ms: float, precisions: tuple[str,
                 "tt_fastest_ms": tt_best,
                 **{
                     f"{part}_ms": 1e3 * stats[part, precision][0]
-                    for part in ("tt_openvino", "step_openvino")
+                    for part in ("tt_openvino", "step_openvino", "atm_step_openvino")
                     if (part, precision) in stats
                 },
+                **(
+                    {"tt_openvino_fastest_ms": 1e3 * stats["tt_openvino", precision][1]}
+                    if ("tt_openvino", precision) in stats
+                    else {}
+                ),
                 "policy_fastest_ms": step_best,
                 "flops": flops,
                 "tt_params": tt.num_parameters(),
@@ -163,11 +174,13 @@ def _with_peak_shares(row: dict, peaks: dict[str, float]) -> dict:
     """The row with the TT's and the policy step's FLOP/s as fractions of this run's matmul peak (fastest call
     against fastest matmul: a slow phase of the host counts against neither)."""
     peak, flops = peaks[row["precision"]], row["flops"]
-    return {
-        **row,
+    shares = {
         "tt_peak_share": flops["track_transformer"] / (row["tt_fastest_ms"] / 1e3) / peak,
         "policy_peak_share": flops["policy_incremental"] / (row["policy_fastest_ms"] / 1e3) / peak,
     }
+    if "tt_openvino_fastest_ms" in row:
+        shares["tt_openvino_peak_share"] = flops["track_transformer"] / (row["tt_openvino_fastest_ms"] / 1e3) / peak
+    return {**row, **shares}
 
 
 def _profile(step, precision: str, modules: tuple, repeats: int, top: int = 10) -> list[dict]:
@@ -281,16 +294,18 @@ def _openvino_lines(result: dict) -> list[str]:
         "",
         "`ANYTRAJ_INFERENCE_RUNTIME=openvino` (training/openvino_runtime.py): the track transformer and the policy "
         "step's two networks exported to ONNX and run by OpenVINO, timed in the same interleaved rounds as the "
-        "table above.",
+        "table above (medians; the share as above, fastest call against fastest matmul). 'ATM step' = the two "
+        "back to back in one timed call, as `select_action` runs them.",
         "",
-        "| preset | precision | TT, torch (ms) | TT, OpenVINO (ms) | policy step, torch (ms) | policy step, OpenVINO "
-        "(ms) | TT + policy, OpenVINO (ms) |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| preset | precision | TT, torch (ms) | TT, OpenVINO (ms) | TT share, OpenVINO | policy step, torch (ms) "
+        "| policy step, OpenVINO (ms) | ATM step, OpenVINO (ms) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['preset']} | {r['precision']} | {r['track_transformer_ms']:.1f} | {r['tt_openvino_ms']:.1f} | "
-            f"{r['policy_ms']:.1f} | {r['step_openvino_ms']:.1f} | {r['tt_openvino_ms'] + r['step_openvino_ms']:.1f} |"
+            f"{100 * r['tt_openvino_peak_share']:.0f} % | {r['policy_ms']:.1f} | {r['step_openvino_ms']:.1f} | "
+            f"{r['atm_step_openvino_ms']:.1f} |"
         )
     return [*lines, ""]
 

@@ -57,12 +57,15 @@ class PeakProbe:
 def cpu_description() -> str:
     """The CPU model, its widest vector unit and whether it computes bf16 natively: what decides which
     precision is faster. The reports keep one section per description, so CPUs never share a table."""
+    from anytraj import mkl_vendor
     from anytraj.training.precision import cpu_has_native_bf16, cpu_info
 
     model, flags = cpu_info()
     isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
     bf16 = "native bf16" if cpu_has_native_bf16() else "no native bf16"
-    return f"{model or platform.processor() or 'unknown CPU'} ({isa}, {bf16})"
+    # MKL's AVX-512 kernels on an AMD CPU (anytraj/mkl_vendor.py) double its fp32 matmuls: their own section
+    mkl = ", MKL's AVX-512 kernels" if mkl_vendor.status().startswith("on") else ""
+    return f"{model or platform.processor() or 'unknown CPU'} ({isa}, {bf16}{mkl})"
 
 
 SECTION_PREFIX = "## On "
