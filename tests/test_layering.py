@@ -20,6 +20,7 @@ PACKAGE = SRC / "anytraj"
 # their own rollout frames with it (`Policy.video_frame`), so it sits at 2.
 LAYERS: dict[str, int] = {
     "argtypes": 0,
+    "mkl_vendor": 0,
     "atomic": 0,
     "config_io": 0,
     "workers": 0,

@@ -4,6 +4,10 @@ bf16; exported again after a weight changes and not otherwise; used only when as
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -17,6 +21,12 @@ from anytraj.training.bf16_inference import inference_autocast
 from anytraj.training.openvino_runtime import RUNTIME_ENV, exports, inference_runtime, openvino_function
 
 pytest.importorskip("openvino")
+
+# These cases run in a process of their own (test_the_cases_in_their_own_process, below): in the full suite, a
+# later test that trains with the prefetch thread segfaulted after them in the same process (in a futex wait;
+# neither alone crashes, nor the bench test that runs OpenVINO earlier; the cause is not found yet).
+INNER = "ANYTRAJ_OPENVINO_TESTS_INNER"
+inner_only = pytest.mark.skipif(os.environ.get(INNER) != "1", reason="run by test_the_cases_in_their_own_process")
 
 TINY = dict(image_size=32, patch_size=8, num_points=4, horizon=8, track_patch_size=4, dim=32, depth=2, heads=2,
             text_dim=16)  # fmt: skip
@@ -34,6 +44,7 @@ def _inputs(B: int = 3) -> tuple[torch.Tensor, ...]:
     return torch.rand(B, 3, 32, 32, generator=g), torch.randn(B, 16, generator=g), torch.rand(B, 4, 2, generator=g)
 
 
+@inner_only
 def test_openvino_gives_torchs_tracks_and_follows_changed_weights():
     model, inputs = _model(), _inputs()
     exact = model.predict(*inputs)
@@ -56,6 +67,7 @@ def test_openvino_gives_torchs_tracks_and_follows_changed_weights():
         openvino_function(model, "predict", model.predict, "fp16")
 
 
+@inner_only
 def test_predict_grid_tracks_runs_openvino_only_when_asked(monkeypatch):
     model = _model()
     frames = (np.random.default_rng(0).random((5, 32, 32, 3)) * 255).astype(np.uint8)
@@ -72,6 +84,7 @@ def test_predict_grid_tracks_runs_openvino_only_when_asked(monkeypatch):
         predict_grid_tracks(model, frames, text, num_points=4)
 
 
+@inner_only
 @pytest.mark.parametrize("kind", ["atm", "bc"])
 def test_a_policy_acts_on_openvino_as_on_torch(tiny_policies, monkeypatch, kind):
     """A whole episode (its window filling up, BC's text token) in fp32: the same actions to float rounding."""
@@ -95,3 +108,11 @@ def test_a_policy_acts_on_openvino_as_on_torch(tiny_policies, monkeypatch, kind)
     before = exports()
     np.testing.assert_allclose(episode(), reference, atol=1e-4)
     assert exports() > before  # it did run on OpenVINO
+
+
+@pytest.mark.skipif(os.environ.get(INNER) == "1", reason="the outer run")
+def test_the_cases_in_their_own_process():
+    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__],
+                         env={**os.environ, INNER: "1"}, capture_output=True, text=True, timeout=1200)  # fmt: skip
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
+    assert "4 passed" in out.stdout, out.stdout[-2000:]

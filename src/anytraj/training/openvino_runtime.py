@@ -13,6 +13,10 @@ by OpenVINO for the CPU with the inference precision as its INFERENCE_PRECISION_
 weight changes (an optimizer step, a load). Its fp32 is OpenVINO's, not torch's: the same outputs to ~1e-6,
 not bit for bit, so the benchmark's protocol keeps the default runtime, "torch" (unset the variable, or set
 it to "torch", to switch OpenVINO off).
+
+Known issue: in the test suite, a test that trained with the prefetch thread segfaulted after the OpenVINO
+cases had run in the same process (neither alone crashes; cause not found), so those cases run in a process
+of their own. Use the runtime for evaluation and serving, not in a process that trains afterwards.
 """
 
 from __future__ import annotations
