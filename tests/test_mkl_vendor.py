@@ -29,18 +29,20 @@ def _run(code: str, **env: str) -> list[str]:
 
 def test_the_override_applies_where_it_should_and_matmuls_stay_exact(tmp_path):
     vendor, flags = mkl_vendor._cpu()
-    status, error = _run(CHECK, ANYTRAJ_CACHE_DIR=str(tmp_path))
+    status, error = _run(CHECK, ANYTRAJ_CACHE_DIR=str(tmp_path), ANYTRAJ_MKL_AVX512="1")
     if vendor == "AuthenticAMD" and "avx512f" in flags:
         assert status.startswith("on (") and (tmp_path / "native" / mkl_vendor.LIBRARY).exists(), status
     else:
         assert status.startswith("not needed"), status
     assert float(error) < 1e-3  # fp32 sums of 700 products of unit normals: ~1e-5; a wrong kernel is far off
     off, error_off = _run(CHECK, ANYTRAJ_CACHE_DIR=str(tmp_path), ANYTRAJ_MKL_AVX512="0")
-    assert off == "off (ANYTRAJ_MKL_AVX512=0)" and float(error_off) < 1e-3
-    late = _run("import torch, anytraj; from anytraj import mkl_vendor; print(mkl_vendor.status())")
+    assert off == "off (opt-in: ANYTRAJ_MKL_AVX512=1)" and float(error_off) < 1e-3
+    code = "import torch, anytraj; from anytraj import mkl_vendor; print(mkl_vendor.status())"
+    late = _run(code, ANYTRAJ_MKL_AVX512="1")
     assert late[0].startswith("off (torch was imported before anytraj") or late[0].startswith("not needed")
 
 
 def test_this_test_process_chose_as_the_cli_does():
-    """conftest imports anytraj before torch, so in-process runs compute as the CLI's subprocesses do."""
+    """conftest imports anytraj before torch, so in-process runs compute as the CLI's subprocesses do (with the
+    override asked for or not)."""
     assert not mkl_vendor.status().startswith("off (torch was imported"), mkl_vendor.status()

@@ -506,6 +506,7 @@ def test_sigkill_at_a_random_moment_resumes_bit_identically(tmp_path, trial):
     script = textwrap.dedent(f"""
         import sys, time
         sys.path.insert(0, {str(Path(__file__).parent)!r})
+        import anytraj  # before torch (test_training imports it), as conftest does: the same MKL kernels
         from test_training import ToyDataset, base_config, fresh_model
         from anytraj.training import train
         cfg = base_config({str(cut)!r}, save_every_steps=5)

@@ -5,7 +5,7 @@ import os
 # Headless rendering by default; must be set before MuJoCo is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-# MKL's AVX-512 kernels on AMD CPUs (2x faster fp32 matmuls there); must run before torch is first imported.
+# MKL's AVX-512 kernels on AMD CPUs (2x faster fp32 matmuls there), opt-in; must run before torch is imported.
 from anytraj import mkl_vendor
 
 mkl_vendor.enable()

@@ -1,4 +1,4 @@
-"""MKL's AVX-512 kernels on AMD CPUs, turned on when anytraj is imported (before torch).
+"""MKL's AVX-512 kernels on AMD CPUs, opt-in (ANYTRAJ_MKL_AVX512=1), turned on when anytraj is imported.
 
 torch's CPU wheel computes fp32 matmuls (every Linear's forward and backward) in Intel MKL, which takes its
 AVX-512 code path only on a CPU it identifies as Intel: on an AMD EPYC with AVX-512 (Zen 4) it runs its AVX2
@@ -7,11 +7,13 @@ with this module; oneDNN's fp32 linear reaches 344, OpenVINO's 357, so the AVX2 
 its `mkl_serv_intel_cpu_true()`; a library of one function answering 1, loaded with RTLD_GLOBAL before torch
 loads MKL, is found first. Its effect on training: docs/benchmarks/training.md.
 
-It applies when the CPU is AMD with AVX-512, torch is not imported yet (import anytraj first), a C compiler
-(`cc`) can build the library once into the cache folder (ANYTRAJ_CACHE_DIR, default ~/.cache/anytraj), and
-ANYTRAJ_MKL_AVX512 is not "0" (set it to "0" to keep MKL's own choice). `status()` says what happened; results
-record it. fp32 results then differ from MKL's AVX2 path at rounding level (another kernel), as they differ
-between any two CPU kinds: a comparison's runs come from one setting, as from one kind of CPU.
+It applies when ANYTRAJ_MKL_AVX512=1, the CPU is AMD with AVX-512, torch is not imported yet (import anytraj
+first: loaded after torch, the override has no effect), and a C compiler (`cc`) can build the library once into
+the cache folder (ANYTRAJ_CACHE_DIR, default ~/.cache/anytraj). `status()` says what happened; results record
+it. fp32 results then differ from MKL's AVX2 path at rounding level (another kernel), as they differ between
+any two CPU kinds: a comparison's runs come from one setting, as from one kind of CPU. Opt-in because the
+setting follows the import order (a script that imports torch first computes differently from the CLI) and
+because a full test run with it on ended killed for memory (22 GB; not yet explained): both to settle first.
 
 Layer 0: imports nothing from anytraj, and nothing that loads torch.
 """
@@ -47,8 +49,8 @@ def enable() -> str:
 
 
 def _why_not() -> str | None:
-    if os.environ.get(SWITCH_ENV, "1") == "0":
-        return f"off ({SWITCH_ENV}=0)"
+    if os.environ.get(SWITCH_ENV, "0") != "1":
+        return f"off (opt-in: {SWITCH_ENV}=1)"
     vendor, flags = _cpu()
     if vendor != "AuthenticAMD" or "avx512f" not in flags:
         return "not needed (MKL picks its own kernels on this CPU)"
