@@ -42,7 +42,9 @@ test: $(STAMP) $(LIBERO_STAMP)
 	$(BIN)/ruff check src tests
 	$(BIN)/ruff format --check src tests
 	$(MAKE) --no-print-directory docs SITE=build/site
-	ANYTRAJ_REQUIRE_LIBERO=1 $(BIN)/pytest -q
+	# Two malloc arenas: with torch's, OpenMP's, TBB's and the renderers' threads glibc keeps up to 16, and the
+	# suite's one process held 22 GB by its end (killed for memory on a 24 GiB machine).
+	MALLOC_ARENA_MAX=2 ANYTRAJ_REQUIRE_LIBERO=1 $(BIN)/pytest -q
 
 # The unit tests only (no end-to-end run marked `e2e`): the quick loop while editing, a few minutes.
 test-fast: $(STAMP)

@@ -54,6 +54,20 @@ def tiny_tracks(tiny_dataset) -> str:
     )
 
 
+@pytest.fixture(autouse=True, scope="module")
+def memory_given_back_after_each_module():
+    """The suite runs in one process for ~25 minutes: after each module, collect its cycles and hand freed heap
+    back to the system (glibc keeps it otherwise), so that the process does not grow past the machine."""
+    yield
+    import contextlib
+    import ctypes
+    import gc
+
+    gc.collect()
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: nothing to trim
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
 @pytest.fixture(autouse=True)
 def torch_threads_are_left_alone():
     """No library call may change torch's process-wide thread count without restoring it (a test that
