@@ -87,15 +87,19 @@ def _library() -> Path:
     return path
 
 
-def _cpu() -> tuple[str, frozenset[str]]:
-    vendor, flags = "", frozenset()
+def cpu_fields() -> dict[str, str]:
+    """/proc/cpuinfo's fields of the first CPU ("model name", "vendor_id", "flags", ...); {} where unreadable.
+    (Here, at layer 0, since this module must read them before torch loads; training/precision.py reads them too.)"""
+    fields: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             key, _, value = line.partition(":")
-            if key.strip() == "vendor_id" and not vendor:
-                vendor = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = frozenset(value.split())
+            fields.setdefault(key.strip(), value.strip())
     except OSError:
         pass
-    return vendor, flags
+    return fields
+
+
+def _cpu() -> tuple[str, frozenset[str]]:
+    fields = cpu_fields()
+    return fields.get("vendor_id", ""), frozenset(fields.get("flags", "").split())

@@ -152,17 +152,10 @@ def cpu_has_native_bf16() -> bool:
 @functools.cache
 def cpu_info() -> tuple[str, frozenset[str]]:
     """(the CPU's model name, its instruction-set flags) from /proc/cpuinfo; ("", empty) where it is unreadable."""
-    model, flags = "", frozenset()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and not model:
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = frozenset(value.split())
-    except OSError:
-        pass
-    return model, flags
+    from anytraj.mkl_vendor import cpu_fields
+
+    fields = cpu_fields()
+    return fields.get("model name", ""), frozenset(fields.get("flags", "").split())
 
 
 def inference_precision() -> str:
