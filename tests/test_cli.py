@@ -138,3 +138,31 @@ def test_a_missing_libero_install_stops_the_benchmark_before_it_writes(tmp_path,
     out = tmp_path / "run"
     assert main(["benchmark", "--env", "libero", "--suite", "libero_goal", "--out", str(out)]) == 2
     assert "LIBERO" in capsys.readouterr().err and not out.exists()
+
+
+def test_sigterm_stops_a_background_training_like_ctrl_c(tiny_dataset, tiny_tracks, tmp_path):
+    """A run started with `nohup ... &` ignores SIGINT; `kill PID` must still leave a resume point."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "anytraj.cli", "train-tracks", tiny_dataset, "--out", str(out),
+               "--max-steps", "100000", "--batch-size", "2", "--set", "dim=32", "--set", "depth=1",
+               "--set", "heads=2", "--no-tensorboard", "--quiet", "--precision", "fp32"]  # fmt: skip
+    proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while not (out / "metrics.jsonl").is_file() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)  # the first logged step: the loop is running
+        assert proc.poll() is None, proc.stderr.read()
+        proc.send_signal(signal.SIGINT)  # ignored, as in a background job
+        time.sleep(0.5)
+        assert proc.poll() is None
+        proc.terminate()
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted; run the same command again to resume" in err and "Traceback" not in err
+    assert (out / "resume" / "training_state.pt").is_file()

@@ -10,7 +10,9 @@ import-lerobot, import-libero); common.py holds the flags they share.
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 
 from anytraj.cli import bench, benchmark, data, evaluate, interop, serve, train
 from anytraj.cli.common import Parser
@@ -42,10 +44,21 @@ def build_parser() -> Parser:
     return parser
 
 
+def _terminate_as_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # `kill PID` stops like Ctrl-C: training keeps a resume point, workers end
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     args.argv = argv  # for the reports that record the command (see common.command_line)
+    # A run started in the background (`nohup anytraj ... &`) ignores SIGINT, so SIGTERM is how it is stopped;
+    # only where no one else handles it (an embedding program's handler is kept).
+    own_sigterm = threading.current_thread() is threading.main_thread() and (
+        signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    )
+    if own_sigterm:
+        signal.signal(signal.SIGTERM, _terminate_as_interrupt)
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileExistsError, FileNotFoundError) as error:
@@ -59,3 +72,6 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.close()
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes
         return 141
+    finally:
+        if own_sigterm:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
