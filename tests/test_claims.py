@@ -139,3 +139,8 @@ def test_the_benchmark_on_ray_makes_the_local_backends_entries(tiny_dataset, tin
     again = bench("ray", "ray")  # every entry stored: nothing left for a task, nothing made again
     assert again["methods"] == local["methods"]
     assert all(s["skipped"] for s in again["stages"])
+    # --device cuda: each training task asks for a GPU, which this instance lacks: refused by the stage's name
+    cfg = benchmark_config("tiny", methods=["atm"], seeds=1, dataset=tiny_dataset, labeled_per_task=1,
+                           results=str(tmp_path / "gpu" / "results"), workers=2)  # fmt: skip
+    with pytest.raises(ValueError, match=r"track_transformer asks for num_gpus=1, and the Ray cluster has GPU 0"):
+        run_benchmark(cfg, tmp_path / "gpu" / "run", progress=False, backend="ray", device="cuda")

@@ -166,3 +166,13 @@ def test_sigterm_stops_a_background_training_like_ctrl_c(tiny_dataset, tiny_trac
     assert proc.returncode == 130, err
     assert "interrupted; run the same command again to resume" in err and "Traceback" not in err
     assert (out / "resume" / "training_state.pt").is_file()
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has a CUDA device")
+def test_benchmark_on_cuda_without_one_fails_before_it_writes(tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["benchmark", "--preset", "tiny", "--dataset", tiny_dataset, "--methods", "bc", "--out", str(out),
+            "--device", "cuda"]  # fmt: skip
+    assert main(argv) == 2
+    assert "device 'cuda': torch sees no CUDA device on this machine" in capsys.readouterr().err
+    assert not out.exists()

@@ -246,6 +246,7 @@ def test_training_reduces_loss_and_writes_loadable_checkpoints(tmp_path):
         assert config["model_type"] == "toy_mlp" and config["model_config"] == asdict(model.config)
         assert config["norm"] == {"mean": [0.5]}  # the caller's extra
         assert config["training"]["config"] == cfg.to_dict()
+        assert config["training"]["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
         assert strict_json((folder / "config.json").read_text()) == config  # plain JSON
     best_config = load_checkpoint(result.best_path)[1]
     assert best_config["training"]["valid_metrics"]["loss"] == min(valid_loss)
@@ -257,6 +258,27 @@ def test_training_reduces_loss_and_writes_loadable_checkpoints(tmp_path):
     lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line) for line in lines] == result.history
     assert not [p for p in (tmp_path / "run").iterdir() if ".tmp-" in p.name or p.name.endswith(".old")]
+
+
+def test_the_training_device_follows_the_config_then_the_environment(monkeypatch):
+    from anytraj.training.distributed import DEVICE_ENV, pick_device, pinned_device
+
+    monkeypatch.delenv(DEVICE_ENV, raising=False)
+    with pinned_device("cpu"):
+        assert os.environ[DEVICE_ENV] == "cpu" and pick_device(None, DistEnv()).type == "cpu"
+    assert DEVICE_ENV not in os.environ  # given back
+    with pytest.raises(ValueError, match="device must be one of"), pinned_device("tpu"):
+        pass
+    monkeypatch.setenv(DEVICE_ENV, "gpu")
+    with pytest.raises(ValueError, match=f"{DEVICE_ENV}='gpu': not a torch device"):
+        pick_device(None, DistEnv())
+    assert pick_device("cpu", DistEnv()).type == "cpu"  # the config's own device wins
+    if not torch.cuda.is_available():
+        monkeypatch.setenv(DEVICE_ENV, "cuda")
+        with pytest.raises(ValueError, match=f"{DEVICE_ENV}='cuda': torch sees no CUDA device"):
+            pick_device(None, DistEnv())
+        with pytest.raises(ValueError, match=r"TrainConfig\.device='cuda:1': torch sees no CUDA device"):
+            pick_device("cuda:1", DistEnv())
 
 
 def test_checkpoints_never_unpickle(tmp_path, monkeypatch):

@@ -251,10 +251,12 @@ def map_graph(
     workers: int = 1,
     ray_address: str | None = None,
     resources: list[dict[str, float]] | None = None,
+    names: list[str] | None = None,
 ) -> Iterator[tuple[int, Any]]:
     """(i, fn(*jobs[i])) for every job, each a Ray task that starts once the jobs `after[i]` (indices) have
     finished, at most `workers` in flight, yielded in the order they finish; the first error a job raises is
-    raised here. `resources[i]`: the Ray resources job i asks for (default {"num_cpus": 1}; e.g. "num_gpus").
+    raised here. `resources[i]`: the Ray resources job i asks for (default {"num_cpus": 1}; e.g. "num_gpus");
+    `names[i]`: what an error calls job i (default "job i").
     Where the cluster is started for the call (no `ray_address`), it has `workers` CPUs. As `map_unordered`'s
     Ray backend otherwise: the tasks end when the iteration does."""
     check_backend("ray", workers, ray_address)
@@ -266,7 +268,8 @@ def map_graph(
     resources = resources or [{} for _ in jobs]
     waiting, finished, running = set(range(len(jobs))), set(), {}
     with _ray_session(workers, ray_address) as (ray, pending):
-        _check_feasible(ray.cluster_resources(), [{"num_cpus": 1, **r} for r in resources])
+        asked = [{"num_cpus": 1, **r} for r in resources]
+        _check_feasible(ray.cluster_resources(), asked, names or [f"job {i}" for i in range(len(jobs))])
         task = ray.remote(_ray_task)
 
         def submit() -> None:
@@ -291,15 +294,16 @@ def map_graph(
             yield index, result
 
 
-def _check_feasible(cluster: dict[str, float], asked: list[dict[str, float]]) -> None:
+def _check_feasible(cluster: dict[str, float], asked: list[dict[str, float]], jobs: list[str]) -> None:
     """A job asking for more of a resource than the whole cluster has would wait forever: refuse it by name."""
     names = {"num_cpus": "CPU", "num_gpus": "GPU"}
-    for i, resources in enumerate(asked):
+    for job, resources in zip(jobs, asked, strict=True):
         for option, amount in resources.items():
-            have = cluster.get(names.get(option, option), 0.0)
+            resource = names.get(option, option)
+            have = cluster.get(resource, 0.0)
             if amount > have:
                 raise ValueError(
-                    f"job {i} asks for {option}={amount}, and the Ray cluster has {have}: it would never start"
+                    f"{job} asks for {option}={amount}, and the Ray cluster has {resource} {have}: it would never start"
                 )
 
 

@@ -58,6 +58,7 @@ from anytraj.benchmark.stages import StageRunner, fingerprint
 from anytraj.benchmark.store import MAX_STORED_CHECKPOINT_BYTES, ResultsStore
 from anytraj.config_io import dataclass_from_dict
 from anytraj.policies.upstream import UpstreamRun, registered_upstream, upstream_stage
+from anytraj.training.distributed import TRAINING_DEVICES, pinned_device
 from anytraj.training.precision import pinned_precision
 from anytraj.workers import check_backend, map_graph
 
@@ -165,20 +166,38 @@ def run_benchmark(
     progress: bool = True,
     backend: str = "local",
     ray_address: str | None = None,
+    device: str | None = None,
 ) -> dict:
     """Run (or resume) what the methods need; returns the results dict also written to results.json.
+
+    device: where the training stages run, "cpu" or "cuda" (None: CUDA where torch sees one, else CPU). Not part of
+    any fingerprint (like the CPU kind: where a stage ran, not what it is). With Ray, "cuda" makes every training
+    task (upstream stages, (method, seed) branches) ask for one GPU, so the cluster's GPUs decide how many train
+    at once; without it Ray tasks see no GPU.
 
     backend "ray": the data step runs here, then the stage graph as Ray tasks (`map_graph`): each upstream stage
     and held-out evaluation, and each (method, seed) branch (training, evaluation, held-out error, its entry),
     starting once the stages it reads are made, `cfg.workers` at a time on a local instance started for the
     run, or on the cluster at `ray_address`; the entries are the local backend's."""
     check_backend(backend, cfg.workers, ray_address)  # a bad backend or address fails before any output
+    _check_device(device, backend)
     out = Path(out)
     store = ResultsStore(cfg.results or out)
     runner = StageRunner(out)
     plan = plan_benchmark(cfg, out, store, progress, runner.log)  # a bad input fails here, before any output
-    with pinned_precision(cfg.precision):  # every stage, and the workers they start
-        return _run_plan(cfg, out, store, runner, plan, command, backend, ray_address, progress)
+    with pinned_precision(cfg.precision), pinned_device(device):  # every stage, and the workers they start
+        return _run_plan(cfg, out, store, runner, plan, command, backend, ray_address, progress, device)
+
+
+def _check_device(device: str | None, backend: str) -> None:
+    if device is not None and device not in TRAINING_DEVICES:
+        raise ValueError(f"device {device!r}: expected one of {TRAINING_DEVICES} (or none: CUDA where torch sees one)")
+    if device == "cuda" and backend == "local":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError("device 'cuda': torch sees no CUDA device on this machine (with the ray backend, the "
+                             "cluster's GPUs are asked for)")  # fmt: skip
 
 
 def _run_plan(
@@ -191,6 +210,7 @@ def _run_plan(
     backend: str = "local",
     ray_address: str | None = None,
     progress: bool = True,
+    device: str | None = None,
 ) -> dict:
     from tqdm.auto import tqdm
 
@@ -242,14 +262,22 @@ def _run_plan(
     graph.ensure(plan.data)  # here: collection and annotation spread over their own workers
     stages = _stage_tasks(plan, runner, missing)
     index = {step.name: i for i, step in enumerate(stages)}
-    jobs, after = [], []
+    gpu = {"num_gpus": 1} if device == "cuda" else {}
+    jobs, after, resources, names = [], [], [], []
     for step in stages:  # each upstream stage (or its held-out evaluation) once the stages it reads are made
         jobs.append((make_stage_task, (cfg.to_dict(), str(out), step.name)))
         after.append([index[u.name] for u in step.upstream if u.name in index])
+        trains = step.name in plan.upstream and step.claim  # not a given stage, nor a held-out evaluation
+        resources.append(gpu if trains else {})
+        names.append(step.name)
     for b in missing:  # each (method, seed) branch once its upstream stages are made
         jobs.append((make_entry_task, (cfg.to_dict(), str(out), command, b.method.name, b.seed)))
         after.append([index[u.name] for u in _closure(b.train.upstream) if u.name in index])
-    done = map_graph(run_task, jobs, after, workers=cfg.workers, ray_address=ray_address)
+        resources.append(gpu)
+        names.append(f"seed{b.seed}/{b.method.name}")
+    done = map_graph(
+        run_task, jobs, after, workers=cfg.workers, ray_address=ray_address, resources=resources, names=names
+    )
     for _, made in tqdm(done, total=len(jobs), desc="stages", unit="stage", disable=not progress):
         runner.log(f"[{made}] made by a Ray task")
         results = report()

@@ -37,6 +37,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         backend=args.backend,
         ray_address=args.ray_address,
+        device=args.device,
     )
     _print_results(results, Path(args.out) / "report.html")
     return 0
@@ -263,6 +264,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="with --backend ray: the cluster ('auto': the one `ray start` runs on this machine; host:port; "
         "default: $RAY_ADDRESS, else a new local instance)",
+    )
+    p.add_argument(
+        "--device",
+        choices=("cpu", "cuda"),
+        default=None,
+        help="where the training stages run (not part of any fingerprint); with --backend ray, cuda makes each "
+        "training task ask Ray for one GPU (default: CUDA where torch sees one, else CPU; Ray tasks: CPU)",
     )
     p.add_argument(
         "--set", action="append", metavar="FIELD=VALUE", help="override a BenchmarkConfig field (e.g. eval_episodes=10)"

@@ -7,6 +7,7 @@ WORLD_SIZE, RANK and LOCAL_RANK (plus MASTER_ADDR/PORT), which is all this modul
 from __future__ import annotations
 
 import atexit
+import contextlib
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -40,15 +41,52 @@ def detect() -> DistEnv:
     return DistEnv(rank=rank, local_rank=local_rank, world_size=world_size)
 
 
+# Where training runs when the config names no device: "cpu" or "cuda" (set by `benchmark --device`, which keeps
+# it out of the fingerprints: the device, like the CPU kind, is where a stage ran, not what it is).
+DEVICE_ENV = "ANYTRAJ_TRAINING_DEVICE"
+
+
 def pick_device(override: str | None, env: DistEnv) -> torch.device:
-    """The config's device, else CUDA when available, else CPU. Each process uses its LOCAL_RANK GPU."""
-    name = override or ("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
+    """The config's device, else ANYTRAJ_TRAINING_DEVICE, else CUDA when available, else CPU. Each process uses
+    its LOCAL_RANK GPU."""
+    forced = os.environ.get(DEVICE_ENV) or None
+    name = override or forced or ("cuda" if torch.cuda.is_available() else "cpu")
+    source = "TrainConfig.device" if override else DEVICE_ENV
+    try:
+        device = torch.device(name)
+    except RuntimeError as error:
+        raise ValueError(f"{source}={name!r}: not a torch device ({error})") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"{source}={name!r}: torch sees no CUDA device on this machine")
     if device.type == "cuda":
         if device.index is None:
             device = torch.device("cuda", env.local_rank)
         torch.cuda.set_device(device)
     return device
+
+
+TRAINING_DEVICES = ("cpu", "cuda")
+
+
+@contextlib.contextmanager
+def pinned_device(device: str | None) -> Iterator[None]:
+    """Training on `device` ("cpu" or "cuda"; None: as the machine has it) inside the block, in this process and
+    in the workers it starts (they inherit the environment, Ray tasks get it forwarded); the previous value
+    comes back after."""
+    if device is None:
+        yield
+        return
+    if device not in TRAINING_DEVICES:
+        raise ValueError(f"device must be one of {TRAINING_DEVICES}, got {device!r}")
+    saved = os.environ.get(DEVICE_ENV)
+    os.environ[DEVICE_ENV] = device
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop(DEVICE_ENV, None)
+        else:
+            os.environ[DEVICE_ENV] = saved
 
 
 def init_process_group(env: DistEnv, device: torch.device) -> None:

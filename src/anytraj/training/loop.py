@@ -533,6 +533,7 @@ class _Loop:
             "step": self.step,
             "epoch": epoch,
             "precision": self.precision,
+            "device": self.device.type,  # where it trained: no fingerprint holds it (ANYTRAJ_TRAINING_DEVICE)
             "stopped_early": self.stopped,
             "world_size": self.env.world_size,
             "valid_metrics": _finite_or_none(valid),
