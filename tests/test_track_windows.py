@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from anytraj.data.augment import color_jitter, random_shift
+from anytraj.data.augment import color_jitter, jitter_affine, planar_float, random_shift
 from anytraj.data.format import Dataset
 from anytraj.data.track_windows import TrackWindowDataset, WindowConfig, window
 
@@ -47,6 +47,51 @@ def test_color_jitter_keeps_range_and_is_seeded():
     b = color_jitter(image, np.random.default_rng(5))
     np.testing.assert_array_equal(a, b)
     assert a.min() >= 0 and a.max() <= 1 and not np.allclose(a, image)
+
+
+def _jitter_step_by_step(image, rng, brightness=0.2, contrast=0.2, saturation=0.2, hue=0.05):
+    """ColorJitter's definition, one factor after the other (what `jitter_affine` composes into one matrix)."""
+    out = image * rng.uniform(1 - brightness, 1 + brightness)
+    mean = out.mean()
+    out = (out - mean) * rng.uniform(1 - contrast, 1 + contrast) + mean
+    gray = out @ np.array([0.299, 0.587, 0.114], dtype=out.dtype)
+    out = (out - gray[..., None]) * rng.uniform(1 - saturation, 1 + saturation) + gray[..., None]
+    angle, axis = 2 * np.pi * rng.uniform(-hue, hue), np.ones(3) / np.sqrt(3)
+    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rotation = np.cos(angle) * np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * np.outer(axis, axis)
+    return np.clip(out @ rotation.T.astype(out.dtype), 0.0, 1.0)
+
+
+def _shift_by_padding(image, pad, rng):
+    """RandomShift's definition: edge-pad, then crop at a random origin."""
+    H, W = image.shape[:2]
+    padded = np.pad(image, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
+    ox, oy = (int(v) for v in rng.integers(0, 2 * pad + 1, size=2))
+    return padded[oy : oy + H, ox : ox + W], pad - ox, pad - oy
+
+
+def test_the_one_pass_augmentations_are_their_definitions():
+    """The shift on a frame history (uint8, by indexing) is the pad-and-crop of the stacked frames, exactly; the
+    jitter's composed matrix is the factors applied one after the other, to float rounding; and straight to the
+    networks' (F, 3, H, W) layout."""
+    frames = np.random.default_rng(0).integers(0, 256, size=(3, 20, 24, 3), dtype=np.uint8)
+    for seed in range(20):
+        shifted, *offsets = random_shift(frames, 4, np.random.default_rng(seed))
+        stacked = frames.transpose(1, 2, 0, 3).reshape(20, 24, -1)
+        reference, *reference_offsets = _shift_by_padding(stacked, 4, np.random.default_rng(seed))
+        assert shifted.dtype == np.uint8 and offsets == reference_offsets
+        np.testing.assert_array_equal(shifted, reference.reshape(20, 24, 3, 3).transpose(2, 0, 1, 3))
+
+        affine = jitter_affine(frames, np.random.default_rng(seed), input_scale=1 / 255)
+        expected = _jitter_step_by_step(frames.astype(np.float32) / 255.0, np.random.default_rng(seed))
+        planar = planar_float(frames, affine)  # (F, 3, H, W)
+        assert planar.dtype == np.float32 and planar.shape == (3, 3, 20, 24)
+        np.testing.assert_allclose(planar.transpose(0, 2, 3, 1), expected, atol=1e-6)
+        assert np.abs(expected - frames / 255.0).max() > 0.01  # the jitter did change the frames
+    unjittered = planar_float(frames)  # no affine: exactly the / 255 of before, in the networks' layout
+    np.testing.assert_array_equal(
+        unjittered, np.ascontiguousarray((frames.astype(np.float32) / 255.0).transpose(0, 3, 1, 2))
+    )
 
 
 def test_samples_hold_visible_points_and_are_reproducible(tiny_dataset, tiny_tracks):

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from anytraj.data.augment import color_jitter, random_shift
+from anytraj.data.augment import jitter_affine, planar_float, random_shift
 from anytraj.data.format import Dataset
 from anytraj.data.windows import H5WindowDataset
 
@@ -120,24 +120,25 @@ class PolicyWindowDataset(H5WindowDataset):
         steps = np.maximum(steps, 0)  # pad the episode start with frame 0
         actions, proprio, text = self.data[demo]
         tracks = None if self.tracks is None else self.tracks[demo][steps].copy()  # (F, V, K, H, 2)
-        images = []
+        images = None
         for v, view in enumerate(self.views):
             frames = self.file[f"data/{demo}/obs/{view}_rgb"][steps[0] : steps[-1] + 1][
                 steps - steps[0]
-            ]  # (F, H, W, 3)
-            frames = frames.astype(np.float32) / 255.0
+            ]  # (F, H, W, 3) uint8
+            affine = None
             if self.cfg.augment:
                 # One shift per view and sample: the whole history moves together, tracks with it.
-                stacked = frames.transpose(1, 2, 0, 3).reshape(frames.shape[1], frames.shape[2], -1)
-                stacked, dx, dy = random_shift(stacked, self.cfg.shift_pad, rng)
-                frames = stacked.reshape(frames.shape[1], frames.shape[2], F, 3).transpose(2, 0, 1, 3)
+                frames, dx, dy = random_shift(frames, self.cfg.shift_pad, rng)
                 if tracks is not None:
                     tracks[:, v] += np.array([dx / frames.shape[2], dy / frames.shape[1]], dtype=np.float32)
                 if self.cfg.color_jitter:
-                    frames = color_jitter(frames, rng)
-            images.append(frames.transpose(0, 3, 1, 2))  # (F, 3, H, W)
+                    affine = jitter_affine(frames, rng, input_scale=1 / 255)
+            view_images = planar_float(frames, affine)  # (F, 3, H, W)
+            if images is None:
+                images = np.empty((F, len(self.views), *view_images.shape[1:]), dtype=np.float32)
+            images[:, v] = view_images
         item = {
-            "images": torch.from_numpy(np.ascontiguousarray(np.stack(images, axis=1))),  # (F, V, 3, H, W)
+            "images": torch.from_numpy(images),  # (F, V, 3, H, W)
             "proprio": torch.from_numpy(proprio[steps]),
             "actions": torch.from_numpy(actions[steps]),
             "action_mask": torch.from_numpy(mask),

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from anytraj.data.augment import color_jitter, random_shift
+from anytraj.data.augment import jitter_affine, planar_float, random_shift
 from anytraj.data.format import Dataset
 from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
 from anytraj.data.windows import H5WindowDataset
@@ -101,19 +101,20 @@ class TrackWindowDataset(H5WindowDataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         demo, view, t = self.samples[index]
         rng = self.sample_rng(index)
-        image = self._image(demo, view, t).astype(np.float32) / 255.0
+        image = self._image(demo, view, t)  # (H, W, 3) uint8
         all_tracks, all_vis = self.tracks[(demo, view)]
         tracks, vis = window(all_tracks, all_vis, t, self.cfg.horizon)  # (H, N, 2), (H, N)
         chosen = choose_points(vis[0], self.cfg.num_points, rng)  # K points visible at the query frame
         tracks, vis = tracks[:, chosen].transpose(1, 0, 2), vis[:, chosen].T  # (K, H, 2), (K, H)
+        affine = None
         if self.cfg.augment:
             image, dx, dy = random_shift(image, self.cfg.shift_pad, rng)
             H, W = image.shape[:2]
             tracks = tracks + np.array([dx / W, dy / H], dtype=np.float32)
             if self.cfg.color_jitter:
-                image = color_jitter(image, rng)
+                affine = jitter_affine(image, rng, input_scale=1 / 255)
         return {
-            "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
+            "image": torch.from_numpy(planar_float(image, affine)),  # (3, H, W)
             "text_emb": torch.from_numpy(self.text[demo]),
             "tracks": torch.from_numpy(np.ascontiguousarray(tracks, dtype=np.float32)),
             "vis": torch.from_numpy(np.ascontiguousarray(vis)),
