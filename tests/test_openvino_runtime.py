@@ -22,9 +22,11 @@ from anytraj.training.openvino_runtime import RUNTIME_ENV, exports, inference_ru
 
 pytest.importorskip("openvino")
 
-# These cases run in a process of their own (test_the_cases_in_their_own_process, below): in the full suite, a
-# later test that trains with the prefetch thread segfaulted after them in the same process (in a futex wait;
-# neither alone crashes, nor the bench test that runs OpenVINO earlier; the cause is not found yet).
+# These cases run in a process of their own (test_the_cases_in_their_own_process, below), so that a crash of
+# OpenVINO's native code fails one test instead of ending the suite: in stop 43 a later test that trained with a
+# DataLoader worker segfaulted after them in the same process. Its trigger, found since: the compiled models
+# and the Cores that made them were dropped, then the process forked (the worker); one Core kept for the
+# process's life (`openvino_runtime._core`) ends it, and the last case below guards it.
 INNER = "ANYTRAJ_OPENVINO_TESTS_INNER"
 inner_only = pytest.mark.skipif(os.environ.get(INNER) != "1", reason="run by test_the_cases_in_their_own_process")
 
@@ -110,9 +112,30 @@ def test_a_policy_acts_on_openvino_as_on_torch(tiny_policies, monkeypatch, kind)
     assert exports() > before  # it did run on OpenVINO
 
 
+@inner_only
+def test_a_dataloader_worker_forks_safely_after_openvino_models_are_dropped(tmp_path, monkeypatch):
+    """Compiled models dropped (their module collected), then training whose DataLoader forks a worker: this
+    segfaulted the parent while each compile made and dropped its own OpenVINO Core."""
+    import gc
+
+    from anytraj.training import train
+    from test_training import ToyDataset, base_config, fresh_model
+
+    model, inputs = _model(), _inputs()
+    for precision in ("fp32", "bf16"):
+        openvino_function(model, "predict", model.predict, precision)(*inputs)
+    del model
+    gc.collect()
+    monkeypatch.setenv("ANYTRAJ_PREFETCH", "2")
+    result = train(
+        fresh_model(), ToyDataset(64), ToyDataset(24, seed=1), base_config(tmp_path, epochs=2, num_workers=1)
+    )
+    assert result.step > 0
+
+
 @pytest.mark.skipif(os.environ.get(INNER) == "1", reason="the outer run")
 def test_the_cases_in_their_own_process():
     out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__],
                          env={**os.environ, INNER: "1"}, capture_output=True, text=True, timeout=1200)  # fmt: skip
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
-    assert "4 passed" in out.stdout, out.stdout[-2000:]
+    assert "5 passed" in out.stdout, out.stdout[-2000:]

@@ -14,9 +14,11 @@ weight changes (an optimizer step, a load). Its fp32 is OpenVINO's, not torch's:
 not bit for bit, so the benchmark's protocol keeps the default runtime, "torch" (unset the variable, or set
 it to "torch", to switch OpenVINO off).
 
-Known issue: in the test suite, a test that trained with the prefetch thread segfaulted after the OpenVINO
-cases had run in the same process (neither alone crashes; cause not found), so those cases run in a process
-of their own. Use the runtime for evaluation and serving, not in a process that trains afterwards.
+Fork safety: each compile used to make (and drop) its own OpenVINO Core; once the compiled models and their
+Cores were gone, the next fork (a DataLoader worker) segfaulted the parent. One Core is now kept for the life of
+the process (`_core`), and training with DataLoader workers after OpenVINO ran is tested
+(tests/test_openvino_runtime.py, whose cases still run in a process of their own so that a native crash fails
+one test, not the suite).
 """
 
 from __future__ import annotations
@@ -78,6 +80,20 @@ def openvino_function(
 _made = {"exports": 0}  # exports made in this process (tests check that a call reuses one)
 
 
+_CORE: list = []  # the process's one OpenVINO Core, never released (see `_core`)
+
+
+def _core():
+    """OpenVINO's Core, made once and kept for the life of the process: with a Core per compile, dropping the
+    compiled models and their Cores (a policy collected, a stale export replaced) and then forking (a DataLoader
+    worker) segfaulted the parent, reproducibly (the native cause is not traced; a Core kept alive ends it)."""
+    import openvino as ov
+
+    if not _CORE:
+        _CORE.append(ov.Core())
+    return _CORE[0]
+
+
 def exports(module: nn.Module | None = None) -> int:
     """How many compiled exports of `module`'s functions are kept (those of its current weights); without a
     module, how many exports this process has made."""
@@ -90,7 +106,6 @@ def _stamp(module: nn.Module) -> tuple:
 
 
 def _compiled(module: nn.Module, name: str, fn, tensors: tuple[torch.Tensor, ...], precision: str):
-    import openvino as ov
 
     cache = _COMPILED.setdefault(module, {})
     stamp = _stamp(module)
@@ -110,7 +125,8 @@ def _compiled(module: nn.Module, name: str, fn, tensors: tuple[torch.Tensor, ...
                     "INFERENCE_PRECISION_HINT": _HINTS[precision],
                     "INFERENCE_NUM_THREADS": torch.get_num_threads(),
                 }
-                compiled = ov.Core().compile_model(ov.Core().read_model(str(path)), "CPU", config)
+                core = _core()
+                compiled = core.compile_model(core.read_model(str(path)), "CPU", config)
         finally:
             module.train(was_training)
         _made["exports"] += 1
