@@ -176,3 +176,5 @@ def test_benchmark_on_cuda_without_one_fails_before_it_writes(tiny_dataset, tmp_
     assert main(argv) == 2
     assert "device 'cuda': torch sees no CUDA device on this machine" in capsys.readouterr().err
     assert not out.exists()
+    assert main(["cross-embodiment", "--out", str(out), "--device", "cuda"]) == 2  # before any collection
+    assert "device 'cuda'" in capsys.readouterr().err and not out.exists()

@@ -30,7 +30,7 @@ from typing import Any
 
 from anytraj.atomic import write_bytes_atomic
 from anytraj.benchmark.config import BenchmarkConfig, benchmark_config
-from anytraj.benchmark.pipeline import run_benchmark, upstream_stages
+from anytraj.benchmark.pipeline import check_device, run_benchmark, upstream_stages
 from anytraj.data.compose import merge_datasets
 from anytraj.envs.collect import CollectConfig, collect, splits_for
 from anytraj.envs.robosuite.tasks import ROBOTS, TASK_INSTRUCTIONS, VIEW_ONLY_EMBODIMENTS
@@ -144,9 +144,12 @@ def run_cross_embodiment(
     workers: int = 1,
     command: str = "",
     progress: bool = True,
+    device: str | None = None,
 ) -> dict:
     """Collect, merge, and run the four methods on the target arm (with `cfg.baselines`: `atm`, and the
-    baselines' source-free methods shown beside it); returns the results dict written to results.json."""
+    baselines' source-free methods shown beside it); returns the results dict written to results.json.
+    `device`: where the training stages run (`run_benchmark`'s)."""
+    check_device(device)  # before the collection
     out = Path(out)
     data = out / "data"
     merged = data / f"{cfg.task}-{cfg.target}+{cfg.source}-videos.h5"
@@ -157,7 +160,7 @@ def run_cross_embodiment(
     target = _collected(data / f"{cfg.target_task}.h5", target_cfg, workers, progress)
     if not merged.exists() or merged.stat().st_mtime < max(source.stat().st_mtime, target.stat().st_mtime):
         merge_datasets([target, source], merged, progress=progress)
-    run_benchmark(bench, out / "benchmark", command=command, progress=progress)
+    run_benchmark(bench, out / "benchmark", command=command, progress=progress, device=device)
     store = Path(bench.results) if bench.results else None
     stages = [s for s in ATTENTION_STAGES if s in upstream_stages(bench)]
     figures = write_attention_maps(cfg, merged, out / "benchmark", store, stages)

@@ -180,7 +180,7 @@ def run_benchmark(
     starting once the stages it reads are made, `cfg.workers` at a time on a local instance started for the
     run, or on the cluster at `ray_address`; the entries are the local backend's."""
     check_backend(backend, cfg.workers, ray_address)  # a bad backend or address fails before any output
-    _check_device(device, backend)
+    check_device(device, backend)
     out = Path(out)
     store = ResultsStore(cfg.results or out)
     runner = StageRunner(out)
@@ -189,7 +189,8 @@ def run_benchmark(
         return _run_plan(cfg, out, store, runner, plan, command, backend, ray_address, progress, device)
 
 
-def _check_device(device: str | None, backend: str) -> None:
+def check_device(device: str | None, backend: str = "local") -> None:
+    """A training device the run can use: "cpu", "cuda" (here, or a Ray cluster's GPUs), or None; else ValueError."""
     if device is not None and device not in TRAINING_DEVICES:
         raise ValueError(f"device {device!r}: expected one of {TRAINING_DEVICES} (or none: CUDA where torch sees one)")
     if device == "cuda" and backend == "local":

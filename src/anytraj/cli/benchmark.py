@@ -105,6 +105,7 @@ def cmd_cross_embodiment(args: argparse.Namespace) -> int:
         workers=args.workers,
         command=command_line(args.argv),
         progress=not args.quiet,
+        device=args.device,
     )
     _print_results(results, Path(args.out) / "benchmark" / "report.html")
     return 0
@@ -315,6 +316,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--workers", type=positive_int, default=1, help="processes for collection, annotation, evaluation")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a BenchmarkConfig field")
+    p.add_argument(
+        "--device",
+        choices=("cpu", "cuda"),
+        default=None,
+        help="where the training stages run, not part of any fingerprint (default: CUDA where torch sees one)",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_cross_embodiment)
 
