@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from anytraj.atomic import atomic_file
-from anytraj.data.augment import random_shift
+from anytraj.data.augment import planar_float, random_shift
 from anytraj.data.format import Dataset
 from anytraj.data.policy_windows import PROPRIO_KEYS, Normalizer, proprio_of
 from anytraj.data.splits import action_free_training_demos, held_out_videos
@@ -80,12 +80,11 @@ class IDMWindowDataset(H5WindowDataset):
         views = []
         for view in self.views:
             stored = self.file[f"data/{demo}/obs/{view}_rgb"]
-            x = stored[frames[0] : frames[-1] + 1][frames - frames[0]].astype(np.float32) / 255.0  # (W+2, S, S, 3)
-            n, S = x.shape[:2]
-            stacked, _, _ = random_shift(x.transpose(1, 2, 0, 3).reshape(S, S, -1), self.shift_pad, rng)
-            views.append(stacked.reshape(S, S, n, 3).transpose(2, 3, 0, 1))  # (W+2, 3, S, S)
+            x = stored[frames[0] : frames[-1] + 1][frames - frames[0]]  # (W+2, S, S, 3) uint8
+            shifted, _, _ = random_shift(x, self.shift_pad, rng)  # every frame of the view by the same pixels
+            views.append(planar_float(shifted))  # (W+2, 3, S, S)
         return {
-            "images": torch.from_numpy(np.ascontiguousarray(np.stack(views, axis=1))),  # (W+2, V, 3, S, S)
+            "images": torch.from_numpy(np.stack(views, axis=1)),  # (W+2, V, 3, S, S)
             "proprio": torch.from_numpy(proprio[frames[1:-1]]),  # (W, P)
             "actions": torch.from_numpy(actions[t]),  # (A,)
         }
