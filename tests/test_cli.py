@@ -148,7 +148,7 @@ def test_sigterm_stops_a_background_training_like_ctrl_c(tiny_dataset, tiny_trac
     out = tmp_path / "run"
     command = [sys.executable, "-m", "anytraj.cli", "train-tracks", tiny_dataset, "--out", str(out),
                "--max-steps", "100000", "--batch-size", "2", "--set", "dim=32", "--set", "depth=1",
-               "--set", "heads=2", "--no-tensorboard", "--quiet", "--precision", "fp32"]  # fmt: skip
+               "--set", "heads=2", "--no-tensorboard", "--precision", "fp32"]  # fmt: skip
     proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))  # fmt: skip
     try:
@@ -165,7 +165,7 @@ def test_sigterm_stops_a_background_training_like_ctrl_c(tiny_dataset, tiny_trac
         proc.kill()
     assert proc.returncode == 130, err
     assert "interrupted; run the same command again to resume" in err and "Traceback" not in err
-    assert (out / "resume" / "training_state.pt").is_file()
+    assert (out / "resume" / "training_state.pt").is_file(), err
 
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has a CUDA device")

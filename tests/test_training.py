@@ -423,6 +423,38 @@ class _Unlearnable(ToyDataset):
         return {**item, "y": self.y[(i * 7 + 3) % len(self)]}
 
 
+def test_a_ctrl_c_inside_the_optimizer_update_waits_for_the_step_and_saves_it(tmp_path, monkeypatch):
+    """A real SIGINT delivered inside step 11's update (after optimizer.step): handled once the step is complete,
+    so the resume point is step 11 (it used to be the previous save: "kept the previous resume point")."""
+    import signal
+    import sys
+
+    from anytraj.training import loop
+
+    data, valid = ToyDataset(64), ToyDataset(24, seed=1)
+    reference = fresh_model()
+    train(reference, data, valid, base_config(tmp_path / "full"))
+    real = loop.capture_rng_states
+
+    def capture():
+        caller = sys._getframe(1)
+        if caller.f_code.co_name == "_train_step" and caller.f_locals["self"].step == 11:
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C, half-way through the update's bookkeeping
+        return real()
+
+    monkeypatch.setattr(loop, "capture_rng_states", capture)
+    cfg = base_config(tmp_path / "cut")
+    with pytest.raises(KeyboardInterrupt):
+        train(fresh_model(), data, valid, cfg)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # given back
+    state = load_training_state(tmp_path / "cut" / "resume" / "training_state.pt")
+    assert (state.step, state.epoch, state.batch_in_epoch) == (11, 1, 3)
+    monkeypatch.setattr(loop, "capture_rng_states", real)
+    resumed = fresh_model(seed=123)
+    train(resumed, data, valid, cfg, resume=True)
+    _assert_same_weights(resumed, reference)
+
+
 def test_early_stopping_stops_on_a_stalled_validation_loss_and_resumes_exactly(tmp_path):
     """Patience 2 at 1 %: validation at epochs 0, 1, 2 without an improvement after the first ends the run
     after epoch 2 (of a cap of 10); best/ holds the lowest loss; a Ctrl-C and resume stop at the same step."""

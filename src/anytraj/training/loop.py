@@ -63,6 +63,7 @@ from anytraj.training.checkpoint import (
 )
 from anytraj.training.config import TrainConfig
 from anytraj.training.distributed import DistEnv, ShardedBatchSampler
+from anytraj.training.interrupts import StepBoundaryInterrupts
 from anytraj.training.loggers import METRICS_FILE, MetricLoggers
 from anytraj.training.optim import make_optimizer, make_scheduler, schedule_steps
 from anytraj.training.precision import autocast, resolve_precision
@@ -298,6 +299,7 @@ class _Loop:
         self.last_train: dict[str, Any] = {}
         self.last_valid: dict[str, Any] = {}
         self.in_update = False  # True while optimizer/scheduler state is half-updated
+        self.interrupts = StepBoundaryInterrupts()
 
     # ------------------------------------------------------------------ main loop
 
@@ -349,12 +351,13 @@ class _Loop:
         self.wrapped.train()
         self._reset_window()
         try:
-            for epoch in range(state.epoch, self.n_epochs):
-                if self.step >= self.total or self.stopped:
-                    break
-                start = state.batch_in_epoch if epoch == state.epoch else 0
-                end = self._train_epoch(epoch, start)
-                self._end_epoch(epoch, end)
+            with self.interrupts:  # each step's update completes before a Ctrl-C is handled
+                for epoch in range(state.epoch, self.n_epochs):
+                    if self.step >= self.total or self.stopped:
+                        break
+                    start = state.batch_in_epoch if epoch == state.epoch else 0
+                    end = self._train_epoch(epoch, start)
+                    self._end_epoch(epoch, end)
         except KeyboardInterrupt:
             self._save_on_interrupt()
             raise
@@ -394,22 +397,23 @@ class _Loop:
         if not math.isfinite(grad_norm):
             raise FloatingPointError(f"non-finite gradient norm at step {self.step + 1} (loss {loss.item()})")
 
-        self.in_update = True
-        self.optimizer.step()
-        self.scheduler.step()
-        self.step += 1
-        self.point = _Point(self.step, epoch, b + 1, capture_rng_states())
-        self.in_update = False
+        with self.interrupts.held():  # a Ctrl-C waits for the step to be complete: the resume point is this step
+            self.in_update = True
+            self.optimizer.step()
+            self.scheduler.step()
+            self.step += 1
+            self.point = _Point(self.step, epoch, b + 1, capture_rng_states())
+            self.in_update = False
 
-        values = {"loss": loss.item(), **{k: float(v) for k, v in metrics.items()}, "grad_norm": grad_norm}
-        for k, v in values.items():
-            self.window[k] = self.window.get(k, 0.0) + v
-        self.window_steps += 1
-        self.pbar.update(1)
-        self.pbar.set_postfix(loss=f"{values['loss']:.4g}", samples_s=f"{self._samples_per_s():.0f}", refresh=False)
-        if self.step % self.cfg.log_every == 0 or self.step == self.total:
-            self._log_train(epoch)
-        self.entries_at_point = self._entries()  # this step's log belongs before the point: it is not replayed
+            values = {"loss": loss.item(), **{k: float(v) for k, v in metrics.items()}, "grad_norm": grad_norm}
+            for k, v in values.items():
+                self.window[k] = self.window.get(k, 0.0) + v
+            self.window_steps += 1
+            self.pbar.update(1)
+            self.pbar.set_postfix(loss=f"{values['loss']:.4g}", samples_s=f"{self._samples_per_s():.0f}", refresh=False)
+            if self.step % self.cfg.log_every == 0 or self.step == self.total:
+                self._log_train(epoch)
+            self.entries_at_point = self._entries()  # this step's log belongs before the point: it is not replayed
         every = self.cfg.save_every_steps
         if every and self.step % every == 0 and b + 1 < self.steps_per_epoch and self.step < self.total:
             self._save_resume()  # epoch ends and the last step save anyway
