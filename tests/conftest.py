@@ -6,6 +6,7 @@ import atexit
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -55,9 +56,10 @@ def tiny_tracks(tiny_dataset) -> str:
 
 
 @pytest.fixture(autouse=True, scope="module")
-def memory_given_back_after_each_module():
-    """The suite runs in one process for ~25 minutes: after each module, collect its cycles and hand freed heap
-    back to the system (glibc keeps it otherwise), so that the process does not grow past the machine."""
+def memory_given_back_after_each_module(request):
+    """A suite process runs for many minutes: after each module, collect its cycles and hand freed heap back to
+    the system (glibc keeps it otherwise), so that the process does not grow past the machine. With
+    ANYTRAJ_TEST_RSS_LOG set (`make test` sets it), each module's resident memory after it is appended there."""
     yield
     import contextlib
     import ctypes
@@ -66,6 +68,12 @@ def memory_given_back_after_each_module():
     gc.collect()
     with contextlib.suppress(OSError, AttributeError):  # not glibc: nothing to trim
         ctypes.CDLL("libc.so.6").malloc_trim(0)
+    log = os.environ.get("ANYTRAJ_TEST_RSS_LOG")
+    if log:
+        status = Path("/proc/self/status").read_text()
+        rss_kb = next((int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:")), -1)
+        with open(log, "a") as f:
+            f.write(f"{request.module.__name__} {rss_kb // 1024} MB\n")
 
 
 @pytest.fixture(autouse=True)
