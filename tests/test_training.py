@@ -444,9 +444,14 @@ def test_a_ctrl_c_inside_the_optimizer_update_waits_for_the_step_and_saves_it(tm
 
     monkeypatch.setattr(loop, "capture_rng_states", capture)
     cfg = base_config(tmp_path / "cut")
-    with pytest.raises(KeyboardInterrupt):
-        train(fresh_model(), data, valid, cfg)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # given back
+    # Ctrl-C's handler, as in a terminal: a suite started in the background (`make test &`) has SIGINT ignored
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(fresh_model(), data, valid, cfg)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # given back
+    finally:
+        signal.signal(signal.SIGINT, previous)
     state = load_training_state(tmp_path / "cut" / "resume" / "training_state.pt")
     assert (state.step, state.epoch, state.batch_in_epoch) == (11, 1, 3)
     monkeypatch.setattr(loop, "capture_rng_states", real)
