@@ -20,7 +20,6 @@ import os
 import platform
 import tempfile
 import time
-from contextlib import contextmanager
 from datetime import date
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ from torch.utils.data import DataLoader
 from torch.utils.flop_counter import FlopCounterMode
 
 from anytraj.models.bench import cpu_description, matmul_peak, write_cpu_section
+from anytraj.training.distributed import pinned_environ
 from anytraj.training.rng import preserved_global_state
 
 TRACK_MODEL = "track_transformer"  # the model name that times the track transformer itself
@@ -199,7 +199,7 @@ def _time_model(model: torch.nn.Module, train_set, cfg, steps: int) -> dict[str,
     for name, depth in (("inline", "0"), ("prefetch", str(prefetch_depth()))):  # before / after the thread
         model.load_state_dict(initial)  # the loop trains from the weights it was built with
         stamps: list[float] = []
-        with _env("ANYTRAJ_PREFETCH", depth):
+        with pinned_environ("ANYTRAJ_PREFETCH", depth):
             train(model, train_set, None, cfg, on_step=lambda *_, s=stamps: s.append(time.perf_counter()))
         loops[name] = B / ((stamps[-1] - stamps[1]) / (len(stamps) - 2))  # after two warm-up steps
     return {
@@ -209,19 +209,6 @@ def _time_model(model: torch.nn.Module, train_set, cfg, steps: int) -> dict[str,
         "inline_samples_per_s": loops["inline"],
         "training_samples_per_s": loops["prefetch"],
     }
-
-
-@contextmanager
-def _env(name: str, value: str):
-    saved = os.environ.get(name)
-    os.environ[name] = value
-    try:
-        yield
-    finally:
-        if saved is None:
-            del os.environ[name]
-        else:
-            os.environ[name] = saved
 
 
 def write_training_report(result: dict, out: Path, command: str) -> str:

@@ -69,24 +69,30 @@ TRAINING_DEVICES = ("cpu", "cuda")
 
 
 @contextlib.contextmanager
+def pinned_environ(name: str, value: str) -> Iterator[None]:
+    """`os.environ[name] = value` inside the block (and in the workers it starts), the previous value after."""
+    saved = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = saved
+
+
+@contextlib.contextmanager
 def pinned_device(device: str | None) -> Iterator[None]:
     """Training on `device` ("cpu" or "cuda"; None: as the machine has it) inside the block, in this process and
-    in the workers it starts (they inherit the environment, Ray tasks get it forwarded); the previous value
-    comes back after."""
+    in the workers it starts (they inherit the environment, Ray tasks get it forwarded)."""
     if device is None:
         yield
         return
     if device not in TRAINING_DEVICES:
         raise ValueError(f"device must be one of {TRAINING_DEVICES}, got {device!r}")
-    saved = os.environ.get(DEVICE_ENV)
-    os.environ[DEVICE_ENV] = device
-    try:
+    with pinned_environ(DEVICE_ENV, device):
         yield
-    finally:
-        if saved is None:
-            os.environ.pop(DEVICE_ENV, None)
-        else:
-            os.environ[DEVICE_ENV] = saved
 
 
 def init_process_group(env: DistEnv, device: torch.device) -> None:
