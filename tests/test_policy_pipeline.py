@@ -137,3 +137,30 @@ def test_random_shift_moves_images_and_cached_tracks_together(tiny_dataset):
         # The image moved by the same pixels: compare the interior, away from the replicated border.
         img_a, img_b = a["images"][:, v], b["images"][:, v]
         assert torch.equal(img_b[..., 8 + dy : 56 + dy, 8 + dx : 56 + dx], img_a[..., 8:56, 8:56])
+
+
+def _alive(kind: type) -> int:
+    import gc
+
+    gc.collect()
+    return sum(isinstance(o, kind) for o in gc.get_objects())
+
+
+def test_an_evaluation_or_collection_in_this_process_keeps_no_policy_or_simulator(policies, tmp_path):
+    """evaluate() and collect() with workers=1 run their units here: once they return, every policy and
+    simulator they made is gone (they used to stay in module caches: a test session or a notebook running
+    many benchmarks grew by hundreds of MB per run)."""
+    from anytraj.envs.collect import CollectConfig, collect
+    from anytraj.envs.metaworld.env import MetaWorldEnv
+    from anytraj.evaluation.rollout import EvalConfig, evaluate
+    from anytraj.policies.base import Policy
+
+    policies_before, envs_before = _alive(Policy), _alive(MetaWorldEnv)
+    for kind in ("atm", "bc", "atm"):  # the same policy again: loaded afresh, nothing kept
+        cfg = EvalConfig(tasks=["reach", "button-press-topdown"], episodes=2, horizon=3)
+        result = evaluate(policies[kind], cfg, workers=1, progress=False)
+        assert result["tasks"]["reach"]["episodes"] == 2
+        assert (_alive(Policy), _alive(MetaWorldEnv)) == (policies_before, envs_before), kind
+    collect(tmp_path / "d.h5", CollectConfig(tasks=["reach"], episodes_per_task=1, labeled_per_task=1, image_size=32),
+            progress=False)  # fmt: skip
+    assert _alive(MetaWorldEnv) == envs_before

@@ -220,3 +220,24 @@ def test_init_worker_exits_at_once_when_the_parent_is_already_gone():
     code = "import os; from anytraj.workers import init_worker; init_worker(os.getppid() + 1, True); print('ran on')"
     done = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=60)
     assert done.returncode == 70 and "ran on" not in done.stdout
+
+
+def test_a_worker_cache_keeps_the_most_recent_values_and_closes_the_rest():
+    from anytraj.workers import WorkerCache
+
+    closed, made = [], []
+    cache = WorkerCache(size=2, close=closed.append)
+
+    def make(key):
+        made.append(key)
+        return f"value {key}"
+
+    assert cache.get("a", lambda: make("a")) == "value a"
+    cache.get("b", lambda: make("b"))
+    assert cache.get("a", lambda: make("a")) == "value a" and made == ["a", "b"]  # held: not made again
+    cache.get("c", lambda: make("c"))  # "b" is now the least recently used
+    assert closed == ["value b"] and "a" in cache and "c" in cache and "b" not in cache
+    cache.clear()
+    assert sorted(closed) == ["value a", "value b", "value c"] and len(cache) == 0
+    with pytest.raises(ValueError, match="size must be >= 1"):
+        WorkerCache(size=0)

@@ -27,6 +27,10 @@ results as they finish, on one of two backends:
 `map_graph(fn, jobs, after, ...)` runs jobs with dependencies as Ray tasks: job i starts once the jobs
 `after[i]` have finished, each asking for its own resources (CPUs, GPUs).
 
+`WorkerCache(size, close)` holds what a worker reuses between units (a loaded policy, a simulator): the
+least recently used value is closed and dropped beyond `size`, and a caller that ran the units in its
+own process clears it at the end, so that nothing outlives the call there (a notebook, a test session).
+
 Layer 0: imports nothing from anytraj, so any layer may use it.
 """
 
@@ -60,8 +64,8 @@ RAY_WORKER_ENV_DEFAULTS = {"MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
 FORWARDED_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE")
 RAY_WAIT_SECONDS = 1.0  # ray.wait timeout: how soon Ctrl-C is noticed while every task runs
 
-__all__ = ["BACKENDS", "POLL_SECONDS", "BackendUnavailableError", "check_backend", "init_worker", "map_graph", "map_unordered",
-           "ray_worker_env", "worker_pool"]  # fmt: skip
+__all__ = ["BACKENDS", "POLL_SECONDS", "BackendUnavailableError", "WorkerCache", "check_backend", "init_worker", "map_graph",
+           "map_unordered", "ray_worker_env", "worker_pool"]  # fmt: skip
 
 
 class BackendUnavailableError(ImportError, ValueError):
@@ -145,6 +149,45 @@ def check_backend(backend: str, workers: int = 1, ray_address: str | None = None
             f"--backend ray needs Ray, which is not installed here: pip install 'ray=={RAY_VERSION}' "
             "(on this machine and on every node of the cluster)"
         )
+
+
+class WorkerCache:
+    """Values a worker process keeps between units, keyed by what they were made from; at most `size` of
+    them. A Ray worker lives through many evaluations and collections, and a process that ran the units
+    itself (workers=1) through many calls: unbounded, they kept every policy and simulator they ever made."""
+
+    def __init__(self, size: int, close: Callable[[Any], None] | None = None) -> None:
+        if size < 1:
+            raise ValueError(f"WorkerCache size must be >= 1, got {size}")
+        self.size, self._close = size, close
+        self._values: dict[Any, Any] = {}  # insertion order = use order, the least recent first
+
+    def get(self, key: Any, make: Callable[[], Any]) -> Any:
+        """The value made for `key`, made now by `make()` if it is not held (the least recent dropped)."""
+        if key in self._values:
+            self._values[key] = self._values.pop(key)  # now the most recent
+            return self._values[key]
+        value = make()
+        self._values[key] = value
+        while len(self._values) > self.size:
+            self._drop(next(iter(self._values)))
+        return value
+
+    def __contains__(self, key: Any) -> bool:
+        return key in self._values
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def clear(self) -> None:
+        """Close and drop every value (the end of a call that ran its units in this process)."""
+        for key in list(self._values):
+            self._drop(key)
+
+    def _drop(self, key: Any) -> None:
+        value = self._values.pop(key)
+        if self._close is not None:
+            self._close(value)
 
 
 def map_unordered(

@@ -23,7 +23,7 @@ from anytraj.atomic import atomic_file, write_json_atomic
 from anytraj.data.format import Dataset, DatasetWriter, Episode
 from anytraj.envs.base import SimulatorStateEnv
 from anytraj.envs.factory import DEFAULT_ENV, env_spec, make
-from anytraj.workers import check_backend, map_unordered
+from anytraj.workers import WorkerCache, check_backend, map_unordered
 
 
 class ExpertFailedError(ValueError):
@@ -166,17 +166,19 @@ def rollout_expert(env: SimulatorStateEnv, seed: int, max_steps: int, steps_afte
 
 
 # -- worker side --------------------------------------------------------------------------
-_ENVS: dict = {}
+# A worker's simulators, one per (env, task, settings), reused by its next units; closed by `collect` at the
+# end where the units ran in its own process.
+_ENVS = WorkerCache(size=16, close=lambda env: env.close())
 
 
 def _collect_unit(cfg_dict: dict, task: str, episode: int, part_path: str) -> dict:
     """Roll out one (task, episode) unit until the expert succeeds; write its part file
     (its env_args are the env's own, for the merge)."""
     cfg = CollectConfig(**cfg_dict)
-    key = (cfg.env_name, task, cfg.image_size, cfg.max_steps)
-    if key not in _ENVS:
-        _ENVS[key] = make(cfg.env_name, task, image_size=cfg.image_size, max_steps=cfg.max_steps)
-    env = _ENVS[key]
+    env = _ENVS.get(
+        (cfg.env_name, task, cfg.image_size, cfg.max_steps),
+        lambda: make(cfg.env_name, task, image_size=cfg.image_size, max_steps=cfg.max_steps),
+    )
     steps, rollout_seconds = 0, 0.0
     for attempt in range(cfg.max_attempts):
         seed = episode_seed(cfg.seed, task, episode, attempt, env_name=cfg.env_name)
@@ -287,8 +289,11 @@ def collect(
 
     # In this process, on spawned workers (each opens its own EGL context) or as Ray tasks; none outlives this one.
     jobs = [(cfg_dict, t, e, str(parts / _part_name(t, e))) for t, e in todo]
-    for result in map_unordered(_collect_unit, jobs, workers=workers, backend=backend, ray_address=ray_address):
-        record(result)
+    try:
+        for result in map_unordered(_collect_unit, jobs, workers=workers, backend=backend, ray_address=ray_address):
+            record(result)
+    finally:
+        _ENVS.clear()
     bar.close()
     report.seconds = time.perf_counter() - start
     _merge_parts(out, parts, units, cfg, progress)

@@ -10,6 +10,7 @@ peg-insert-side at 122, and far cheaper on a CPU than Meta-World's 500).
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -20,7 +21,7 @@ from tqdm.auto import tqdm
 
 from anytraj.atomic import write_json_atomic
 from anytraj.envs.collect import EVAL_STREAM, episode_seed
-from anytraj.workers import check_backend, map_unordered
+from anytraj.workers import WorkerCache, check_backend, map_unordered
 
 DEFAULT_HORIZON = 200
 
@@ -46,8 +47,10 @@ class EvalConfig:
                 raise ValueError(f"EvalConfig.{name} must be an integer >= {low}, got {value!r}")
 
 
-_POLICIES: dict = {}
-_ENVS: dict = {}
+# A worker's loaded policies and simulators, reused by its next units: two policies (a Ray worker may
+# interleave two evaluations' units), and each task's env for the env settings a policy asks for.
+_POLICIES = WorkerCache(size=2)
+_ENVS = WorkerCache(size=16, close=lambda env: env.close())
 
 
 def _checkpoint_stamp(path: str) -> tuple[int, ...]:
@@ -60,10 +63,20 @@ def _checkpoint_stamp(path: str) -> tuple[int, ...]:
 def _policy(path: str):
     from anytraj.policies import load_policy
 
-    stamp = _checkpoint_stamp(path)
-    if _POLICIES.get(path, (None,))[0] != stamp:
-        _POLICIES[path] = (stamp, load_policy(path))
-    return _POLICIES[path][1]
+    return _POLICIES.get((path, _checkpoint_stamp(path)), lambda: load_policy(path))
+
+
+def _env(policy, task: str, horizon: int):
+    """The env the policy's dataset was collected in (its image size, cameras), with only the policy's views."""
+    from anytraj.envs import env_name_of, make
+
+    env_args = policy.meta["env"]
+    env_kwargs = dict(env_args.get("env_kwargs", {}))
+    env_kwargs["views"] = {v: env_kwargs.get("views", {}).get(v, v) for v in policy.views}
+    env_kwargs["max_steps"] = max(horizon, 1)
+    name = env_name_of(env_args)
+    key = (name, task, json.dumps(env_kwargs, sort_keys=True, default=str))
+    return _ENVS.get(key, lambda: make(name, task, **env_kwargs))
 
 
 def _init_worker() -> None:
@@ -92,20 +105,11 @@ def rollout(policy, env, seed: int, horizon: int, record: bool = False) -> tuple
 
 
 def _eval_unit(policy_path: str, task: str, episode: int, cfg_dict: dict, video_dir: str | None) -> dict:
-    from anytraj.envs import env_name_of, make
     from anytraj.viz.tracks import write_video
 
     cfg = EvalConfig(**cfg_dict)
     policy = _policy(policy_path)
-    key = (task, policy_path, _POLICIES[policy_path][0])
-    if key not in _ENVS:
-        # The env the policy's dataset was collected in (its image size, cameras), only the policy's views
-        env_args = policy.meta["env"]
-        env_kwargs = dict(env_args.get("env_kwargs", {}))
-        env_kwargs["views"] = {v: env_kwargs.get("views", {}).get(v, v) for v in policy.views}
-        env_kwargs["max_steps"] = max(cfg.horizon, 1)
-        _ENVS[key] = make(env_name_of(env_args), task, **env_kwargs)
-    env = _ENVS[key]
+    env = _env(policy, task, cfg.horizon)
     seed = episode_seed(cfg.seed, task, episode, 0, stream=EVAL_STREAM, env_name=env.env_name)
     record = video_dir is not None and episode < cfg.videos
     start = time.perf_counter()
@@ -144,12 +148,10 @@ def evaluate(
 
     check_backend(backend, workers, ray_address)
     policy_path = str(Path(policy_path).resolve())
-    # Loaded afresh (a run folder may hold a newly trained policy under the same path): fails early on a
-    # broken checkpoint, in this process, and replaces what an earlier evaluation cached here.
-    _POLICIES[policy_path] = (_checkpoint_stamp(policy_path), load_policy(policy_path))
-    for key in [k for k in _ENVS if k[1] == policy_path]:
-        _ENVS.pop(key).close()
-    meta = _POLICIES[policy_path][1].meta
+    # Loaded here first, so that a broken checkpoint fails early, in this process; the units that run here
+    # (workers=1) reuse it, and it is dropped with their envs at the end.
+    _POLICIES.clear()
+    meta = _POLICIES.get((policy_path, _checkpoint_stamp(policy_path)), lambda: load_policy(policy_path)).meta
     trained_views = meta["views"]
     units = [(t, e) for t in cfg.tasks for e in range(cfg.episodes)]
     cfg_dict = asdict(cfg)
@@ -162,13 +164,17 @@ def evaluate(
     # In this process, on spawned workers or as Ray tasks (none outlives this one), with one torch thread
     # in each (the same numbers everywhere); this process's own thread count is restored after.
     jobs = [(policy_path, t, e, cfg_dict, vdir) for t, e in units]
-    with torch_threads(1):
-        for result in map_unordered(
-            _eval_unit, jobs, workers=workers, backend=backend, initializer=_init_worker, ray_address=ray_address
-        ):
-            results.append(result)
-            bar.update(1)
-            bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
+    try:
+        with torch_threads(1):
+            for result in map_unordered(
+                _eval_unit, jobs, workers=workers, backend=backend, initializer=_init_worker, ray_address=ray_address
+            ):
+                results.append(result)
+                bar.update(1)
+                bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
+    finally:
+        _POLICIES.clear()
+        _ENVS.clear()
     bar.close()
     results.sort(key=lambda r: (cfg.tasks.index(r["task"]), r["episode"]))
     tasks = {}
