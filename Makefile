@@ -38,23 +38,16 @@ demo: $(STAMP)
 	# track predictions, train + evaluate both policies, report. Cached: a second run only re-prints.
 	$(BIN)/anytraj benchmark --preset demo --out runs/demo
 
-# The suite's files in three groups (by name), one pytest process each: the modules that hold the most memory
-# (test_benchmark +7.2 GB, test_cross_embodiment +4.2 GB, test_libero_env +4.3 GB; build/test_rss.log) apart.
-TEST_GROUPS = "tests/test_[a-b]*.py" "tests/test_[c-l]*.py" "tests/test_[m-z]*.py"
-
 test: $(STAMP) $(LIBERO_STAMP)
 	$(BIN)/ruff check src tests
 	$(BIN)/ruff format --check src tests
 	$(MAKE) --no-print-directory docs SITE=build/site
-	# One process per group, each with its own session fixtures: in one process the suite grew to 24.4 GB by its
-	# end (2026-12-25, /usr/bin/time; once killed for memory on a 24 GiB machine), in two the first still reached
-	# 20.5 GB. Each module's resident memory after it goes to build/test_rss.log (what to look at when it grows
-	# again). Two malloc arenas: with torch's, OpenMP's, TBB's and the renderers' threads glibc keeps up to 16.
+	# Each module's resident memory after it goes to build/test_rss.log (what to look at when the suite grows
+	# again: on 2026-12-25 evaluate's and collect's module caches kept every policy and simulator, and the suite
+	# reached 24.4 GB; bounded, it peaks at 7.7 GB). Two malloc arenas: with torch's, OpenMP's, TBB's and the
+	# renderers' threads glibc keeps up to 16.
 	mkdir -p build && rm -f build/test_rss.log
-	rc=0; for group in $(TEST_GROUPS); do \
-		MALLOC_ARENA_MAX=2 ANYTRAJ_REQUIRE_LIBERO=1 ANYTRAJ_TEST_RSS_LOG=build/test_rss.log \
-			$(BIN)/pytest -q $$group || rc=1; \
-	done; exit $$rc
+	MALLOC_ARENA_MAX=2 ANYTRAJ_REQUIRE_LIBERO=1 ANYTRAJ_TEST_RSS_LOG=build/test_rss.log $(BIN)/pytest -q
 
 # The unit tests only (no end-to-end run marked `e2e`): the quick loop while editing, a few minutes.
 test-fast: $(STAMP)

@@ -87,11 +87,12 @@ class Exported:
             session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
             self._run = lambda feed: session.run(None, feed)[0]
         else:
-            import openvino as ov
+            from anytraj.training.openvino_runtime import openvino_core
 
             hint = "bf16" if runtime.endswith("bf16") else "f32"
             config = {"INFERENCE_PRECISION_HINT": hint, "INFERENCE_NUM_THREADS": threads}
-            compiled = ov.Core().compile_model(str(path), "CPU", config)
+            # the process's one Core: a Core made and dropped per compile is what crashed a later fork
+            compiled = openvino_core().compile_model(str(path), "CPU", config)
             self._run = lambda feed: compiled(feed)[0]
         self._np = np
 

@@ -26,7 +26,7 @@ pytest.importorskip("openvino")
 # OpenVINO's native code fails one test instead of ending the suite: in stop 43 a later test that trained with a
 # DataLoader worker segfaulted after them in the same process. Its trigger, found since: the compiled models
 # and the Cores that made them were dropped, then the process forked (the worker); one Core kept for the
-# process's life (`openvino_runtime._core`) ends it, and the last case below guards it.
+# process's life (`openvino_runtime.openvino_core`) ends it, and the last case below guards it.
 INNER = "ANYTRAJ_OPENVINO_TESTS_INNER"
 inner_only = pytest.mark.skipif(os.environ.get(INNER) != "1", reason="run by test_the_cases_in_their_own_process")
 

@@ -16,7 +16,7 @@ it to "torch", to switch OpenVINO off).
 
 Fork safety: each compile used to make (and drop) its own OpenVINO Core; once the compiled models and their
 Cores were gone, the next fork (a DataLoader worker) segfaulted the parent. One Core is now kept for the life of
-the process (`_core`), and training with DataLoader workers after OpenVINO ran is tested
+the process (`openvino_core`), and training with DataLoader workers after OpenVINO ran is tested
 (tests/test_openvino_runtime.py, whose cases still run in a process of their own so that a native crash fails
 one test, not the suite).
 """
@@ -28,10 +28,14 @@ import tempfile
 import weakref
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import nn
+
+if TYPE_CHECKING:  # imported only where OpenVINO is asked for
+    import openvino
 
 RUNTIME_ENV = "ANYTRAJ_INFERENCE_RUNTIME"
 RUNTIMES = ("torch", "openvino")
@@ -80,10 +84,10 @@ def openvino_function(
 _made = {"exports": 0}  # exports made in this process (tests check that a call reuses one)
 
 
-_CORE: list = []  # the process's one OpenVINO Core, never released (see `_core`)
+_CORE: list = []  # the process's one OpenVINO Core, never released (see `openvino_core`)
 
 
-def _core():
+def openvino_core() -> openvino.Core:
     """OpenVINO's Core, made once and kept for the life of the process: with a Core per compile, dropping the
     compiled models and their Cores (a policy collected, a stale export replaced) and then forking (a DataLoader
     worker) segfaulted the parent, reproducibly (the native cause is not traced; a Core kept alive ends it)."""
@@ -125,7 +129,7 @@ def _compiled(module: nn.Module, name: str, fn, tensors: tuple[torch.Tensor, ...
                     "INFERENCE_PRECISION_HINT": _HINTS[precision],
                     "INFERENCE_NUM_THREADS": torch.get_num_threads(),
                 }
-                core = _core()
+                core = openvino_core()
                 compiled = core.compile_model(core.read_model(str(path)), "CPU", config)
         finally:
             module.train(was_training)
