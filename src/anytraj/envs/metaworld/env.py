@@ -8,6 +8,7 @@ The `metaworld` package is imported only when an env is built (it is slow to imp
 
 from __future__ import annotations
 
+import functools
 import os
 import warnings
 from typing import Any, ClassVar
@@ -36,14 +37,25 @@ MW_STATE_DIM = 39  # Meta-World's own observation vector, kept as obs["mw_state"
 LOW_DIM_OBS = {"ee_pos": 3, "gripper_states": 1, "joint_states": SAWYER_ARM_JOINTS, "mw_state": MW_STATE_DIM}
 
 
+@functools.cache
+def _metaworld_task(sim_name: str, variation: int) -> Any:
+    """Meta-World's task `variation` of `sim_name` (an immutable Task: the name and pickled goal data). MT1 makes
+    all 50 by resetting a scratch env 50 times (0.7 s; seeded, and it restores numpy's global random state), so
+    it is made once per process instead of once per env."""
+    import metaworld
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return metaworld.MT1(sim_name, seed=0).train_tasks[variation]
+
+
 def _make_metaworld_env(sim_name: str, variation: int) -> Any:
     import metaworld
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        benchmark = metaworld.MT1(sim_name, seed=0)
-        env = benchmark.train_classes[sim_name]()
-        env.set_task(benchmark.train_tasks[variation])
+        env = metaworld.env_dict.ALL_V3_ENVIRONMENTS[sim_name]()  # the class MT1 names
+        env.set_task(_metaworld_task(sim_name, variation))
     return env
 
 
