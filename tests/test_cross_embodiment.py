@@ -95,6 +95,10 @@ def test_cross_embodiment_runs_end_to_end_and_each_track_transformer_sees_its_vi
             f"![{stage}](attention_{stage}.png)" in attention
             and (out / "benchmark" / f"attention_{stage}.png").stat().st_size > 0
         )
+        assert f"| {stage} | {ATTENTION_STAGES[stage]} | " in attention  # its focus measures, in the table
+    focus = json.loads((out / "benchmark" / "attention_focus.json").read_text())
+    assert set(focus) == set(ATTENTION_STAGES) and all(f["frames"] > 0 for f in focus.values())
+    assert all(0 < f["mean"]["entropy"] <= 1 for f in focus.values())
     # ... and the report shows them: linked in report.md, embedded in the self-contained report.html
     figures = json.loads((out / "benchmark" / "results.json").read_text())["figures"]
     assert [f["path"] for f in figures] == [f"attention_{s}.png" for s in ATTENTION_STAGES]

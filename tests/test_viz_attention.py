@@ -20,8 +20,10 @@ from anytraj.viz.attention import (
     CAPTION_LINE,
     GAP,
     SCALE,
+    attention_focus,
     attention_maps,
     capture_attention,
+    focus_measures,
     render_attention,
     track_patch_attention,
 )
@@ -133,6 +135,45 @@ def test_one_frame_both_views_side_by_side(tt, tiny_dataset, tmp_path, capsys):
     assert iio.imread(out).shape == (3 * CAPTION_LINE + 64 * SCALE, 64 * SCALE, 3)
 
 
+def test_several_frames_a_row_each(tt, tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "a.png"
+    assert main(["viz", "attention", tt, tiny_dataset, "--view", "agentview", "--frame", "2,5,9", "--out",
+                 str(out)]) == 0  # fmt: skip
+    assert iio.imread(out).shape == (3 * (3 * CAPTION_LINE + 64 * SCALE), 64 * SCALE, 3)
+    single = tmp_path / "b.png"
+    assert main(["viz", "attention", tt, tiny_dataset, "--view", "agentview", "--frame", "2", "--out",
+                 str(single)]) == 0  # fmt: skip
+    rows, row = iio.imread(out), 3 * CAPTION_LINE + 64 * SCALE
+    np.testing.assert_array_equal(rows[:row], iio.imread(single))  # the points are chosen at the first frame shown
+    assert not np.array_equal(rows[row : 2 * row], rows[:row])
+    with pytest.raises(SystemExit):  # a usage error, from the parser
+        main(["viz", "attention", tt, tiny_dataset, "--frame", "3,x", "--out", str(tmp_path / "c.png")])
+    assert "expected a frame index >= 0, indices like 4,12,20, or 'all', got '3,x'" in capsys.readouterr().err
+
+
+def test_focus_measures_tell_a_spread_map_from_a_peaked_one():
+    uniform = np.full((4, 5), 0.5 / 20)  # half the attention on the image, spread evenly over 20 patches
+    peaked = np.zeros((4, 5))
+    peaked[1, 2] = 0.8
+    m = focus_measures(np.stack([uniform, peaked]))
+    np.testing.assert_allclose(m["image_share"], [0.5, 0.8])
+    np.testing.assert_allclose(m["entropy"], [1.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(m["top10_share"], [2 / 20, 1.0])  # the top 10 % of 20 patches: 2 of them
+
+
+def test_attention_focus_averages_every_nth_frame_of_the_episodes(tt, tiny_dataset, tmp_path):
+    focus = attention_focus(tt, tiny_dataset, ["demo_0", "demo_1"], every=4)
+    with Dataset(tiny_dataset) as ds:
+        expected = sum(-(-ds.length(d) // 4) for d in ("demo_0", "demo_1"))
+    assert focus["frames"] == expected and set(focus["views"]) == {"agentview", "eye_in_hand"}
+    for measures in [*focus["views"].values(), focus["mean"]]:
+        assert 0 < measures["image_share"] <= 1 and 0 < measures["entropy"] <= 1 and 0 < measures["top10_share"] <= 1
+    one = attention_focus(tt, tiny_dataset, ["demo_0"], every=4)
+    assert one["frames"] < focus["frames"] and one["views"] != focus["views"]
+    with pytest.raises(ValueError, match="at least one episode"):
+        attention_focus(tt, tiny_dataset, [], every=4)
+
+
 def test_every_frame_as_a_video(tt, tiny_dataset, tmp_path):
     out = tmp_path / "a.mp4"
     assert main(["viz", "attention", tt, tiny_dataset, "--view", "agentview", "--frame", "all", "--point", "0",
@@ -149,6 +190,7 @@ def test_every_frame_as_a_video(tt, tiny_dataset, tmp_path):
         (["--layer", "2"], "--layer 2: "),
         (["--point", "99"], "--point 99: there are "),
         (["--frame", "9999"], "--frame 9999: demo_0 has"),
+        (["--frame", "3,9999"], "--frame 9999: demo_0 has"),
         (["--frame", "all"], "--frame all is a video"),
         (["--not-a-tt"], "expected 'track_transformer'"),
     ],

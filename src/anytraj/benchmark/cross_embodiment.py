@@ -311,51 +311,86 @@ ATTENTION_STAGES = {
 }
 
 
+ATTENTION_FRAMES = 4  # frames of the first held-out target episode in each figure, evenly spaced
+ATTENTION_EVERY = 8  # every 8th frame of every held-out target episode in the focus measures
+
+
 def write_attention_maps(
     cfg: CrossEmbodimentConfig, dataset: Path, run: Path, results: Path | None, stages: list[str] | None = None
 ) -> list[dict[str, str]]:
-    """Each track transformer's attention (last layer, heads and points averaged) on the same frame of a
-    held-out target episode, as `attention_<stage>.png` plus `attention.md` in the run folder (and the
-    results folder, when there is one). Returns them as report figures (title, caption, path).
-    `stages`: those of ATTENTION_STAGES the run trained (default: all)."""
-    from anytraj.atomic import write_text_atomic
+    """Each track transformer's attention (last layer, heads and points averaged) on the same frames of a
+    held-out target episode, as `attention_<stage>.png` (a row per frame), and how focused it is over every
+    held-out target episode (`viz.attention.attention_focus`), as a table in `attention.md` and in
+    `attention_focus.json`; in the run folder and the results folder, when there is one. Returns the figures
+    as report figures (title, caption, path). `stages`: those of ATTENTION_STAGES the run trained (default: all)."""
+    from anytraj.atomic import write_json_atomic, write_text_atomic
     from anytraj.benchmark.pipeline import upstream_checkpoint
     from anytraj.data.format import Dataset
-    from anytraj.viz.attention import attention_figure
+    from anytraj.viz.attention import attention_figure, attention_focus
 
     with Dataset(dataset) as ds:
         held_out = [d for d in ds.mask("valid") if ds.attrs(d)["task"] == cfg.target_task]
         episode = held_out[0] if held_out else next(d for d in ds.demo_names if ds.attrs(d)["task"] == cfg.target_task)
-        frame = ds.length(episode) // 2
+        T = ds.length(episode)
+    frames = sorted({(2 * i + 1) * T // (2 * ATTENTION_FRAMES) for i in range(ATTENTION_FRAMES)})
+    shown = ", ".join(map(str, frames))
     lines = [
         f"# Attention of the track transformers ({cfg.task}: {cfg.source} videos -> {cfg.target})",
         "",
-        f"Held-out {cfg.target} episode {episode}, frame {frame}: the last layer's attention from the track "
-        "tokens to the image patches, heads and points averaged (`anytraj viz attention`). The paper's appendix "
-        "finds it focused on the arm and the objects with the extra videos, dispersed without.",
+        f"Held-out {cfg.target} episode {episode}, frames {shown} (a row each): the last layer's attention from "
+        "the track tokens to the image patches, heads and points averaged (`anytraj viz attention`). The paper's "
+        "appendix finds it focused on the arm and the objects with the extra videos, dispersed without.",
         "",
     ]
-    figures = []
+    figures, focus = [], {}
     for stage in stages if stages is not None else ATTENTION_STAGES:
         saw = ATTENTION_STAGES[stage]
-        png, description = attention_figure(
-            upstream_checkpoint(run, stage), dataset, episode, run / f"attention_{stage}.png", frame=frame
-        )
+        checkpoint = upstream_checkpoint(run, stage)
+        png, description = attention_figure(checkpoint, dataset, episode, run / f"attention_{stage}.png", frame=frames)
+        focus[stage] = attention_focus(checkpoint, dataset, held_out or [episode], every=ATTENTION_EVERY)
+        focus[stage]["checkpoint"] = stage  # not a path of the machine that ran it
         lines += [f"## {stage}: trained on {saw}", "", description, "", f"![{stage}]({png.name})", ""]
         figures.append(
             {
                 "title": f"Attention: {stage} (trained on {saw})",
                 "path": png.name,
-                "caption": f"Held-out {cfg.target} episode {episode}, frame {frame}. {description}",
+                "caption": f"Held-out {cfg.target} episode {episode}, frames {shown}. {description}",
             }
         )
         if results is not None:
             write_bytes_atomic(results / png.name, png.read_bytes())
+    lines += _focus_table(focus, cfg)
     text = "\n".join(lines)
-    if results is not None:
-        write_text_atomic(results / "attention.md", text)
-    write_text_atomic(run / "attention.md", text)
+    for folder in [run] + ([results] if results is not None else []):
+        write_text_atomic(folder / "attention.md", text)
+        write_json_atomic(folder / "attention_focus.json", focus)
     return figures
+
+
+def _focus_table(focus: dict[str, dict], cfg: CrossEmbodimentConfig) -> list[str]:
+    """attention.md's table: each track transformer's focus measures, averaged over views and frames."""
+    if not focus:
+        return []
+    any_stage = next(iter(focus.values()))
+    n = len(any_stage["episodes"])
+    lines = [
+        "## How focused, over every held-out target episode",
+        "",
+        f"Every {any_stage['every']}th frame of the {n} held-out {cfg.target} episode{'s' * (n > 1)} "
+        f"({any_stage['frames']} frames, each view), the last layer (`viz.attention.attention_focus`). Entropy of "
+        "the attention's spread over the patches, divided by that of a uniform spread: 1 = dispersed evenly, "
+        "lower = focused. Top 10 %: the share of it on the tenth of the patches it attends most.",
+        "",
+        "| track transformer | trained on | on the image | entropy | top 10 % |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for stage, measured in focus.items():
+        m = measured["mean"]
+        lines.append(
+            f"| {stage} | {ATTENTION_STAGES[stage]} | {m['image_share']:.0%} | {m['entropy']:.3f} | "
+            f"{m['top10_share']:.0%} |"
+        )
+    return [*lines, ""]
 
 
 def _baseline_attention(baselines: dict, folder: Path, run: Path, results: Path | None) -> list[dict[str, str]]:

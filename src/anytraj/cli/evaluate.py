@@ -101,14 +101,17 @@ def cmd_viz_predict(args: argparse.Namespace) -> int:
     return 0
 
 
-def frame_index(text: str) -> int | None:
-    """`--frame 12` -> 12; `--frame all` -> None (every frame)."""
+def frame_index(text: str) -> int | list[int] | None:
+    """`--frame 12` -> 12; `--frame 4,12,20` -> [4, 12, 20] (a row each); `--frame all` -> None (every frame)."""
     if text == "all":
         return None
     try:
-        return non_negative_int(text)
+        frames = [non_negative_int(part) for part in text.split(",")]
     except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"expected a frame index >= 0 or 'all', got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected a frame index >= 0, indices like 4,12,20, or 'all', got {text!r}"
+        ) from None
+    return frames[0] if len(frames) == 1 else frames
 
 
 def cmd_viz_attention(args: argparse.Namespace) -> int:
@@ -186,7 +189,12 @@ def add_viz_parsers(viz: argparse._SubParsersAction) -> None:
     p.add_argument("dataset", type=Path)
     p.add_argument("--episode", default="0", help="episode index or demo name")
     p.add_argument("--view", default=None, help="one view (default: every view the model was trained on, side by side)")
-    p.add_argument("--frame", type=frame_index, default=0, help="frame index, or 'all' for an MP4 of every frame")
+    p.add_argument(
+        "--frame",
+        type=frame_index,
+        default=0,
+        help="frame index, several (4,12,20: a row each), or 'all' for an MP4 of every frame",
+    )
     p.add_argument("--layer", type=positive_int, default=None, help="transformer layer, from 1 (default: the last)")
     p.add_argument(
         "--point",

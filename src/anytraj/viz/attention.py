@@ -16,6 +16,11 @@ The weights are the raw softmax values: a map sums to the share of the track tok
 that went to image patches (the rest went to the instruction token and to the track tokens). The
 figure spans each map's colours from its minimum to its maximum and prints both, with that share.
 
+`attention_focus` turns the maps into numbers over many held-out frames, so that "focused" and
+"dispersed" can be compared between models rather than read off one picture: per view, the share
+of the attention on the image, the normalized entropy of its spread over the patches (1 = uniform,
+0 = one patch) and the share of it on the top 10 % of the patches.
+
 The model is not changed: a forward hook on each block's attention reads the block's input and
 recomputes the weights from the same qkv projection, while the model's own fused
 scaled_dot_product_attention runs as always, so predictions and the state_dict are those of a plain
@@ -26,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import cv2
@@ -170,7 +175,7 @@ def attention_figure(
     episode: str,
     out: str | Path,
     view: str | None = None,
-    frame: int | None = 0,
+    frame: int | list[int] | None = 0,
     layer: int | None = None,
     point: int | None = None,
     num_points: int = 32,
@@ -178,18 +183,16 @@ def attention_figure(
     fps: int = 10,
 ) -> tuple[Path, str]:
     """`anytraj viz attention`: a track transformer checkpoint's attention maps on one frame of an
-    episode (a PNG), or on every frame (`frame=None`, an MP4); every view it was trained on side by
-    side, or `view` alone. `layer` counts from 1 (default: the last). Query points: at most
-    `num_points` annotated points, a fixed random subset of those visible at the first frame shown,
+    episode (a PNG), on several (a list: a PNG with a row per frame) or on every frame (`frame=None`, an
+    MP4); every view it was trained on side by side, or `view` alone. `layer` counts from 1 (default:
+    the last). Query points: at most `num_points` annotated points, a fixed random subset of those visible at the first frame shown,
     followed along their annotated tracks; with `grid`, or when the dataset has no track sidecar,
     the policy's fixed grid. Everything is checked before anything is computed or written.
     Returns (the file, a one-line description of what it shows)."""
     from anytraj.data.format import Dataset
-    from anytraj.data.track_windows import TRACK_RANGE, visible_candidates
     from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
     from anytraj.models.training_track_transformer import load_track_transformer
     from anytraj.text.encoder import TextEncoderConfig, embed_instructions
-    from anytraj.tracking.sampling import fixed_policy_grid
 
     out = Path(out)
     want = ".png" if frame is not None else ".mp4"
@@ -221,20 +224,15 @@ def attention_figure(
             with TrackSidecar(sidecar_path(dataset), ds) as sidecar:
                 annotated = [sidecar.tracks(demo, v) for v in views]  # V x ((T, N, 2), (T, N))
     T = len(videos)
-    if frame is not None and not 0 <= frame < T:
-        raise ValueError(f"--frame {frame}: {demo} has {T} frames (0..{T - 1})")
+    frames = list(range(T)) if frame is None else [frame] if isinstance(frame, int) else list(frame)
+    bad = [t for t in frames if not 0 <= t < T]
+    if bad or not frames:
+        shown = ",".join(map(str, bad)) if bad else "(none)"
+        raise ValueError(f"--frame {shown}: {demo} has {T} frames (0..{T - 1})")
     if videos.shape[2] != model.config.image_size:
         raise ValueError(f"{dataset}: frames are {videos.shape[2]} px, {checkpoint} takes {model.config.image_size} px")
 
-    frames = range(T) if frame is None else [frame]
-    if use_grid:
-        queries = np.broadcast_to(fixed_policy_grid(num_points), (T, len(views), num_points, 2))  # (T, V, K, 2)
-    else:
-        rng = np.random.default_rng(0)
-        ids = [rng.permutation(visible_candidates(vis[frames[0]]))[:num_points] for _, vis in annotated]
-        K = min(len(i) for i in ids)  # one (V, K, 2) batch: as many points in every view
-        queries = np.stack([tr[:, i[:K]] for (tr, _), i in zip(annotated, ids, strict=True)], axis=1)  # (T, V, K, 2)
-        queries = queries.clip(*TRACK_RANGE)  # an occluded point may project far off the image: as in training
+    queries = query_points_along(None if use_grid else annotated, T, len(views), frames[0], num_points)
     K = queries.shape[2]
     if point is not None and not 0 <= point < K:
         raise ValueError(f"--point {point}: there are {K} query points (0..{K - 1})")
@@ -258,5 +256,82 @@ def attention_figure(
         return side_by_side(panels)
 
     if frame is not None:
-        return write_png(image(frame), out), what
+        return write_png(np.concatenate([image(t) for t in frames]), out), what  # a row per frame
     return write_video((image(t) for t in frames), out, fps=fps), what
+
+
+def query_points_along(
+    annotated: list[tuple[np.ndarray, np.ndarray]] | None, T: int, V: int, first: int, num_points: int
+) -> np.ndarray:
+    """(T, V, K, 2) normalized query points: per view at most `num_points` annotated points, a fixed random
+    subset of those visible at frame `first`, followed along their tracks (annotated: V x ((T, N, 2), (T, N)));
+    None: the policy's fixed grid of `num_points` at every frame."""
+    from anytraj.data.track_windows import TRACK_RANGE, visible_candidates
+    from anytraj.tracking.sampling import fixed_policy_grid
+
+    if annotated is None:
+        return np.broadcast_to(fixed_policy_grid(num_points), (T, V, num_points, 2))
+    rng = np.random.default_rng(0)
+    ids = [rng.permutation(visible_candidates(vis[first]))[:num_points] for _, vis in annotated]
+    K = min(len(i) for i in ids)  # one (V, K, 2) batch: as many points in every view
+    queries = np.stack([tr[:, i[:K]] for (tr, _), i in zip(annotated, ids, strict=True)], axis=1)  # (T, V, K, 2)
+    return queries.clip(*TRACK_RANGE)  # an occluded point may project far off the image: as in training
+
+
+def focus_measures(maps: np.ndarray) -> dict[str, np.ndarray]:
+    """maps (..., g, g) raw patch attention -> per map: "image_share" (its sum: the share of the track tokens'
+    attention on the image), "entropy" (of the spread over the patches, divided by log(patches): 1 = uniform,
+    0 = one patch) and "top10_share" (the share of the map on its top 10 % of patches)."""
+    flat = np.asarray(maps, dtype=np.float64).reshape(*maps.shape[:-2], -1)  # (..., P)
+    P = flat.shape[-1]
+    total = flat.sum(-1)
+    spread = flat / np.maximum(total, 1e-30)[..., None]
+    entropy = -(spread * np.log(np.maximum(spread, 1e-30))).sum(-1) / np.log(P)
+    top = max(1, math.ceil(0.1 * P))
+    top10 = np.sort(spread, axis=-1)[..., -top:].sum(-1)
+    return {"image_share": total, "entropy": entropy, "top10_share": top10}
+
+
+def attention_focus(
+    checkpoint: str | Path, dataset: str | Path, episodes: list[str], every: int = 8, num_points: int = 32
+) -> dict:
+    """The last layer's attention of a track transformer checkpoint on every `every`-th frame of `episodes`
+    (annotated query points as in `attention_figure`, chosen at each episode's first frame; the policy grid
+    without a sidecar), as `focus_measures` averaged over the frames: {"frames", "views": {view: {measure:
+    mean}}, "mean": {measure: mean over the views}}."""
+    from anytraj.data.format import Dataset
+    from anytraj.data.tracks_sidecar import TrackSidecar, sidecar_path
+    from anytraj.models.training_track_transformer import load_track_transformer
+    from anytraj.text.encoder import TextEncoderConfig, embed_instructions
+
+    if not episodes or every < 1:
+        raise ValueError(f"attention_focus: give at least one episode and every >= 1, got {episodes!r}, {every}")
+    model, meta = load_track_transformer(checkpoint)
+    views = meta["dataset"]["views"]
+    has_tracks = sidecar_path(dataset).is_file()
+    measures: list[dict[str, np.ndarray]] = []  # per frame: measure -> (V,)
+    texts: dict[str, np.ndarray] = {}
+    with Dataset(dataset) as ds, TrackSidecar(sidecar_path(dataset), ds) if has_tracks else nullcontext() as sidecar:
+        for episode in episodes:
+            demo = ds.resolve_name(episode)
+            ep = ds.episode(demo, keys=[f"{v}_rgb" for v in views])
+            videos = np.stack([ep.obs[f"{v}_rgb"] for v in views], axis=1)  # (T, V, S, S, 3)
+            instruction = str(ds.attrs(demo)["instruction"])
+            if instruction not in texts:  # one encoder load per instruction, not per episode
+                texts.update(embed_instructions([instruction], TextEncoderConfig(**meta["text_encoder"])))
+            text = texts[instruction]
+            annotated = None if sidecar is None else [sidecar.tracks(demo, v) for v in views]
+            queries = query_points_along(annotated, len(videos), len(views), 0, num_points)  # (T, V, K, 2)
+            for t in range(0, len(videos), every):
+                maps = attention_maps(model, videos[t], text, queries[t])[-1]  # (V, g, g)
+                measures.append(focus_measures(maps))
+    names = list(measures[0])
+    per_view = {name: np.mean([m[name] for m in measures], axis=0) for name in names}  # measure -> (V,)
+    return {
+        "checkpoint": str(checkpoint),
+        "episodes": list(episodes),
+        "frames": len(measures),
+        "every": every,
+        "views": {v: {name: float(per_view[name][i]) for name in names} for i, v in enumerate(views)},
+        "mean": {name: float(per_view[name].mean()) for name in names},
+    }
