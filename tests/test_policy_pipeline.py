@@ -164,3 +164,21 @@ def test_an_evaluation_or_collection_in_this_process_keeps_no_policy_or_simulato
     collect(tmp_path / "d.h5", CollectConfig(tasks=["reach"], episodes_per_task=1, labeled_per_task=1, image_size=32),
             progress=False)  # fmt: skip
     assert _alive(MetaWorldEnv) == envs_before
+
+
+def test_train_policy_keeps_snapshots_that_load_like_last(tiny_dataset, tmp_path):
+    """`train-policy --snapshot-epochs`: epoch_NNNN/ beside last/, the weights at that epoch's end, loadable as a
+    policy (a learning-curve study evaluates them); the final epoch's snapshot is last/."""
+    from anytraj.cli import main
+
+    out = tmp_path / "bc"
+    args = ["train-policy", tiny_dataset, "--bc", "--out", str(out), "--labeled-per-task", "1", "--epochs", "3",
+            "--batch-size", "8", "--snapshot-epochs", "3,1", "--no-tensorboard", "--quiet", "--precision", "fp32",
+            "--set", "spatial_dim=32", "--set", "spatial_depth=1", "--set", "temporal_dim=32", "--set",
+            "temporal_depth=1"]  # fmt: skip
+    assert main(args) == 0
+    assert sorted(p.name for p in out.glob("epoch_*")) == ["epoch_0001", "epoch_0003"]
+    assert (out / "epoch_0003" / "model.safetensors").read_bytes() == (out / "last" / "model.safetensors").read_bytes()
+    assert (out / "epoch_0001" / "model.safetensors").read_bytes() != (out / "last" / "model.safetensors").read_bytes()
+    assert load_policy(out / "epoch_0001").policy_type == "bc"
+    assert json.loads((out / "last" / "config.json").read_text())["training"]["config"]["snapshot_epochs"] == [1, 3]

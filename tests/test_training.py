@@ -193,6 +193,12 @@ def test_train_config_round_trip_and_validation():
         TrainConfig(precision="fp16")
     with pytest.raises(ValueError, match="batch_size"):
         TrainConfig(batch_size=0)
+    assert "snapshot_epochs" not in cfg.to_dict()  # left out while off: stage fingerprints made before it stay
+    snap = TrainConfig(snapshot_epochs=(2, 8))
+    assert TrainConfig.from_dict(json.loads(json.dumps(snap.to_dict()))) == snap
+    for bad in ((8, 2), (2, 2), (0,)):
+        with pytest.raises(ValueError, match="snapshot_epochs must be increasing epoch numbers >= 1"):
+            TrainConfig(snapshot_epochs=bad)
 
 
 def test_sharded_sampler_splits_the_same_global_batches():
@@ -413,6 +419,41 @@ def test_resume_is_bit_identical(tmp_path, error, stop_at, resumes_at):
     kinds = [(h["step"], sorted(k.split("/")[0] for k in h if "/" in k)[0]) for h in cut_log]
     assert len(kinds) == len(set(kinds)) == 24 + 3  # each step's train entry once, a valid entry per epoch
     assert cut_log == full_log
+
+
+def test_snapshot_epochs_keep_the_weights_at_those_epochs_also_across_a_resume(tmp_path):
+    """epoch_0001/ and epoch_0003/ hold the weights at the end of epochs 1 and 3 (what last/ held then), also
+    when the run was interrupted in between and resumed."""
+    data, valid = ToyDataset(64), ToyDataset(24, seed=1)  # 8 steps per epoch
+
+    def weights(folder: Path) -> dict[str, torch.Tensor]:
+        return safetensors.torch.load_file(str(folder / "model.safetensors"))
+
+    full = tmp_path / "full"
+    train(fresh_model(), data, valid, base_config(full, epochs=4, snapshot_epochs=(1, 3)))
+    assert sorted(p.name for p in full.glob("epoch_*")) == ["epoch_0001", "epoch_0003"]
+    # last/ after epoch 3: the same run, stopped in the first step of epoch 4 (KeyboardInterrupt keeps last/)
+    with pytest.raises(KeyboardInterrupt):
+        train(
+            fresh_model(), data, valid, base_config(tmp_path / "cut3", epochs=4), on_step=_StopAt(25, KeyboardInterrupt)
+        )
+    _assert_same(weights(full / "epoch_0003"), weights(tmp_path / "cut3" / "last"))
+    assert not all(torch.equal(a, b) for a, b in zip(weights(full / "epoch_0001").values(),
+                                                      weights(full / "epoch_0003").values(), strict=True))  # fmt: skip
+
+    run = tmp_path / "run"
+    cfg = base_config(run, epochs=4, snapshot_epochs=(1, 3), save_every_steps=5)
+    with pytest.raises(KeyboardInterrupt):
+        train(fresh_model(), data, valid, cfg, on_step=_StopAt(13, KeyboardInterrupt))  # in epoch 2
+    assert (run / "epoch_0001").is_dir() and not (run / "epoch_0003").exists()
+    train(fresh_model(seed=5), data, valid, cfg, resume=True)
+    for name in ("epoch_0001", "epoch_0003", "last"):
+        _assert_same(weights(full / name), weights(run / name))
+    load_checkpoint(run / "epoch_0003")  # loads like last/
+
+
+def _assert_same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 class _Unlearnable(ToyDataset):

@@ -225,6 +225,14 @@ def add_train_args(p: argparse.ArgumentParser, defaults: str) -> None:
         help="the validation metric best/ and early stopping go by, lower is better (e.g. track_loss for the "
         f"track transformer) {default('select_on')}",
     )
+    p.add_argument(
+        "--snapshot-epochs",
+        type=positive_int_list,
+        default=None,
+        metavar="E,E,...",
+        help="also keep the weights at the end of these epochs as epoch_NNNN/ beside best/ and last/, e.g. 2,8,25: "
+        "a learning curve from one run (each folder loads and evaluates like last/) (default: none)",
+    )
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out exactly")
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--wandb", action="store_true", help="also log to Weights & Biases (opt-in)")
@@ -244,6 +252,7 @@ def train_flags(args: argparse.Namespace) -> dict[str, Any]:
         "early_stop_patience": args.early_stop_patience,
         "early_stop_min_delta": args.early_stop_min_delta,
         "select_on": args.select_on,
+        "snapshot_epochs": None if args.snapshot_epochs is None else tuple(sorted(args.snapshot_epochs)),
         "progress": not args.quiet,
         "tensorboard": not args.no_tensorboard,
         "wandb": args.wandb,

@@ -64,6 +64,9 @@ class TrainConfig:
     # The validation metric best/ and early stopping go by (lower is better): "loss" is the training objective;
     # a model trained with an auxiliary loss may be selected on its main term (the track transformer: "track_loss").
     select_on: str = "loss"
+    # Also keep the weights at the end of these epochs (counted from 1) as out_dir/epoch_NNNN/: a learning-curve
+    # study evaluates a policy at several budgets from one run instead of training it once per budget.
+    snapshot_epochs: tuple[int, ...] = ()
     # Save the resume point (model + optimizer + schedule + RNG states) every this many steps,
     # besides every epoch end; None saves only at epoch ends.
     save_every_steps: int | None = 1000
@@ -80,6 +83,11 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         self.betas = tuple(float(b) for b in self.betas)  # JSON gives a list back
+        self.snapshot_epochs = tuple(self.snapshot_epochs)
+        if any(isinstance(e, bool) or not isinstance(e, int) or e < 1 for e in self.snapshot_epochs) or list(
+            self.snapshot_epochs
+        ) != sorted(set(self.snapshot_epochs)):
+            raise ValueError(f"snapshot_epochs must be increasing epoch numbers >= 1, got {list(self.snapshot_epochs)}")
         if len(self.betas) != 2:
             raise ValueError(f"betas must hold two numbers, got {self.betas}")
         if self.precision not in PRECISIONS:
@@ -116,8 +124,17 @@ class TrainConfig:
             del d["early_stop_patience"], d["early_stop_min_delta"]
         if self.select_on == "loss":
             del d["select_on"]  # likewise: the default leaves earlier fingerprints valid
+        if self.snapshot_epochs:
+            d["snapshot_epochs"] = list(self.snapshot_epochs)
+        else:
+            del d["snapshot_epochs"]  # likewise
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        return dataclass_from_dict(cls, {**d, "betas": tuple(d.get("betas", cls.betas))}, check_types=False)
+        fields = {
+            **d,
+            "betas": tuple(d.get("betas", cls.betas)),
+            "snapshot_epochs": tuple(d.get("snapshot_epochs", ())),
+        }
+        return dataclass_from_dict(cls, fields, check_types=False)

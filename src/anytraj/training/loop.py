@@ -11,6 +11,7 @@ Files under cfg.out_dir (written by rank 0 only):
     best/      lowest validation loss so far (model.safetensors + config.json); what evaluation and
                downstream stages use when there is a validation set
     last/      the end of the latest epoch
+    epoch_NNNN/  the end of epoch NNNN (from 1), for each of cfg.snapshot_epochs (a learning-curve study)
     resume/    the resume point: model.safetensors + config.json + training_state.pt, one
                folder renamed into place so weights and optimizer state can never disagree
     tb/, metrics.jsonl (cut back to the resume point on resume, so that no step appears twice)
@@ -73,6 +74,12 @@ from anytraj.training.rng import capture_rng_states, preserved_global_state, res
 logger = logging.getLogger(__name__)
 
 BEST_DIR, LAST_DIR, RESUME_DIR = "best", "last", "resume"
+
+
+def snapshot_dir(epoch: int) -> str:
+    """The folder that keeps the weights at the end of `epoch` (from 1), e.g. "epoch_0008"."""
+    return f"epoch_{epoch:04d}"
+
 
 # Called after every optimizer step with (step, that step's metrics incl. "loss"); may raise
 # (a KeyboardInterrupt from here is handled like Ctrl-C).
@@ -166,7 +173,8 @@ def _train(
     scheduler = make_scheduler(optimizer, warmup, total, cfg.min_lr_ratio)
     sample_order = {"num_samples": len(train_set), "batch_size": cfg.batch_size, "seed": cfg.seed}
     if env.is_main:
-        for stale in remove_stale_temporaries(Path(cfg.out_dir), (BEST_DIR, LAST_DIR, RESUME_DIR, METRICS_FILE)):
+        kept = (BEST_DIR, LAST_DIR, RESUME_DIR, METRICS_FILE, *map(snapshot_dir, cfg.snapshot_epochs))
+        for stale in remove_stale_temporaries(Path(cfg.out_dir), kept):
             logger.warning("cleaned up %s, left by an interrupted write", stale)
     distributed.barrier(env)  # a restored `.resume.old` is in place before any rank reads resume/
     state, precision = TrainingState(), None
@@ -438,6 +446,8 @@ class _Loop:
                 self.best = loss  # only once saved: an interrupted save must be redone on resume
         if self.env.is_main:
             save_checkpoint(self.out_dir / LAST_DIR, self.model, self._checkpoint_extra(epoch))
+            if finished and epoch + 1 in self.cfg.snapshot_epochs:
+                save_checkpoint(self.out_dir / snapshot_dir(epoch + 1), self.model, self._checkpoint_extra(epoch))
         next_epoch, next_batch = (epoch + 1, 0) if finished else (epoch, end)
         self.point = _Point(self.step, next_epoch, next_batch, capture_rng_states())
         self.entries_at_point = self._entries()  # now including this validation, which is not replayed
