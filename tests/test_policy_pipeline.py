@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import safetensors.torch
 import torch
 
 from anytraj import load_policy
@@ -178,7 +179,10 @@ def test_train_policy_keeps_snapshots_that_load_like_last(tiny_dataset, tmp_path
             "temporal_depth=1"]  # fmt: skip
     assert main(args) == 0
     assert sorted(p.name for p in out.glob("epoch_*")) == ["epoch_0001", "epoch_0003"]
-    assert (out / "epoch_0003" / "model.safetensors").read_bytes() == (out / "last" / "model.safetensors").read_bytes()
-    assert (out / "epoch_0001" / "model.safetensors").read_bytes() != (out / "last" / "model.safetensors").read_bytes()
+    # tensors, not bytes: safetensors writes its header's metadata in hash order, which differs between two saves
+    weights = {name: safetensors.torch.load_file(str(out / name / "model.safetensors")) for name in ("epoch_0001",
+               "epoch_0003", "last")}  # fmt: skip
+    assert all(torch.equal(weights["epoch_0003"][k], weights["last"][k]) for k in weights["last"])
+    assert not all(torch.equal(weights["epoch_0001"][k], weights["last"][k]) for k in weights["last"])
     assert load_policy(out / "epoch_0001").policy_type == "bc"
     assert json.loads((out / "last" / "config.json").read_text())["training"]["config"]["snapshot_epochs"] == [1, 3]

@@ -305,6 +305,14 @@ def test_checkpoints_never_unpickle(tmp_path, monkeypatch):
     assert config["dataset"] == {"views": ["agentview"]}
 
 
+def test_the_same_weights_saved_twice_are_the_same_file(tmp_path):
+    """Without tied weights a checkpoint's bytes depend on its weights only (safetensors orders its header's
+    metadata by hash, differently from one save to the next, so the metadata has one key)."""
+    model = fresh_model()
+    files = {save_checkpoint(tmp_path / f"c{i}", model).joinpath("model.safetensors").read_bytes() for i in range(8)}
+    assert len(files) == 1
+
+
 def test_tied_weights_are_stored_once_and_stay_tied(tmp_path):
     torch.manual_seed(0)
     model = ToyTied(TiedConfig())

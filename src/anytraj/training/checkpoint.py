@@ -206,8 +206,11 @@ def write_checkpoint_files(folder: Path, model: nn.Module, extra: dict[str, Any]
         raise ValueError(f"checkpoint extra must not set {clash}: those keys describe the model")
     tensors, aliases = _dedupe_shared(model.state_dict())
     weights = folder / WEIGHTS_FILE
+    # safetensors writes the metadata in hash order, which differs between two saves of one process: with one key
+    # (no tied weights, so no aliases) the same weights give the same file, byte for byte.
+    metadata = {"format": "pt"} | ({"aliases": json.dumps(aliases)} if aliases else {})
     with atomic_file(weights) as tmp:
-        safetensors.torch.save_file(tensors, str(tmp), metadata={"format": "pt", "aliases": json.dumps(aliases)})
+        safetensors.torch.save_file(tensors, str(tmp), metadata=metadata)
     config = {
         "model_type": model_type_of(model),
         "model_config": model.config.to_dict(),
