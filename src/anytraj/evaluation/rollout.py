@@ -143,7 +143,6 @@ def evaluate(
 ) -> dict:
     """Roll out every task `cfg.episodes` times, on `workers` local processes or Ray tasks (`backend`, see
     `anytraj.workers.map_unordered`; the same results either way); per-task and mean success as a JSON-ready dict."""
-    from anytraj.policies import load_policy
     from anytraj.training.rng import torch_threads
 
     check_backend(backend, workers, ray_address)
@@ -151,7 +150,7 @@ def evaluate(
     # Loaded here first, so that a broken checkpoint fails early, in this process; the units that run here
     # (workers=1) reuse it, and it is dropped with their envs at the end.
     _POLICIES.clear()
-    meta = _POLICIES.get((policy_path, _checkpoint_stamp(policy_path)), lambda: load_policy(policy_path)).meta
+    meta = _policy(policy_path).meta
     trained_views = meta["views"]
     units = [(t, e) for t in cfg.tasks for e in range(cfg.episodes)]
     cfg_dict = asdict(cfg)
